@@ -1,0 +1,1 @@
+"""The MapDream model (issue 3)."""
