@@ -1,1 +1,1 @@
-"""placeholder"""
+"""`mapdream-bench`: benchmark scripts that print figures (never timed unit tests)."""

@@ -1,1 +1,1 @@
-"""placeholder"""
+"""`mapdream-trainer`: data, collection, SPT, evaluation, RFT and checkpoint pushes."""

@@ -15,6 +15,7 @@ have fixed colours (white linen, black screens, green leaves, metal handles, ...
 
 from __future__ import annotations
 
+import itertools
 import math
 import sys
 from collections.abc import Callable
@@ -25,7 +26,7 @@ if "pyglet.gl" not in sys.modules:  # pyglet reads these when pyglet.gl is first
     pyglet.options["headless"] = True
     pyglet.options["debug_gl"] = False
 
-from pyglet.gl import (  # noqa: E402
+from pyglet.gl import (
     GL_LIGHTING,
     GL_POLYGON,
     GL_QUAD_STRIP,
@@ -43,12 +44,13 @@ from pyglet.gl import (  # noqa: E402
     glVertex3f,
 )
 
-from mapdream.sim.scene import COLORS, SceneObject  # noqa: E402
+from mapdream.sim.scene import COLORS, SceneObject
 
 Color = tuple[float, float, float]
 
 # Fixed detail colours (linear-ish 0..1, lit by the scene's light like everything else).
-LINEN: Color = (0.96, 0.96, 0.93)
+LINEN: Color = (0.90, 0.90, 0.87)
+PILLOW: Color = (1.0, 1.0, 0.98)
 METAL: Color = (0.66, 0.67, 0.70)
 DARK_METAL: Color = (0.30, 0.31, 0.33)
 BLACK: Color = (0.05, 0.05, 0.06)
@@ -145,7 +147,7 @@ def lathe(
     # seen from above, which makes these quads front-facing from outside
     ring = [(math.cos(2 * math.pi * i / n), -math.sin(2 * math.pi * i / n)) for i in range(n + 1)]
     glColor3f(*c)
-    for (y0, r0), (y1, r1) in zip(profile, profile[1:], strict=False):
+    for (y0, r0), (y1, r1) in itertools.pairwise(profile):
         dy, dr = y1 - y0, r1 - r0
         length = math.hypot(dy, dr) or 1.0
         ny, nr = -dr / length, dy / length  # outward normal in the (radial, y) plane
@@ -218,19 +220,18 @@ def legs(w: float, d: float, h: float, t: float, inset: float, c: Color) -> None
 
 
 def bed(w: float, d: float, h: float, c: Color) -> None:
-    """Coloured frame and headboard, white mattress and pillows, coloured blanket."""
+    """Dark frame and headboard, white mattress and pillows, a blanket over the foot half."""
     x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
     head_t = 0.07
     legs(w, d - head_t, 0.1 * h, 0.07, 0.02, BLACK)
-    box(x0, x1, 0.1 * h, 0.42 * h, z0, z1 - head_t, shade(c, 0.75))
-    box(x0 + 0.02, x1 - 0.02, 0.42 * h, 0.72 * h, z0 + 0.02, z1 - head_t, LINEN)
-    # the blanket drapes over the foot end and both sides
-    box(x0, x1, 0.38 * h, 0.76 * h, z0 - 0.005, z0 + 0.66 * d, c)
-    box(x0 + 0.02, x1 - 0.02, 0.76 * h, 0.79 * h, z0 + 0.6 * d, z0 + 0.66 * d, shade(c, 1.2))
+    box(x0 + 0.01, x1 - 0.01, 0.1 * h, 0.45 * h, z0 + 0.01, z1 - head_t, shade(c, 0.6))
+    box(x0 + 0.02, x1 - 0.02, 0.45 * h, 0.78 * h, z0 + 0.02, z1 - head_t, LINEN)
+    # the blanket drapes over the foot end and both sides, a little proud of the mattress
+    box(x0, x1, 0.38 * h, 0.8 * h, z0, z0 + 0.5 * d, c)
     for sx in (-1, 1):
-        px0, px1 = (x0 + 0.08, -0.04) if sx < 0 else (0.04, x1 - 0.08)
-        box(px0, px1, 0.72 * h, 0.88 * h, z1 - head_t - 0.42, z1 - head_t - 0.06, LINEN)
-    box(x0, x1, 0.0, h, z1 - head_t, z1, shade(c, 0.6))
+        px0, px1 = (x0 + 0.07, -0.03) if sx < 0 else (0.03, x1 - 0.07)
+        box(px0, px1, 0.78 * h, h - 0.02, z1 - head_t - 0.45, z1 - head_t - 0.06, PILLOW)
+    box(x0, x1, 0.0, h, z1 - head_t, z1, shade(c, 0.55))
 
 
 def _couch(w: float, d: float, h: float, c: Color, seats: int, arm_t: float) -> None:
@@ -265,8 +266,15 @@ def table(w: float, d: float, h: float, c: Color) -> None:
     """A top with an apron on four legs."""
     top_t = 0.05
     legs(w, d, h - top_t, 0.07, 0.06, shade(c, 0.75))
-    box(-w / 2 + 0.08, w / 2 - 0.08, h - top_t - 0.08, h - top_t, -d / 2 + 0.08, d / 2 - 0.08,
-        shade(c, 0.8))  # fmt: skip
+    box(
+        -w / 2 + 0.08,
+        w / 2 - 0.08,
+        h - top_t - 0.08,
+        h - top_t,
+        -d / 2 + 0.08,
+        d / 2 - 0.08,
+        shade(c, 0.8),
+    )
     box(-w / 2, w / 2, h - top_t, h, -d / 2, d / 2, c)
 
 
@@ -294,8 +302,7 @@ def desk(w: float, d: float, h: float, c: Color) -> None:
         y1 = y0 + (h - top_t - 0.07) / 3 - 0.02
         box(x0 + 0.02, x0 + ped - 0.02, y0, y1, z0, z0 + 0.02, shade(c, 0.95))
         hy = (y0 + y1) / 2
-        box(x0 + ped / 2 - 0.06, x0 + ped / 2 + 0.06, hy - 0.01, hy + 0.01, z0 - 0.015, z0,
-            METAL)  # fmt: skip
+        box(x0 + ped / 2 - 0.06, x0 + ped / 2 + 0.06, hy - 0.01, hy + 0.01, z0 - 0.015, z0, METAL)
     for sz in (-1, 1):
         z = sz * (d / 2 - 0.05)
         box(x1 - 0.07, x1 - 0.02, 0.0, h - top_t, z - 0.025, z + 0.025, DARK_METAL)
@@ -317,8 +324,9 @@ def fridge(w: float, d: float, h: float, c: Color) -> None:
     box(x0, x1, split + 0.012, h, z0, z0 + 0.05, c)
     box(x0 + 0.01, x1 - 0.01, split - 0.012, split + 0.012, z0 + 0.01, z0 + 0.05, BLACK)
     hx = x1 - 0.08
-    box(hx - 0.018, hx + 0.018, split - 0.42, split - 0.06, z0 - 0.045, z0, METAL)
-    box(hx - 0.018, hx + 0.018, split + 0.06, split + 0.32, z0 - 0.045, z0, METAL)
+    # dark handles show on white, grey and red doors alike
+    box(hx - 0.02, hx + 0.02, split - 0.45, split - 0.06, z0 - 0.045, z0, DARK_METAL)
+    box(hx - 0.02, hx + 0.02, split + 0.06, split + 0.34, z0 - 0.045, z0, DARK_METAL)
 
 
 def stove(w: float, d: float, h: float, c: Color) -> None:
@@ -328,8 +336,14 @@ def stove(w: float, d: float, h: float, c: Color) -> None:
     box(x0, x1, h - 0.03, h - 0.004, z0, z1, BLACK)
     for sx in (-1, 1):
         for sz in (-1, 1):
-            lathe(sx * w / 4.2, sz * d / 4.2, [(h - 0.004, 0.085), (h, 0.085)], HOB_RING,
-                  n=12, top=HOB_RING)  # fmt: skip
+            lathe(
+                sx * w / 4.2,
+                sz * d / 4.2,
+                [(h - 0.004, 0.085), (h, 0.085)],
+                HOB_RING,
+                n=12,
+                top=HOB_RING,
+            )
     box(x0 + 0.07, x1 - 0.07, 0.16 * h, 0.66 * h, z0 - 0.01, z0, GLASS)
     box(x0 + 0.06, x1 - 0.06, 0.71 * h, 0.74 * h, z0 - 0.04, z0, METAL)
     box(x0, x1, 0.80 * h, h - 0.03, z0 - 0.012, z0, DARK_METAL)
@@ -364,8 +378,14 @@ def toilet(w: float, d: float, h: float, c: Color) -> None:
     seat = 0.52 * h
     tank_d = min(0.2, 0.3 * d)
     box(-0.25 * w, 0.25 * w, 0.0, seat - 0.05, bz, z1 - tank_d, shade(c, 0.9))
-    lathe(0.0, bz, [(0.0, 0.55 * r), (0.3 * seat, 0.6 * r), (seat - 0.04, r), (seat, r)], c,
-          n=14, top=shade(c, 0.92))  # fmt: skip
+    lathe(
+        0.0,
+        bz,
+        [(0.0, 0.55 * r), (0.3 * seat, 0.6 * r), (seat - 0.04, r), (seat, r)],
+        c,
+        n=14,
+        top=shade(c, 0.92),
+    )
     lathe(0.0, bz, [(seat, 0.72 * r), (seat + 0.006, 0.72 * r)], WATER, n=14, top=WATER)
     box(-w / 2, w / 2, 0.5 * h, h - 0.03, z1 - tank_d, z1, c)
     box(-w / 2 - 0.0, w / 2, h - 0.03, h, z1 - tank_d - 0.01, z1, shade(c, 1.1))
@@ -375,15 +395,21 @@ def toilet(w: float, d: float, h: float, c: Color) -> None:
 def bathtub(w: float, d: float, h: float, c: Color) -> None:
     """A coloured skirt around a white rim and a pale blue water surface; tap at the back."""
     x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
-    rim = h - 0.06
-    t = 0.07
-    box(x0, x1, 0.0, rim - 0.02, z0, z1, c)  # skirt; the rim and water sit on top of it
-    box(x0, x1, rim - 0.02, rim, z0, z0 + t, PORCELAIN)
-    box(x0, x1, rim - 0.02, rim, z1 - t, z1, PORCELAIN)
-    box(x0, x0 + t, rim - 0.02, rim, z0 + t, z1 - t, PORCELAIN)
-    box(x1 - t, x1, rim - 0.02, rim, z0 + t, z1 - t, PORCELAIN)
-    box(x0 + t, x1 - t, rim - 0.05, rim - 0.02, z0 + t, z1 - t, WATER)
-    cylinder(0.0, z1 - 0.04, 0.02, rim, h, METAL, n=8)
+    rim = h - 0.06  # the tap rises above the rim, within the box
+    s, t = 0.02, 0.07  # skirt and rim thickness
+    tub = rim - 0.15  # top of the solid part under the water
+    box(x0, x1, 0.0, rim, z0, z0 + s, c)
+    box(x0, x1, 0.0, rim, z1 - s, z1, c)
+    box(x0, x0 + s, 0.0, rim, z0 + s, z1 - s, c)
+    box(x1 - s, x1, 0.0, rim, z0 + s, z1 - s, c)
+    box(x0 + s, x1 - s, 0.0, tub, z0 + s, z1 - s, c)
+    xi0, xi1, zi0, zi1 = x0 + s, x1 - s, z0 + s, z1 - s
+    box(xi0, xi1, tub, rim, zi0, zi0 + t, PORCELAIN)
+    box(xi0, xi1, tub, rim, zi1 - t, zi1, PORCELAIN)
+    box(xi0, xi0 + t, tub, rim, zi0 + t, zi1 - t, PORCELAIN)
+    box(xi1 - t, xi1, tub, rim, zi0 + t, zi1 - t, PORCELAIN)
+    box(xi0 + t, xi1 - t, tub, rim - 0.05, zi0 + t, zi1 - t, WATER)
+    cylinder(0.0, z1 - 0.045, 0.02, rim, h, METAL, n=8)
     box(-0.015, 0.015, h - 0.025, h, z1 - 0.16, z1 - 0.03, METAL)
 
 
@@ -403,8 +429,14 @@ def plant(w: float, d: float, h: float, c: Color) -> None:
         (h, 0.1 * s),
     ]
     lathe(0.0, 0.0, crown, LEAF, n=9, top=LEAF, bottom=LEAF_DARK)
-    lathe(0.15 * s, -0.1 * s, [(0.78 * h, 0.55 * s), (0.9 * h, 0.62 * s), (0.99 * h, 0.2 * s)],
-          LEAF_DARK, n=7, top=LEAF_DARK)  # fmt: skip
+    lathe(
+        0.15 * s,
+        -0.1 * s,
+        [(0.78 * h, 0.55 * s), (0.9 * h, 0.62 * s), (0.99 * h, 0.2 * s)],
+        LEAF_DARK,
+        n=7,
+        top=LEAF_DARK,
+    )
     for i in range(7):
         a = 2 * math.pi * i / 7 + 0.4
         y = h * (0.55 + 0.3 * ((i * 3) % 7) / 6)
@@ -426,21 +458,29 @@ def tv(w: float, d: float, h: float, c: Color) -> None:
     box(-0.03, 0.03, cab, 0.55 * h, 0.0, 0.03, DARK_METAL)
     sw = 0.46 * w
     box(-sw, sw, 0.48 * h, h, -0.02, 0.03, c)
-    front_panel(-sw + 0.025, sw - 0.025, 0.48 * h + 0.025, h - 0.025, -0.021, SCREEN_TOP,
-                SCREEN_BOTTOM)  # fmt: skip
+    front_panel(
+        -sw + 0.025, sw - 0.025, 0.48 * h + 0.025, h - 0.025, -0.021, SCREEN_TOP, SCREEN_BOTTOM
+    )
 
 
 def lamp(w: float, d: float, h: float, c: Color) -> None:
     """A floor lamp: round base, thin pole and a coloured shade glowing underneath."""
     s = min(w, d) / 2
     lathe(0.0, 0.0, [(0.0, 0.7 * s), (0.03, 0.65 * s)], DARK_METAL, n=12, top=DARK_METAL)
-    cylinder(0.0, 0.0, 0.015, 0.03, 0.8 * h, METAL, n=6)
+    # thick enough to stay a visible line at 128x128 from a few metres
+    cylinder(0.0, 0.0, 0.025, 0.03, 0.8 * h, METAL, n=6)
     shade_profile = [(0.68 * h, s), (h, 0.62 * s)]
     lathe(0.0, 0.0, shade_profile, c, n=14, top=shade(c, 0.8))
     # the bulb side is unlit so it reads as a light source, not as a dark hole
     glDisable(GL_LIGHTING)
-    lathe(0.0, 0.0, [(0.68 * h + 0.002, 0.97 * s), (0.68 * h + 0.003, 0.97 * s)], BULB,
-          n=14, bottom=BULB)  # fmt: skip
+    lathe(
+        0.0,
+        0.0,
+        [(0.68 * h + 0.002, 0.97 * s), (0.68 * h + 0.003, 0.97 * s)],
+        BULB,
+        n=14,
+        bottom=BULB,
+    )
     glEnable(GL_LIGHTING)
 
 
@@ -467,8 +507,15 @@ def shelf(w: float, d: float, h: float, c: Color) -> None:
             if x + bw > x1 - t - 0.02 - (0.25 * w if k % 2 else 0.0):
                 break
             bh = gap * (0.62 + 0.07 * ((i * 5) % 4))
-            box(x, x + bw - 0.004, y + t / 2, y + t / 2 + bh, z0 + 0.04, z1 - 0.04,
-                BOOKS[(i * 3 + k) % len(BOOKS)])  # fmt: skip
+            box(
+                x,
+                x + bw - 0.004,
+                y + t / 2,
+                y + t / 2 + bh,
+                z0 + 0.04,
+                z1 - 0.04,
+                BOOKS[(i * 3 + k) % len(BOOKS)],
+            )
             x += bw
             i += 1
 

@@ -107,7 +107,7 @@ class NavGrid:
     def nearest_navigable(self, x: float, z: float) -> tuple[float, float]:
         """The navigable cell centre closest to (x, z)."""
         if self.is_navigable(x, z):
-            return x, z
+            return float(x), float(z)
         rows, cols = np.nonzero(self.navigable)
         px = self.origin_x + (cols + 0.5) * self.res_m
         pz = self.origin_z + (rows + 0.5) * self.res_m

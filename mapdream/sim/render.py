@@ -24,8 +24,12 @@ from __future__ import annotations
 import math
 import os
 import sys
+from ctypes import byref
 from dataclasses import dataclass
+from types import SimpleNamespace
 
+import cv2
+import gymnasium as gym
 import numpy as np
 import pyglet
 
@@ -35,18 +39,15 @@ if "pyglet.gl" not in sys.modules:  # pyglet reads these when pyglet.gl is first
     pyglet.options["headless"] = True
     pyglet.options["debug_gl"] = False
 
-from ctypes import byref  # noqa: E402
+from miniworld.entity import Entity
+from miniworld.miniworld import MiniWorldEnv
+from miniworld.opengl import Texture
+from miniworld.params import DEFAULT_PARAMS, DomainParams
+from miniworld.utils import get_file_path
+from pyglet import gl
 
-import gymnasium as gym  # noqa: E402
-from miniworld.entity import Entity  # noqa: E402
-from miniworld.miniworld import MiniWorldEnv  # noqa: E402
-from miniworld.opengl import Texture  # noqa: E402
-from miniworld.params import DEFAULT_PARAMS, DomainParams  # noqa: E402
-from miniworld.utils import get_file_path  # noqa: E402
-from pyglet import gl  # noqa: E402
-
-from mapdream.sim.furniture import draw_object  # noqa: E402
-from mapdream.sim.scene import WALL_HEIGHT_M, Scene, SceneObject  # noqa: E402
+from mapdream.sim.furniture import draw_object
+from mapdream.sim.scene import WALL_HEIGHT_M, Scene, SceneObject
 
 DOOR_HEIGHT_M = 2.1
 CEILING_TEXTURE = "ceiling_tile_noborder"
@@ -87,13 +88,40 @@ def _gl_window() -> pyglet.window.Window:
 
 
 def _register_texture(name: str) -> None:
-    """Make `Texture.get(name)` work, including for files without MiniWorld's _N suffix."""
-    if name in Texture.tex_paths or os.path.exists(get_file_path("textures", f"{name}_1", "png")):
+    """Load texture `name` into MiniWorld's cache, so that `Texture.get(name)` finds it.
+
+    MiniWorld loads through pyglet, whose pure-Python pixel conversion takes about half a
+    second per texture; OpenCV does it in a millisecond. This also accepts files without
+    MiniWorld's _N suffix (floor_tiles_white.png).
+    """
+    path = get_file_path("textures", f"{name}_1", "png")
+    if not os.path.exists(path):
+        path = get_file_path("textures", name, "png")
+        if not os.path.exists(path):
+            raise ValueError(f"unknown MiniWorld texture {name!r}")
+    # Texture.get scans name_1..9 only when tex_paths has no entry; without domain
+    # randomisation it takes the first path, and then looks in tex_cache
+    Texture.tex_paths.setdefault(name, [path])
+    path = Texture.tex_paths[name][0]
+    if path in Texture.tex_cache:
         return
-    plain = get_file_path("textures", name, "png")
-    if not os.path.exists(plain):
-        raise ValueError(f"unknown MiniWorld texture {name!r}")
-    Texture.tex_paths[name] = [plain]  # Texture.get only scans for name_1..9 when absent
+    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+    # GL's first row is t = 0, the bottom of the picture (as pyglet uploads it)
+    rgb = np.ascontiguousarray(bgr[::-1, :, ::-1])
+    h, w = rgb.shape[:2]
+    tex_id = gl.GLuint(0)
+    gl.glGenTextures(1, byref(tex_id))
+    gl.glBindTexture(gl.GL_TEXTURE_2D, tex_id)
+    gl.glPixelStorei(gl.GL_UNPACK_ALIGNMENT, 1)
+    gl.glTexImage2D(
+        gl.GL_TEXTURE_2D, 0, gl.GL_RGB, w, h, 0, gl.GL_RGB, gl.GL_UNSIGNED_BYTE, rgb.ctypes.data
+    )
+    gl.glGenerateMipmap(gl.GL_TEXTURE_2D)
+    gl.glTexParameteri(gl.GL_TEXTURE_2D, gl.GL_TEXTURE_MAG_FILTER, gl.GL_LINEAR)
+    gl.glTexParameteri(gl.GL_TEXTURE_2D, gl.GL_TEXTURE_MIN_FILTER, gl.GL_LINEAR_MIPMAP_LINEAR)
+    gl.glBindTexture(gl.GL_TEXTURE_2D, 0)
+    handle = SimpleNamespace(id=tex_id.value, target=gl.GL_TEXTURE_2D, width=w, height=h)
+    Texture.tex_cache[path] = Texture(handle, name)
 
 
 class _Framebuffer:

@@ -89,7 +89,7 @@ def _reference_path(locations: list[list[float]], goal: list[float]) -> list[lis
     return [locations[0], *(locations[i] for i in idx), goal]
 
 
-def _episode_in_scene(
+def sample_episode(
     rng: np.random.Generator, scene: Scene, grid: NavGrid, spec: SplitSpec, episode_id: int
 ) -> tuple[Episode, EpisodeGT] | None:
     """One episode in `scene`, or None when no start-goal pair of the wanted length exists."""
@@ -110,7 +110,9 @@ def _episode_in_scene(
     start = Pose(sx, sz, float(rng.uniform(-math.pi, math.pi)))
     gt, poses = ShortestPathExpert(field).trajectory(start)
     if gt.actions[-1] != 0:
-        return None  # the expert must reach every goal; drop the (rare) pair it cannot
+        raise RuntimeError(  # a bug in the expert or the grid, never data to skip silently
+            f"expert did not reach the goal in {scene.scene_id} from {start} to ({gx}, {gz})"
+        )
     instruction = describe_path(scene, poses, rng, style=spec.style)
     goal = [gx, 0.0, gz]
     episode = Episode(
@@ -155,7 +157,7 @@ def iter_split(spec: SplitSpec) -> Iterator[tuple[Episode, EpisodeGT]]:
         made = tries = 0
         while made < spec.episodes_per_scene and tries < 4 * spec.episodes_per_scene:
             tries += 1
-            pair = _episode_in_scene(rng, scene, grid, spec, episode_id)
+            pair = sample_episode(rng, scene, grid, spec, episode_id)
             if pair is not None:
                 yield pair
                 episode_id += 1

@@ -1,0 +1,52 @@
+"""`mapdream-bench`: print benchmark figures as JSON (sim now; model and serve later)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def _pin_one_core() -> int:
+    """Run on one core: the CPU affinity, and one thread for Mesa's llvmpipe and BLAS."""
+    for var in ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    cpu = min(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpu})
+    return cpu
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `mapdream-bench`."""
+    parser = argparse.ArgumentParser(prog="mapdream-bench", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sim = sub.add_parser("sim", help="simulator steps/s and BEV maps/s on one core")
+    sim.add_argument("--json", action="store_true", help="print one JSON object")
+    sim.add_argument("--steps", type=int, default=600, help="env steps per run (default 600)")
+    sim.add_argument("--runs", type=int, default=3, help="runs; medians are reported (default 3)")
+    sim.add_argument("--rgb", type=int, default=128, help="RGB frame size in px (default 128)")
+    sim.add_argument("--bev", type=int, default=96, help="BEV size in px (default 96)")
+    sub.add_parser("model", help="step latency of the model [not built yet: issue 3]")
+    sub.add_parser("serve", help="serving latency over HTTP and Zenoh [not built yet: issue 7]")
+    args = parser.parse_args(argv)
+    if args.command != "sim":
+        print(f"mapdream-bench {args.command}: not built yet", file=sys.stderr)
+        return 2
+    if args.steps < 1 or args.runs < 1:
+        parser.error("--steps and --runs must be positive")
+    cpu = _pin_one_core()
+    from mapdream_bench.sim_bench import run_sim_bench  # after pinning: GL reads LP_NUM_THREADS
+
+    result = run_sim_bench(args.steps, args.runs, args.rgb, args.bev)
+    result["cpu"] = f"1 core (cpu {cpu})"
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key:>18}: {value}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

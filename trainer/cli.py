@@ -1,0 +1,89 @@
+"""`mapdream-trainer`: the training sidecar's command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from mapdream.sim.splits import SPLITS
+
+_NOT_YET = {
+    "collect": "collect step-level oracle and DAgger samples (issue 4)",
+    "spt": "stage 1: supervised pre-training of map module and policy (issue 4)",
+    "eval": "closed-loop evaluation on a split (issue 4)",
+    "rft": "stage 2: GRPO joint fine-tuning (issue 6)",
+    "push": "announce a checkpoint to running servers (issue 6)",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (its help is the command's documentation)."""
+    parser = argparse.ArgumentParser(
+        prog="mapdream-trainer",
+        description="Train and evaluate MapDream on the procedural R2R-CE-style benchmark.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    data = sub.add_parser("data", help="write, measure and look at benchmark episodes")
+    data_sub = data.add_subparsers(dest="data_command", required=True, metavar="DATA_COMMAND")
+
+    def split_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--split", default="val_unseen", help=f"one of {', '.join(SPLITS)} (default val_unseen)"
+        )
+        p.add_argument("--scenes", type=int, help="use only the first N houses of the split")
+        p.add_argument("--episodes-per-scene", type=int, help="episodes drawn in each house")
+
+    ep = data_sub.add_parser(
+        "episodes", help="write SPLIT.json.gz and SPLIT_gt.json.gz (R2R-CE format) to --out"
+    )
+    split_args(ep)
+    ep.add_argument("--out", type=Path, required=True, help="output directory")
+    st = data_sub.add_parser(
+        "stats", help="compare a split's statistics with the real R2R-CE val_unseen file"
+    )
+    split_args(st)
+    st.add_argument(
+        "--data-dir", type=Path, help="read the split from here if written (else generate it)"
+    )
+    st.add_argument("--json", action="store_true", help='print {"synthetic": S, "reference": S}')
+    st.add_argument(
+        "--check", action="store_true", help="exit 1 when the synthetic split does not match"
+    )
+    rd = data_sub.add_parser(
+        "render",
+        help="PNGs of one episode: frames, BEV channels, top-down map with the instruction",
+    )
+    split_args(rd)
+    rd.add_argument(
+        "--episode", type=int, required=True, help="episode id (1-based, as in the file)"
+    )
+    rd.add_argument("--out", type=Path, required=True, help="output directory")
+    rd.add_argument("--data-dir", type=Path, help="read the split from here if written")
+    rd.add_argument("--size", type=int, default=224, help="frame size in pixels (default 224)")
+    for name, text in _NOT_YET.items():
+        sub.add_parser(name, help=f"{text} [not built yet]")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `mapdream-trainer`."""
+    args = build_parser().parse_args(argv)
+    if args.command in _NOT_YET:
+        print(
+            f"mapdream-trainer {args.command}: not built yet: {_NOT_YET[args.command]}",
+            file=sys.stderr,
+        )
+        return 2
+    from mapdream_trainer import data
+
+    spec = data.resolve_split(args.split, args.scenes, args.episodes_per_scene)
+    if args.data_command == "episodes":
+        return data.cmd_episodes(spec, args.out)
+    if args.data_command == "stats":
+        return data.cmd_stats(spec, args.data_dir, args.json, args.check)
+    return data.cmd_render(spec, args.data_dir, args.episode, args.out, args.size)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
