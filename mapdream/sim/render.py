@@ -386,6 +386,8 @@ class MiniWorldRenderer:
 
     def render(self, x: float, z: float, theta_rad: float) -> RenderedView:
         """The view from floor position (x, z) at heading theta_rad."""
+        if self._closed:
+            raise RuntimeError("render() on a closed MiniWorldRenderer")
         if gl.current_context is not _WINDOW.context:
             _WINDOW.switch_to()
         fb = self._fb

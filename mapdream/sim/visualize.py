@@ -9,7 +9,6 @@ import cv2
 import numpy as np
 
 from mapdream.sim.episode import Episode, EpisodeGT
-from mapdream.sim.navgrid import NavGrid
 from mapdream.sim.scene import Scene
 
 ROOM_COLORS = {
@@ -147,10 +146,3 @@ def top_down_map(
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
-
-def grid_picture(grid: NavGrid) -> np.ndarray:
-    """The navigation grid as an RGB image: white navigable, grey free, black blocked."""
-    img = np.zeros(grid.shape + (3,), np.uint8)
-    img[grid.free] = 180
-    img[grid.navigable] = 255
-    return img

@@ -59,7 +59,7 @@ def test_distance_channel_is_brighter_toward_the_goal(builder):
 
 
 def test_landmarks_mark_their_footprints(builder):
-    scene, grid, _, b = builder
+    scene, _, _, b = builder
     obj = scene.objects[0]
     cx, cz = obj.center
     pose = Pose(cx, cz + 2.0, 0.0)  # 2 m south of the object, facing north (-z)

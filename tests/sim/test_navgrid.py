@@ -21,9 +21,17 @@ def _brute_force(grid: NavGrid, source: tuple[int, int], reach: int = 4) -> np.n
         if (dr or dc) and math.gcd(abs(dr), abs(dc)) == 1
     ]
 
-    def clear(r, c, dr, dc) -> bool:
+    # clear[m][r, c]: the straight segment from (r, c) along move m stays navigable
+    pad = reach
+    padded = np.pad(nav, pad)
+    clear = []
+    for dr, dc in moves:
         n = 4 * max(abs(dr), abs(dc))
-        return all(nav[round(r + dr * i / n), round(c + dc * i / n)] for i in range(1, n + 1))
+        ok = np.ones_like(nav)
+        for i in range(1, n + 1):
+            sr, sc = pad + round(dr * i / n), pad + round(dc * i / n)
+            ok &= padded[sr : sr + h, sc : sc + w]
+        clear.append(ok)
 
     dist = np.full((h, w), np.inf)
     dist[source] = 0.0
@@ -32,9 +40,9 @@ def _brute_force(grid: NavGrid, source: tuple[int, int], reach: int = 4) -> np.n
         d, (r, c) = heapq.heappop(heap)
         if d > dist[r, c]:
             continue
-        for dr, dc in moves:
+        for (dr, dc), ok in zip(moves, clear, strict=True):
             nr, nc = r + dr, c + dc
-            if 0 <= nr < h and 0 <= nc < w and nav[nr, nc] and clear(r, c, dr, dc):
+            if ok[r, c]:
                 nd = d + math.hypot(dr, dc) * grid.res_m
                 if nd < dist[nr, nc]:
                     dist[nr, nc] = nd
