@@ -294,7 +294,9 @@ def chair(w: float, d: float, h: float, c: Color) -> None:
 def desk(w: float, d: float, h: float, c: Color) -> None:
     """A top over a drawer pedestal and a modesty panel, with a black laptop on it."""
     top_t = 0.04
-    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
+    h -= 0.025  # the desk surface; the laptop on it reaches the box top
+    # the front is set back so that handles and knobs stay inside the box
+    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2 + 0.015, d / 2
     ped = min(0.42, 0.35 * w)
     box(x0, x0 + ped, 0.0, h - top_t, z0 + 0.02, z1, shade(c, 0.8))
     for i in range(3):
@@ -316,7 +318,8 @@ def desk(w: float, d: float, h: float, c: Color) -> None:
 
 def fridge(w: float, d: float, h: float, c: Color) -> None:
     """A tall body with freezer and fridge doors and long metal handles."""
-    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
+    # the front is set back so that handles and knobs stay inside the box
+    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2 + 0.045, d / 2
     split = 0.64 * h
     box(x0, x1, 0.06, h, z0 + 0.05, z1, shade(c, 0.85))
     box(x0 + 0.03, x1 - 0.03, 0.0, 0.06, z0 + 0.06, z1, BLACK)
@@ -331,7 +334,8 @@ def fridge(w: float, d: float, h: float, c: Color) -> None:
 
 def stove(w: float, d: float, h: float, c: Color) -> None:
     """A body with an oven window, a knob strip and a black hob with four red rings."""
-    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
+    # the front is set back so that handles and knobs stay inside the box
+    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2 + 0.04, d / 2
     box(x0, x1, 0.0, h - 0.03, z0, z1, c)
     box(x0, x1, h - 0.03, h - 0.004, z0, z1, BLACK)
     for sx in (-1, 1):
@@ -354,7 +358,8 @@ def stove(w: float, d: float, h: float, c: Color) -> None:
 
 def sink(w: float, d: float, h: float, c: Color) -> None:
     """A two-door cabinet under a stone top with a metal basin and a tall tap."""
-    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
+    # the front is set back so that handles and knobs stay inside the box
+    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2 + 0.005, d / 2
     top = 0.8 * h
     box(x0 + 0.02, x1 - 0.02, 0.0, top - 0.04, z0 + 0.03, z1, shade(c, 0.85))
     for sx in (-1, 1):
@@ -373,7 +378,7 @@ def sink(w: float, d: float, h: float, c: Color) -> None:
 def toilet(w: float, d: float, h: float, c: Color) -> None:
     """A round bowl with a seat and water on a pedestal, a tank with a lid at the back."""
     z1 = d / 2
-    r = 0.5 * w
+    r = min(0.5 * w, 0.3 * d)
     bz = -d / 2 + r
     seat = 0.52 * h
     tank_d = min(0.2, 0.3 * d)
@@ -441,15 +446,16 @@ def plant(w: float, d: float, h: float, c: Color) -> None:
         a = 2 * math.pi * i / 7 + 0.4
         y = h * (0.55 + 0.3 * ((i * 3) % 7) / 6)
         # on the crown's surface, roughly: its radius at height y
-        rr = 0.95 * s * (1.0 - abs(y / h - 0.68) * 1.3)
+        rr = 0.8 * s * (1.0 - abs(y / h - 0.68) * 1.3)
         fx, fz = rr * math.cos(a), -rr * math.sin(a)
-        f = 0.045
+        f = 0.04
         box(fx - f, fx + f, y - f, y + f, fz - f, fz + f, c)
 
 
 def tv(w: float, d: float, h: float, c: Color) -> None:
     """A flat screen in a coloured bezel on a stand, on a low wooden media cabinet."""
-    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
+    # the front is set back so that handles and knobs stay inside the box
+    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2 + 0.01, d / 2
     cab = 0.4 * h
     box(x0, x1, 0.0, cab, z0, z1, WOOD)
     box(x0 + 0.02, -0.01, 0.05, cab - 0.05, z0 - 0.01, z0, shade(WOOD, 0.75))
@@ -522,7 +528,8 @@ def shelf(w: float, d: float, h: float, c: Color) -> None:
 
 def wardrobe(w: float, d: float, h: float, c: Color) -> None:
     """A tall cabinet with two doors, vertical handles, cornice and plinth."""
-    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
+    # the front is set back so that handles and knobs stay inside the box
+    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2 + 0.02, d / 2
     box(x0 + 0.01, x1 - 0.01, 0.0, 0.08, z0 + 0.03, z1, shade(c, 0.5))
     box(x0, x1, 0.08, h - 0.06, z0 + 0.025, z1, shade(c, 0.85))
     for sx in (-1, 1):
@@ -535,7 +542,8 @@ def wardrobe(w: float, d: float, h: float, c: Color) -> None:
 
 def nightstand(w: float, d: float, h: float, c: Color) -> None:
     """A small two-drawer cabinet with knobs and an overhanging top, on short legs."""
-    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
+    # the front is set back so that handles and knobs stay inside the box
+    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2 + 0.015, d / 2
     legs(w, d, 0.08, 0.04, 0.02, shade(c, 0.6))
     box(x0 + 0.015, x1 - 0.015, 0.08, h - 0.03, z0 + 0.02, z1 - 0.015, shade(c, 0.8))
     span = (h - 0.03 - 0.1) / 2
@@ -549,7 +557,8 @@ def nightstand(w: float, d: float, h: float, c: Color) -> None:
 
 def washing_machine(w: float, d: float, h: float, c: Color) -> None:
     """A cube with a round glass door, a control strip with a dial and a display."""
-    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
+    # the front is set back so that handles and knobs stay inside the box
+    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2 + 0.02, d / 2
     box(x0, x1, 0.0, h, z0, z1, c)
     box(x0 + 0.01, x1 - 0.01, 0.84 * h, h - 0.015, z0 - 0.006, z0, shade(c, 0.8))
     front_disc(x1 - 0.11, 0.92 * h, z0 - 0.007, 0.035, DARK_METAL, n=12)

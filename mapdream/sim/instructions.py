@@ -4,44 +4,52 @@ Synthetic episodes need language grounded in their path, like R2R's and RxR's hu
 instructions: the rooms left and entered, the turns, the furniture passed and where to stop,
 so that a policy learns the same cues, and so that the objects named feed the BEV landmark
 channel. The path is first reduced to `PathSemantics` (geometry only), then rendered as
-clauses of varied phrasing; how many are said is fitted to a word count drawn from the
-dataset's length distribution (R2R) or a finer-grained range (RxR).
+clauses of varied phrasing; how many are said is fitted to a word count drawn from R2R's
+length distribution, or from a wider, finer-grained range for RxR.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from mapdream.sim.motion import Pose
-from mapdream.sim.scene import Door, Rect, Room, Scene, wrap_angle
+from mapdream.sim.scene import Door, Room, Scene, SceneObject, wrap_angle
 
 WORD_RANGE: dict[str, tuple[int, int]] = {"r2r": (15, 45), "rxr": (60, 150)}
-# R2R val_unseen word-count quantiles; a target is drawn from them, then clamped.
+# R2R val_unseen word-count quantiles: an r2r target is drawn from them, then clamped
 _R2R_P = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0)
 _R2R_WORDS = (9, 12, 14, 17, 20, 22, 25, 28, 31, 35, 42, 48, 70)
-LANDMARK_REACH_M = 1.5
+LANDMARK_REACH_M = 1.5  # objects this close to the path count as passed
 TURN_MIN_DEG = 40.0
-_MUST = math.inf
-_LINK_WORDS = 0.6  # words that joining adds per clause, on average
+_MUST = math.inf  # the keep of clauses that are always said
+_LINK_WORDS = 0.6  # words that joining adds per clause ("and", "then"), on average
 
 _ORDINALS = ("first", "second", "third", "fourth", "fifth", "sixth", "seventh")
 _NUMBERS = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine")
-_NUMBERS += ("ten", "eleven", "twelve", "thirteen", "fourteen", "fifteen")
-_WALK = ("walk", "go", "head", "continue")
+_NUMBERS += ("ten", "eleven", "twelve")
 _PASS = ("walk past", "go past", "walk by", "continue past", "pass", "head past", "walk passing")
 _STOP = ("stop", "wait", "halt")
 _NEAR = ("next to", "by", "near", "beside")
-_EXIT = ("exit the {}", "leave the {}", "walk out of the {}", "go out of the {}", "step out of the {}")
-_ENTER = ("enter the {}", "walk into the {}", "go into the {}", "head into the {}", "step into the {}")
+_EXIT = ("exit the {}", "leave the {}", "walk out of the {}", "go out of the {}")
+_ENTER = ("enter the {}", "walk into the {}", "go into the {}", "head into the {}")
 _HALL = ("walk down the {}", "go along the {}", "head down the {}", "continue down the {}")
 _TURN = ("turn {}", "make a {}", "take a {}", "turn to your {}")
 _AROUND = ("turn around", "turn back", "turn around to face the other way")
 _THROUGH = ("go through {}", "take {}", "walk through {}", "head through {}")
 _STRAIGHT = ("walk straight", "walk forward", "go straight ahead", "continue straight")
 _DONE = ("that is your destination", "you have arrived", "that is the goal", "wait there")
+_RXR_PADS = (
+    "that is your destination",
+    "make sure that you are in the {} before you stop",
+    "you have reached the end of the path",
+    "if you are not in the {} yet, keep going until you are",
+    "this part of the {} is where the path ends, so stay there and do not move any further",
+    "take a look around the {} to be sure, and then you are done",
+)
 
 
 @dataclass(frozen=True)
@@ -53,14 +61,26 @@ class Instruction:
 
 
 @dataclass(frozen=True)
+class DoorChoice:
+    """How to pick out the door a visit leaves by."""
+
+    kind: str  # "ordinal" (along a long room), "end" (of a long room) or "relative"
+    side: str  # "left", "right" or "ahead"
+    ordinal: int  # 1-based among the doors on that side, along the way
+    last: bool  # no further door on that side
+    passed: tuple[tuple[str, str], ...]  # (room type, side) of the doors passed before it
+
+
+@dataclass(frozen=True)
 class Visit:
-    """A stretch of the path inside one room; `first`/`last` index `PathSemantics.points`."""
+    """A stretch of the path in one room; `first`/`last` index `PathSemantics.points`."""
 
     room: Room
     first: int
     last: int
-    door_out: Door | None
+    door_out: Door | None  # the door to the next visit
     heading_in: float  # travel heading on entering; the start pose's heading for the first
+    choice: DoorChoice | None = None  # how door_out is picked out
 
 
 @dataclass(frozen=True)
@@ -70,31 +90,15 @@ class Turn:
     index: int
     degrees: float
 
-    @property
-    def side(self) -> str:
-        """'left' or 'right'."""
-        return "left" if self.degrees > 0 else "right"
-
 
 @dataclass(frozen=True)
 class Landmark:
     """An object passed within reach and sight of the path, and how to refer to it."""
 
-    index: int
-    side: str  # "left", "right" or "ahead", relative to the direction of travel
+    index: int  # the point of closest approach
+    side: str  # "left", "right" or "ahead" of the direction of travel
     phrase: str  # unambiguous: "the blue sofa", "the red chair next to the brown table"
-    ids: tuple[int, ...]
-
-
-@dataclass(frozen=True)
-class DoorChoice:
-    """How to pick out the door a visit leaves by."""
-
-    kind: str  # "ordinal" (along a long room), "end" (its end wall) or "relative"
-    side: str  # "left", "right" or "ahead"
-    ordinal: int  # 1-based among the doors on that side, along the way
-    last: bool  # no further door on that side
-    passed: tuple[tuple[str, str], ...]  # (room type, side) of the doors passed before it
+    ids: tuple[int, ...]  # the objects the phrase names
 
 
 @dataclass(frozen=True)
@@ -110,13 +114,12 @@ class Stop:
 
 @dataclass(frozen=True, eq=False)
 class PathSemantics:
-    """What a path does: rooms, doors, turns, landmarks and its stop."""
+    """What a path does: the rooms it visits and their doors, its turns, landmarks and stop."""
 
     points: np.ndarray  # (K, 2) distinct positions (x, z)
     arc_m: np.ndarray  # (K,) path length up to each point
     start_turn_deg: float  # from the start heading to the first move (> 0: left)
     visits: tuple[Visit, ...]
-    doors: tuple[DoorChoice | None, ...]  # per visit: how its exit door is picked out
     turns: tuple[Turn, ...]
     landmarks: tuple[Landmark, ...]
     references: dict[int, tuple[str, tuple[int, ...]]]  # object id -> (phrase, ids)
@@ -128,11 +131,10 @@ class _Clause:
     """One phrase of an instruction, its place along the path and how much it matters."""
 
     order: float
-    keep: float  # higher is dropped later; _MUST is always said
+    keep: float  # clauses of higher keep are dropped later; _MUST ones never
     text: str
     ids: tuple[int, ...] = ()
     long: str = ""  # a fuller phrasing, said when more words are wanted
-    long_ids: tuple[int, ...] = ()
     alone: bool = False  # a sentence of its own
     use_long: bool = False
 
@@ -148,43 +150,39 @@ def describe_path(
     if style not in WORD_RANGE:
         raise ValueError(f"style must be one of {sorted(WORD_RANGE)}, got {style!r}")
     sem = extract_semantics(scene, poses)
+    goal = sem.stop.room.room_type
     if style == "r2r":
         target = float(np.interp(rng.random(), _R2R_P, _R2R_WORDS))
-        clauses, pads = _r2r_clauses(sem, rng), _r2r_pads(sem, rng)
+        pads = [*(_DONE[k] for k in rng.permutation(len(_DONE))), f"you will be in the {goal}"]
     else:
         target = float(rng.normal(95.0, 20.0))
-        clauses, pads = _rxr_clauses(scene, sem, rng), _rxr_pads(sem)
+        pads = [p.format(goal) for p in _RXR_PADS]
     lo, hi = WORD_RANGE[style]
+    clauses = _clauses(scene, sem, rng, fine=style == "rxr")
     return _fit(clauses, pads, min(max(target, lo), hi), (lo, hi), rng)
 
 
 def extract_semantics(scene: Scene, poses: list[Pose]) -> PathSemantics:
     """Reduce a path to its rooms, door choices, turns, landmarks and stop."""
     if len(poses) < 2:
-        raise ValueError(f"a path needs at least 2 poses to describe, got {len(poses)}")
+        raise ValueError(f"a path needs at least 2 poses to be described, got {len(poses)}")
     xz = np.array([(p.x, p.z) for p in poses], np.float64)
-    moved = np.r_[True, np.any(np.abs(np.diff(xz, axis=0)) > 1e-6, axis=1)]
-    pts = xz[moved]
+    pts = xz[np.r_[True, np.any(np.abs(np.diff(xz, axis=0)) > 1e-6, axis=1)]]
     arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
-    raw = _room_index(scene, pts)
-    rooms = _fill_rooms(raw, scene, pts)
+    raw, rooms = _rooms_along(scene, pts)
     refs = _references(scene)
-    gaps = _gaps(pts, scene)  # (K, M) distance of every point to every footprint
+    fps = [o.footprint for o in scene.objects]  # gaps: point-to-footprint distances
+    boxes = np.array([(f.min_x, f.max_x, f.min_z, f.max_z) for f in fps]).reshape(-1, 4)
+    x, z = pts[:, :1], pts[:, 1:]
+    dx = np.maximum(np.maximum(boxes[:, 0] - x, 0.0), x - boxes[:, 1])
+    gaps = np.hypot(dx, np.maximum(np.maximum(boxes[:, 2] - z, 0.0), z - boxes[:, 3]))
     visits = _visits(scene, pts, rooms, poses[0].heading_rad)
-    stop = _stop(scene, pts, raw, rooms, gaps, refs, visits)
+    stop = _stop(scene, pts, raw[-1] < 0, gaps, refs, visits)
     j = int(np.searchsorted(arc, min(0.5, arc[-1])))
     first_move = _heading(pts[j] - pts[0]) if j > 0 else poses[0].heading_rad
-    return PathSemantics(
-        pts,
-        arc,
-        math.degrees(wrap_angle(first_move - poses[0].heading_rad)),
-        visits,
-        tuple(_door_choice(scene, v, pts) for v in visits),
-        _turns(pts, arc),
-        _landmarks(scene, pts, arc, rooms, gaps, refs, stop),
-        refs,
-        stop,
-    )
+    start_turn = math.degrees(wrap_angle(first_move - poses[0].heading_rad))
+    marks = _landmarks(scene, pts, arc, rooms, gaps, refs, stop)
+    return PathSemantics(pts, arc, start_turn, visits, _turns(pts, arc), marks, refs, stop)
 
 
 def _heading(v: np.ndarray) -> float:
@@ -192,117 +190,91 @@ def _heading(v: np.ndarray) -> float:
     return math.atan2(-float(v[0]), -float(v[1]))
 
 
-def _relative_deg(heading: float, v: np.ndarray) -> float:
-    """Bearing of direction `v` seen from `heading`, degrees (> 0: to the left)."""
-    return math.degrees(wrap_angle(_heading(v) - heading))
-
-
-def _side(deg: float, ahead_deg: float = 35.0) -> str:
-    if abs(deg) < ahead_deg:
-        return "ahead"
-    if abs(deg) > 145.0:
-        return "behind"
+def _bearing(heading: float, v: np.ndarray, ahead_deg: float = 35.0) -> str:
+    """Where direction `v` lies seen from `heading`: ahead, behind, left or right."""
+    deg = math.degrees(wrap_angle(_heading(v) - heading))
+    if abs(deg) < ahead_deg or abs(deg) > 145.0:
+        return "ahead" if abs(deg) < ahead_deg else "behind"
     return "left" if deg > 0 else "right"
 
 
-def _rect_gap(r: Rect, x: np.ndarray, z: np.ndarray) -> np.ndarray:
-    dx = np.maximum(np.maximum(r.min_x - x, 0.0), x - r.max_x)
-    dz = np.maximum(np.maximum(r.min_z - z, 0.0), z - r.max_z)
-    return np.hypot(dx, dz)
-
-
-def _gaps(pts: np.ndarray, scene: Scene) -> np.ndarray:
-    cols = [_rect_gap(o.footprint, pts[:, 0], pts[:, 1]) for o in scene.objects]
-    return np.stack(cols, axis=1) if cols else np.zeros((len(pts), 0))
-
-
-def _room_index(scene: Scene, pts: np.ndarray) -> np.ndarray:
-    """Room id of each point, -1 in a doorway."""
-    out = np.full(len(pts), -1)
+def _rooms_along(scene: Scene, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Room id of each point (-1 in doorways), and the same with doorways filled."""
+    raw = np.full(len(pts), -1)
     for room in reversed(scene.rooms):  # the first room holding a point wins, as in room_at
         r = room.rect
         inside = (pts[:, 0] >= r.min_x) & (pts[:, 0] <= r.max_x)
-        out[inside & (pts[:, 1] >= r.min_z) & (pts[:, 1] <= r.max_z)] = room.room_id
-    return out
-
-
-def _fill_rooms(raw: np.ndarray, scene: Scene, pts: np.ndarray) -> np.ndarray:
-    """Doorway points take the room they came from (the first room seen, before it)."""
+        raw[inside & (pts[:, 1] >= r.min_z) & (pts[:, 1] <= r.max_z)] = room.room_id
     known = np.nonzero(raw >= 0)[0]
     if len(known) == 0:
-        return np.full(len(raw), scene.nearest_room(*pts[-1]).room_id)
+        return raw, np.full(len(raw), scene.nearest_room(*pts[-1]).room_id)
+    # a doorway point belongs to the room it came from (leading ones to the first room)
     idx = np.maximum.accumulate(np.where(raw >= 0, np.arange(len(raw)), -1))
-    return raw[np.where(idx < 0, known[0], idx)]
+    return raw, raw[np.where(idx < 0, known[0], idx)]
 
 
 def _visits(scene: Scene, pts: np.ndarray, rooms: np.ndarray, heading0: float) -> tuple:
     cuts = [0, *(np.nonzero(np.diff(rooms))[0] + 1).tolist(), len(pts)]
     visits = []
-    for k, (a, b) in enumerate(zip(cuts, cuts[1:], strict=False)):
+    for a, b in itertools.pairwise(cuts):
         door = None
         if b < len(pts):
-            pair = {int(rooms[a]), int(rooms[b])}
-            cands = [d for d in scene.doors if {d.room_a, d.room_b} == pair] or list(scene.doors)
-            mid = (pts[b - 1] + pts[b]) / 2
-            door = min(cands, key=lambda d: math.dist(d.center, mid)) if cands else None
+            pair, mid = {int(rooms[a]), int(rooms[b])}, (pts[b - 1] + pts[b]) / 2
+            cands = [d for d in scene.doors if {d.room_a, d.room_b} == pair] or scene.doors
+            door = min(cands, key=lambda d: math.dist(d.center, mid))
         ahead = pts[min(a + 3, len(pts) - 1)] - pts[max(a - 1, 0)]
-        heading = heading0 if k == 0 or not ahead.any() else _heading(ahead)
-        visits.append(Visit(scene.room(int(rooms[a])), a, b - 1, door, heading))
+        heading = heading0 if a == 0 or not ahead.any() else _heading(ahead)
+        visit = Visit(scene.room(int(rooms[a])), a, b - 1, door, heading)
+        visits.append(replace(visit, choice=_door_choice(scene, visit, pts)))
     return tuple(visits)
 
 
+def _gap(a: SceneObject, b: SceneObject) -> float:
+    fa, fb = a.footprint, b.footprint
+    dx = max(fa.min_x - fb.max_x, fb.min_x - fa.max_x, 0.0)
+    return math.hypot(dx, max(fa.min_z - fb.max_z, fb.min_z - fa.max_z, 0.0))
+
+
 def _references(scene: Scene) -> dict[int, tuple[str, tuple[int, ...]]]:
-    """An unambiguous phrase for each object that has one: by name, room or neighbour."""
+    """An unambiguous phrase for each object that has one: by name, by room or by neighbour."""
     names = [o.name for o in scene.objects]
     refs = {}
     for o in scene.objects:
-        same = [p for p in scene.objects if p.name == o.name and p.object_id != o.object_id]
-        in_room = [p for p in same if p.room_id == o.room_id]
-        room = scene.room(o.room_id).room_type
-        if not same:
-            refs[o.object_id] = (f"the {o.name}", (o.object_id,))
+        twins = [p for p in scene.objects if p.name == o.name and p is not o]
+        in_room = [p for p in twins if p.room_id == o.room_id]
+        room, oid = scene.room(o.room_id).room_type, o.object_id
+        if not twins:
+            refs[oid] = (f"the {o.name}", (oid,))
         elif not in_room:
-            refs[o.object_id] = (f"the {o.name} in the {room}", (o.object_id,))
-        else:
-            anchor = _anchor(scene, o, in_room, names)
-            if anchor is not None:
-                refs[o.object_id] = (f"the {o.name} next to the {anchor.name}", (o.object_id, anchor.object_id))
+            refs[oid] = (f"the {o.name} in the {room}", (oid,))
+        else:  # a neighbour unique in the house, clearly closer to it than to its twins
+            near = [p for p in scene.objects_in(o.room_id) if names.count(p.name) == 1]
+            near = sorted((p for p in near if _gap(p, o) < 1.0), key=lambda p: _gap(p, o))
+            for p in near:
+                if all(_gap(p, t) > _gap(p, o) + 0.75 for t in in_room):
+                    refs[oid] = (f"the {o.name} next to the {p.name}", (oid, p.object_id))
+                    break
     return refs
 
 
-def _anchor(scene: Scene, obj, twins: list, names: list[str]):
-    """A neighbour, unique in the scene, near `obj` and not near any of its twins."""
-    def gap(a, b) -> float:
-        fa, fb = a.footprint, b.footprint
-        dx = max(fa.min_x - fb.max_x, fb.min_x - fa.max_x, 0.0)
-        return math.hypot(dx, max(fa.min_z - fb.max_z, fb.min_z - fa.max_z, 0.0))
-
-    near = [p for p in scene.objects_in(obj.room_id) if names.count(p.name) == 1 and gap(p, obj) < 1.0]
-    for p in sorted(near, key=lambda p: gap(p, obj)):
-        if all(gap(p, t) > gap(p, obj) + 0.75 for t in twins):
-            return p
-    return None
-
-
-def _stop(scene, pts, raw, rooms, gaps, refs, visits) -> Stop:
-    room = scene.room(int(rooms[-1]))
-    if raw[-1] < 0:
+def _stop(scene, pts, in_doorway: bool, gaps, refs, visits) -> Stop:
+    room = visits[-1].room
+    if in_doorway:
         return Stop("doorway", room)
     cands = [o for o in scene.objects_in(room.room_id) if o.object_id in refs]
     cands = [o for o in cands if gaps[-1, o.object_id] <= LANDMARK_REACH_M]
     if cands:
         o = min(cands, key=lambda o: gaps[-1, o.object_id])
-        front = np.array([-math.sin(math.radians(o.yaw_deg)), -math.cos(math.radians(o.yaw_deg))])
+        yaw = math.radians(o.yaw_deg)
         to_agent = pts[-1] - np.array(o.center)
-        facing = float(front @ to_agent) > 0.7 * float(np.linalg.norm(to_agent))
-        return Stop("object", room, *refs[o.object_id], facing=facing)
-    door = visits[-1].door_out or (visits[-2].door_out if len(visits) > 1 else None)
+        front = -math.sin(yaw) * to_agent[0] - math.cos(yaw) * to_agent[1]
+        return Stop("object", room, *refs[o.object_id], front > 0.7 * np.hypot(*to_agent))
+    door = visits[-2].door_out if len(visits) > 1 else None
     if door is not None and math.dist(door.center, pts[-1]) < 1.3:
         return Stop("entrance", room)
     r = room.rect
-    if math.dist(r.center, pts[-1]) < 0.3 * min(r.width_m, r.depth_m):
-        return Stop("middle", room)
-    return Stop("room", room)
+    near_middle = math.dist(r.center, pts[-1]) < 0.3 * min(r.width_m, r.depth_m)
+    return Stop("middle" if near_middle else "room", room)
 
 
 def _rdp(pts: np.ndarray, eps: float) -> list[int]:
@@ -313,90 +285,83 @@ def _rdp(pts: np.ndarray, eps: float) -> list[int]:
         if j <= i + 1:
             continue
         seg, rel = pts[j] - pts[i], pts[i + 1 : j] - pts[i]
-        norm = float(np.hypot(*seg))
-        d = np.abs(seg[0] * rel[:, 1] - seg[1] * rel[:, 0]) / norm if norm > 1e-9 else np.hypot(*rel.T)
-        k = int(np.argmax(d))
-        if d[k] > eps:
-            keep.add(i + 1 + k)
-            stack += [(i, i + 1 + k), (i + 1 + k, j)]
+        d = np.abs(seg[0] * rel[:, 1] - seg[1] * rel[:, 0]) / max(np.hypot(*seg), 1e-9)
+        k = i + 1 + int(np.argmax(d))
+        if d[k - i - 1] > eps:
+            keep.add(k)
+            stack += [(i, k), (k, j)]
     return sorted(keep)
 
 
 def _turns(pts: np.ndarray, arc: np.ndarray) -> tuple[Turn, ...]:
-    """Significant turns: RDP corners, merged when the leg between them is short."""
-    if len(pts) < 3:
-        return ()
+    """Significant turns: corners of the simplified path, merged when close together."""
     v = _rdp(pts, 0.3)
-    heads = [_heading(pts[b] - pts[a]) for a, b in zip(v, v[1:], strict=False)]
+    heads = [_heading(pts[b] - pts[a]) for a, b in itertools.pairwise(v)]
     groups: list[list[tuple[int, float]]] = []
     for k in range(1, len(v) - 1):
-        deg = math.degrees(wrap_angle(heads[k] - heads[k - 1]))
+        corner = (v[k], math.degrees(wrap_angle(heads[k] - heads[k - 1])))
         if groups and arc[v[k]] - arc[groups[-1][-1][0]] < 1.0:
-            groups[-1].append((v[k], deg))
+            groups[-1].append(corner)
         else:
-            groups.append([(v[k], deg)])
-    turns = []
-    for g in groups:
-        total = sum(d for _, d in g)
-        if abs(total) >= TURN_MIN_DEG:
-            turns.append(Turn(max(g, key=lambda t: abs(t[1]))[0], total))
-    return tuple(turns)
+            groups.append([corner])
+    sums = [(max(g, key=lambda c: abs(c[1]))[0], sum(c[1] for c in g)) for g in groups]
+    return tuple(Turn(i, deg) for i, deg in sums if abs(deg) >= TURN_MIN_DEG)
 
 
 def _landmarks(scene, pts, arc, rooms, gaps, refs, stop: Stop) -> tuple[Landmark, ...]:
+    """Objects passed: near the path, in the room the agent is in, not only reached at the end."""
     out = []
     for o in scene.objects:
-        if o.object_id not in refs or o.object_id in stop.ids:
-            continue
         i = int(np.argmin(gaps[:, o.object_id]))
-        if gaps[i, o.object_id] > LANDMARK_REACH_M or rooms[i] != o.room_id:
+        if o.object_id not in refs or o.object_id in stop.ids or rooms[i] != o.room_id:
             continue
-        if arc[-1] - arc[i] < 0.75:
-            continue  # reached at the end, not passed
-        a, b = pts[max(i - 2, 0)], pts[min(i + 2, len(pts) - 1)]
-        side = _side(_relative_deg(_heading(b - a), np.array(o.center) - pts[i]), 30.0)
+        if gaps[i, o.object_id] > LANDMARK_REACH_M or arc[-1] - arc[i] < 0.75:
+            continue
+        travel = pts[min(i + 2, len(pts) - 1)] - pts[max(i - 2, 0)]
+        side = _bearing(_heading(travel), np.array(o.center) - pts[i], 30.0)
         if side != "behind":
             out.append(Landmark(i, side, *refs[o.object_id]))
     return tuple(sorted(out, key=lambda m: m.index))
 
 
-def _long_axis(r: Rect) -> int | None:
+def _long_axis(visit: Visit) -> int | None:
+    """0 (x) or 1 (z) for a room at least 1.6 times longer than wide, else None."""
+    r = visit.room.rect
     if r.width_m >= 1.6 * r.depth_m:
         return 0
     return 1 if r.depth_m >= 1.6 * r.width_m else None
 
 
 def _door_choice(scene: Scene, visit: Visit, pts: np.ndarray) -> DoorChoice | None:
-    """Pick out the exit door: by order along a long room, at its end, or by bearing."""
-    door = visit.door_out
+    """Pick out the exit door: by its order along a long room, at its end, or by bearing."""
+    door, room_id = visit.door_out, visit.room.room_id
     if door is None:
         return None
-    p0, c = pts[visit.first], np.array(door.center)
-    axis = _long_axis(visit.room.rect)
-    rel = _side(_relative_deg(visit.heading_in, c - p0))
+    p0, c, axis = pts[visit.first], np.array(door.center), _long_axis(visit)
     if axis is None or abs(c[axis] - p0[axis]) < 0.6:
-        return DoorChoice("relative", "left" if rel == "behind" else rel, 1, True, ())
+        side = _bearing(visit.heading_in, c - p0)
+        return DoorChoice("relative", "left" if side == "behind" else side, 1, True, ())
     u = np.zeros(2)
     u[axis] = 1.0 if c[axis] > p0[axis] else -1.0
-    end_axis = "xz"[axis]
+    end_axis = "xz"[axis]  # doors in the end walls open along the long axis
 
     def side_of(q: np.ndarray) -> str:
         return "left" if float((q - p0) @ np.array([u[1], -u[0]])) > 0 else "right"
 
     t_door, side = float((c - p0) @ u), side_of(c)
     before, after, passed = 0, False, []
-    for d in scene.doors_of(visit.room.room_id):
+    for d in scene.doors_of(room_id):
         q = np.array(d.center)
         t = float((q - p0) @ u)
         if d.door_id == door.door_id or d.axis == end_axis or t < 0.3:
             continue
-        other = scene.room(d.room_b if d.room_a == visit.room.room_id else d.room_a)
         if t < t_door - 0.2:
-            passed.append((other.room_type, side_of(q)))
+            passed.append((scene.room(d.room_a + d.room_b - room_id).room_type, side_of(q)))
             before += side_of(q) == side
         after |= t > t_door + 0.2 and side_of(q) == side
-    kind = "end" if door.axis == end_axis else "ordinal"
-    return DoorChoice(kind, "ahead" if kind == "end" else side, before + 1, not after, tuple(passed))
+    if door.axis == end_axis:
+        return DoorChoice("end", "ahead", before + 1, True, tuple(passed))
+    return DoorChoice("ordinal", side, before + 1, not after, tuple(passed))
 
 
 def _pick(rng: np.random.Generator, options: tuple[str, ...] | list[str]) -> str:
@@ -404,21 +369,22 @@ def _pick(rng: np.random.Generator, options: tuple[str, ...] | list[str]) -> str
 
 
 def _door_phrase(choice: DoorChoice, room: str, rng: np.random.Generator) -> str:
+    side = choice.side
     if choice.kind == "end":
         return f"the door at the end of the {room}"
     if choice.kind == "relative" or (choice.ordinal == 1 and choice.last):
-        if choice.side == "ahead":
+        if side == "ahead":
             return _pick(rng, ("the door ahead of you", "the doorway in front of you"))
-        return _pick(rng, (f"the door on your {choice.side}", f"the doorway to your {choice.side}"))
+        return _pick(rng, (f"the door on your {side}", f"the doorway to your {side}"))
     if choice.last and choice.ordinal > 1 and rng.random() < 0.4:
-        return f"the last door on the {choice.side}"
-    return f"the {_ORDINALS[min(choice.ordinal, 7) - 1]} door on the {choice.side}"
+        return f"the last door on the {side}"
+    return f"the {_ORDINALS[min(choice.ordinal, 7) - 1]} door on the {side}"
 
 
 def _turn_text(deg: float, rng: np.random.Generator, fine: bool) -> str:
+    side = "left" if deg > 0 else "right"
     if abs(deg) > 145:
         return _pick(rng, _AROUND)
-    side = "left" if deg > 0 else "right"
     if fine and abs(deg) < 65:
         return _pick(rng, (f"turn slightly {side}", f"bear {side}", f"veer to the {side}"))
     if fine and abs(deg) > 120:
@@ -426,42 +392,50 @@ def _turn_text(deg: float, rng: np.random.Generator, fine: bool) -> str:
     return _pick(rng, _TURN).format(side)
 
 
-def _stop_text(sem: PathSemantics, rng: np.random.Generator) -> tuple[str, str]:
-    """The stop clause, short and long (the long one names the room)."""
-    s, room = sem.stop, sem.stop.room.room_type
-    verb = _pick(rng, _STOP)
+def _stop_clause(sem: PathSemantics, rng: np.random.Generator) -> _Clause:
+    """The stop; its long form names the room, which a one-room path always says."""
+    s, room, verb = sem.stop, sem.stop.room.room_type, _pick(rng, _STOP)
     if s.kind == "object":
         near = _pick(rng, (*_NEAR, "in front of") if s.facing else _NEAR)
-        text = f"{verb} {near} {s.phrase}"
-        return text, text if " in the " in s.phrase else f"{text} in the {room}"
-    text = {
-        "doorway": _pick(rng, ("{} in the doorway of the {}", "{} at the entrance to the {}")),
-        "entrance": _pick(rng, ("{} just inside the {}", "{} once you are inside the {}")),
-        "middle": _pick(rng, ("{} in the middle of the {}", "{} in the center of the {}")),
-        "room": _pick(rng, ("{} inside the {}", "{} in the {}")),
-    }[s.kind].format(verb, room)
-    return text, f"{text} and {_pick(rng, ('wait there', 'stay there'))}"
+        text = f"{verb} {near} {s.phrase.removesuffix(f' in the {room}')}"
+        long = f"{text} in the {room}"
+    else:
+        where = {
+            "doorway": ("{} in the doorway of the {}", "{} at the entrance to the {}"),
+            "entrance": ("{} just inside the {}", "{} once you are inside the {}"),
+            "middle": ("{} in the middle of the {}", "{} in the center of the {}"),
+            "room": ("{} inside the {}", "{} in the {}"),
+        }[s.kind]
+        text = _pick(rng, where).format(verb, room)
+        long = f"{text} and {_pick(rng, ('wait there', 'stay there'))}"
+    single = len(sem.visits) == 1
+    return _Clause(len(sem.points) + 1.0, _MUST, long if single else text, s.ids, long)
 
 
 def _visit_clauses(sem: PathSemantics, rng: np.random.Generator, fine: bool) -> list[_Clause]:
-    """Leaving, crossing and entering rooms, with the doors taken and rooms passed."""
-    out, n = [], len(sem.visits)
+    """Leaving, crossing and entering rooms, with the doors taken and the rooms passed."""
+    out, n, seen = [], len(sem.visits), set()
     for v, visit in enumerate(sem.visits):
-        room, choice = visit.room.room_type, sem.doors[v]
+        room, choice, axis = visit.room.room_type, visit.choice, _long_axis(visit)
+        name = f"other {room}" if room in seen else room
+        seen.add(room)
         door = _door_phrase(choice, room, rng) if choice else ""
+        ends = sem.points[[visit.first, visit.last]]
+        along = axis is not None and abs(ends[1, axis] - ends[0, axis]) > 1.5
         if v == 0 and n > 1:
-            text = _pick(rng, _HALL if room == "hallway" else _EXIT).format(room)
-            long = f"{text} through {door}" if room != "hallway" else f"{text} and take {door}"
+            text = _pick(rng, _HALL if along else _EXIT).format(room)
+            long = f"{text} and take {door}" if along else f"{text} through {door}"
             out.append(_Clause(visit.last + 0.5, _MUST, text, long=long))
         if v > 0:
-            prev = sem.doors[v - 1]
-            text = _pick(rng, _ENTER).format(room)
-            long = f"{text} on your {prev.side}" if prev and prev.side in ("left", "right") else ""
-            keep = _MUST if v == n - 1 else 5 + rng.random()
-            out.append(_Clause(visit.first - 0.3, keep, text, long=long or f"{text} ahead"))
+            prev, text = sem.visits[v - 1].choice, _pick(rng, _ENTER).format(name)
+            side = prev.side if prev and prev.side in ("left", "right") else ""
+            long = f"{text} on your {side}" if side else f"{text} ahead"
+            keep = _MUST if v == n - 1 else 6.5 + rng.random()
+            out.append(_Clause(visit.first - 0.3, keep, text, long=long))
         if v > 0 and choice is not None:
-            out.append(_Clause(visit.last + 0.4, 6 + rng.random(), _pick(rng, _THROUGH).format(door)))
-            if _long_axis(visit.room.rect) is not None:
+            text = _pick(rng, _THROUGH).format(door)
+            out.append(_Clause(visit.last + 0.4, 5.5 + rng.random(), text))
+            if along:
                 text = _pick(rng, _HALL).format(room)
                 out.append(_Clause(visit.first + 0.2, 4 + rng.random(), text))
         for k, (other, side) in enumerate(choice.passed[:2] if choice else ()):
@@ -472,17 +446,14 @@ def _visit_clauses(sem: PathSemantics, rng: np.random.Generator, fine: bool) -> 
 
 
 def _turn_clauses(sem: PathSemantics, rng: np.random.Generator, fine: bool) -> list[_Clause]:
+    """The turn at the start, then each turn (r2r leaves out those a door clause says)."""
     out = []
     if abs(sem.start_turn_deg) > 50:
         out.append(_Clause(-1.0, 8.5, _turn_text(sem.start_turn_deg, rng, fine)))
-    exits = {v.last: sem.doors[k] for k, v in enumerate(sem.visits) if sem.doors[k] is not None}
     for t in sem.turns:
-        # a turn just before a door on the same side is said by the door clause
-        absorbed = any(
-            0 <= sem.arc_m[last] - sem.arc_m[t.index] < 1.2 and c.side == t.side
-            for last, c in exits.items()
-        )
-        if not absorbed or fine:
+        side = "left" if t.degrees > 0 else "right"
+        exits = [v for v in sem.visits if v.choice and v.choice.side == side]
+        if fine or not any(0 <= sem.arc_m[v.last] - sem.arc_m[t.index] < 1.2 for v in exits):
             text = _turn_text(t.degrees, rng, fine)
             long = f"{text} and {_pick(rng, _STRAIGHT)}"
             out.append(_Clause(float(t.index), 8 + rng.random(), text, long=long))
@@ -492,49 +463,32 @@ def _turn_clauses(sem: PathSemantics, rng: np.random.Generator, fine: bool) -> l
 def _landmark_clauses(sem: PathSemantics, rng: np.random.Generator, fine: bool) -> list[_Clause]:
     out = []
     for m in sem.landmarks:
+        alone, long = False, ""
         if m.side == "ahead":
-            text = f"{_pick(rng, _WALK)} {_pick(rng, ('toward', 'towards'))} {m.phrase}"
-            long = ""
+            text = f"{_pick(rng, ('walk', 'head', 'go'))} towards {m.phrase}"
         elif fine and rng.random() < 0.5:
-            text = f"you will pass {m.phrase} on your {m.side}"
+            text, alone = f"you will pass {m.phrase} on your {m.side}", True
             long = f"you will pass {m.phrase}, keeping it on your {m.side}"
         else:
             text = f"{_pick(rng, _PASS)} {m.phrase}"
             long = f"{text} on your {m.side}"
         keep = (4 if fine else 3) + 3 * rng.random()
-        out.append(_Clause(m.index + 0.1, keep, text, m.ids, long, m.ids))
+        out.append(_Clause(m.index + 0.1, keep, text, m.ids, long, alone))
     return out
 
 
-def _r2r_clauses(sem: PathSemantics, rng: np.random.Generator) -> list[_Clause]:
-    out = _visit_clauses(sem, rng, False) + _turn_clauses(sem, rng, False)
-    out += _landmark_clauses(sem, rng, False)
-    text, long = _stop_text(sem, rng)
-    single = len(sem.visits) == 1
-    out.append(_Clause(len(sem.points) + 1.0, _MUST, long if single else text, sem.stop.ids, long, sem.stop.ids))
-    if sem.arc_m[-1] > 2.0:
-        out.append(_Clause(0.5, 1 + rng.random(), _pick(rng, _STRAIGHT)))
-    return out
-
-
-def _r2r_pads(sem: PathSemantics, rng: np.random.Generator) -> list[str]:
-    goal = sem.stop.room.room_type
-    return [*(_DONE[k] for k in rng.permutation(len(_DONE))), f"you will be in the {goal}"]
-
-
-def _around(scene: Scene, sem: PathSemantics, visit: Visit, at: int, rng) -> tuple[str, tuple]:
-    """What stands around point `at` of a visit: 'the red bed on your left and ...'."""
-    p = sem.points[at]
-    objs = [o for o in scene.objects_in(visit.room.room_id) if o.object_id in sem.references]
+def _around(sem: PathSemantics, scene: Scene, visit: Visit, rng) -> tuple[str, tuple[int, ...]]:
+    """What stands around where a visit begins: 'the red bed on your left and ...'."""
+    p, room = sem.points[visit.first], visit.room
+    objs = [o for o in scene.objects_in(room.room_id) if o.object_id in sem.references]
     objs = sorted(objs, key=lambda o: math.dist(o.center, p))[: 2 + int(rng.integers(2))]
-    where = {"ahead": "in front of you", "behind": "behind you", "left": "on your left"}
-    where["right"] = "on your right"
     groups: dict[str, list[str]] = {}
     ids: tuple[int, ...] = ()
     for o in objs:
         phrase, oids = sem.references[o.object_id]
-        side = _side(_relative_deg(visit.heading_in, np.array(o.center) - p), 40.0)
-        groups.setdefault(where[side], []).append(phrase)
+        side = _bearing(visit.heading_in, np.array(o.center) - p, 40.0)
+        where = {"ahead": "in front of you", "behind": "behind you"}.get(side, f"on your {side}")
+        groups.setdefault(where, []).append(phrase.removesuffix(f" in the {room.room_type}"))
         ids += oids
     return _and_list([f"{_and_list(names)} {w}" for w, names in groups.items()]), ids
 
@@ -545,84 +499,70 @@ def _and_list(items: list[str]) -> str:
 
 
 def _distance_text(d: float, rng: np.random.Generator) -> str:
-    m = round(d)
+    m, steps = round(d), min(round(d / 0.7), 12)
     if m <= 1:
         return _pick(rng, ("walk forward a few steps", "take a few steps forward"))
-    num, steps = _NUMBERS[min(m, 15)], _NUMBERS[min(round(d / 0.7), 15)]
-    return _pick(
-        rng,
-        (f"walk forward about {num} meters", f"go straight for about {num} meters",
-         f"walk about {steps} steps forward", f"continue straight for roughly {num} meters"),
-    )
+    num = _NUMBERS[min(m, 12)]
+    options = (f"walk forward about {num} meters", f"go straight for about {num} meters")
+    options += (f"walk about {_NUMBERS[steps]} steps forward", f"continue for roughly {num} meters")
+    return _pick(rng, options)
 
 
-def _rxr_clauses(scene: Scene, sem: PathSemantics, rng: np.random.Generator) -> list[_Clause]:
-    out = _visit_clauses(sem, rng, True) + _turn_clauses(sem, rng, True)
-    out += _landmark_clauses(sem, rng, True)
-    start = sem.visits[0]
-    text = f"you are {_pick(rng, ('standing', 'starting'))} in the {start.room.room_type}"
-    around, ids = _around(scene, sem, start, 0, rng)
-    long = f"{text}, with {around}" if around else ""
-    out.append(_Clause(-2.0, _MUST, text, (), long, ids, alone=True, use_long=bool(long)))
-    for visit in sem.visits[1:]:
-        around, ids = _around(scene, sem, visit, visit.first, rng)
-        if around:
+def _clauses(scene: Scene, sem: PathSemantics, rng: np.random.Generator, fine: bool) -> list:
+    """Every clause the path offers; `fine` (RxR) adds views and distances."""
+    out = _visit_clauses(sem, rng, fine) + _turn_clauses(sem, rng, fine)
+    out += [*_landmark_clauses(sem, rng, fine), _stop_clause(sem, rng)]
+    if not fine:
+        return [*out, _Clause(0.5, 1 + rng.random(), _pick(rng, _STRAIGHT))]
+    for visit in sem.visits:
+        room = visit.room.room_type
+        around, ids = _around(sem, scene, visit, rng)
+        if visit.first == 0:
+            text = f"you are {_pick(rng, ('standing', 'starting'))} in the {room}"
+            text += f", with {around}" if around else ""
+            out.append(_Clause(-2.0, _MUST, text, ids, alone=True))
+        elif around:
             lead = _pick(rng, ("in the {} you will see", "once inside the {} you can see"))
-            out.append(_Clause(visit.first - 0.2, 5 + rng.random(), f"{lead.format(visit.room.room_type)} {around}", ids, alone=True))
-    marks = sorted({0, len(sem.points) - 1, *(t.index for t in sem.turns), *(v.first for v in sem.visits)})
-    for a, b in zip(marks, marks[1:], strict=False):
+            text = f"{lead.format(room)} {around}"
+            out.append(_Clause(visit.first - 0.2, 5 + rng.random(), text, ids, alone=True))
+    marks = {0, len(sem.points) - 1, *(t.index for t in sem.turns), *(v.first for v in sem.visits)}
+    for a, b in itertools.pairwise(sorted(marks)):
         if sem.arc_m[b] - sem.arc_m[a] >= 0.8:
-            out.append(_Clause(a + 0.15, 6 + rng.random(), _distance_text(sem.arc_m[b] - sem.arc_m[a], rng)))
-    text, long = _stop_text(sem, rng)
-    out.append(_Clause(len(sem.points) + 1.0, _MUST, text, sem.stop.ids, long, sem.stop.ids))
+            text = _distance_text(sem.arc_m[b] - sem.arc_m[a], rng)
+            out.append(_Clause(a + 0.15, 6 + rng.random(), text))
     return out
-
-
-def _rxr_pads(sem: PathSemantics) -> list[str]:
-    goal = sem.stop.room.room_type
-    return [
-        "that is your destination",
-        f"make sure that you are in the {goal} before you stop",
-        "you have reached the end of the path",
-        f"if you are not in the {goal} yet, keep going until you are",
-        f"this part of the {goal} is where the path ends",
-        "stay there and do not move any further",
-        f"take a look around the {goal} to be sure",
-        "you are done",
-    ]
 
 
 def _fit(clauses, pads, target: float, bounds: tuple[int, int], rng) -> Instruction:
     """Choose clauses and phrasings to come near `target` words, within `bounds`."""
     chosen = [c for c in clauses if c.keep == _MUST]
-    n = sum(_words(c.said) + _LINK_WORDS for c in chosen)  # links: "and", "then"
+    n = sum(_words(c.said) + _LINK_WORDS for c in chosen)
     for c in sorted((c for c in clauses if c.keep != _MUST), key=lambda c: -c.keep):
         if n + _words(c.text) / 2 <= target:
             chosen.append(c)
             n += _words(c.text) + _LINK_WORDS
     for k, c in sorted(enumerate(chosen), key=lambda kc: -kc[1].keep):
         extra = _words(c.long) - _words(c.text)
-        if c.long and not c.use_long and n + extra / 2 <= target:
+        if c.long and n + extra / 2 <= target:
             chosen[k], n = replace(c, use_long=True), n + extra
-    text, lo, hi = _join(chosen, rng), *bounds
+    text, (lo, hi) = _join(chosen, rng), bounds
     while _words(text) > hi:
-        longs = [k for k, c in enumerate(chosen) if c.use_long and c.keep != _MUST]
-        opts = [k for k, c in enumerate(chosen) if c.keep != _MUST]
-        if not longs and not opts:
-            break
+        longs = [k for k, c in enumerate(chosen) if c.use_long]
+        optional = [k for k, c in enumerate(chosen) if c.keep != _MUST]
         if longs:
             k = min(longs, key=lambda k: chosen[k].keep)
             chosen[k] = replace(chosen[k], use_long=False)
+        elif optional:
+            chosen.pop(min(optional, key=lambda k: chosen[k].keep))
         else:
-            chosen.pop(min(opts, key=lambda k: chosen[k].keep))
+            break
         text = _join(chosen, rng)
     for k, pad in enumerate(pads):
         if _words(text) >= lo:
             break
         chosen.append(_Clause(1e9 + k, 0.0, pad, alone=True))
         text = _join(chosen, rng)
-    ids = dict.fromkeys(i for c in chosen for i in (c.long_ids if c.use_long else c.ids))
-    return Instruction(text, tuple(ids))
+    return Instruction(text, tuple(dict.fromkeys(i for c in chosen for i in c.ids)))
 
 
 def _words(text: str) -> int:
@@ -634,11 +574,12 @@ def _join(clauses: list[_Clause], rng: np.random.Generator) -> str:
     sentences: list[list[str]] = []
     alone = True
     for c in sorted(clauses, key=lambda c: c.order):
-        size = len(sentences[-1]) if sentences else 0
-        if alone or c.alone or size >= 3 or rng.random() < (0.3, 0.3, 0.65)[size]:
+        size = (len(sentences[-1]) + 1) // 2 if sentences else 0  # clauses, links between
+        if alone or c.alone or size >= 3 or rng.random() < (0.3, 0.3, 0.6)[size]:
             sentences.append([c.said])
         else:
-            link = ", then " if "and" in " ".join(sentences[-1]).split() else _pick(rng, (", ", " and ", ", then "))
-            sentences[-1].append(link + c.said)
+            used_and = "and" in " ".join(sentences[-1]).split()
+            sentences[-1].append(", then " if used_and else _pick(rng, (", ", " and ", ", then ")))
+            sentences[-1].append(c.said)
         alone = c.alone
     return " ".join(f"{s[0][0].upper()}{''.join(s)[1:]}." for s in sentences)

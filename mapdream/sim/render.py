@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import os
 import sys
-from ctypes import byref
+from ctypes import Array, byref
 from dataclasses import dataclass
 from types import SimpleNamespace
 
@@ -171,7 +171,7 @@ class _Framebuffer:
         gl.glDeleteFramebuffers(1, byref(self.fbo))
 
 
-def _perspective(vfov_deg: float, aspect: float, flip_y: bool) -> gl.GLfloat * 16:
+def _perspective(vfov_deg: float, aspect: float, flip_y: bool) -> Array:
     """gluPerspective's matrix, column-major, optionally mirrored vertically."""
     f = 1.0 / math.tan(math.radians(vfov_deg) / 2)
     n, fa = NEAR_M, FAR_M
@@ -329,7 +329,7 @@ class _HouseEnv(MiniWorldEnv):
         _draw(self.static_list, proj, x, cam_h, z, theta_rad)
 
 
-def _draw(list_id: int, proj: gl.GLfloat * 16, x: float, y: float, z: float, theta: float) -> None:
+def _draw(list_id: int, proj: Array, x: float, y: float, z: float, theta: float) -> None:
     """Clear, set the camera and call the display list into the bound framebuffer."""
     gl.glClearColor(CLEAR_RGB[0], CLEAR_RGB[1], CLEAR_RGB[2], 1.0)
     gl.glClear(gl.GL_COLOR_BUFFER_BIT | gl.GL_DEPTH_BUFFER_BIT)
@@ -449,5 +449,5 @@ class MiniWorldRenderer:
     def __enter__(self) -> MiniWorldRenderer:
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
         self.close()
