@@ -24,6 +24,7 @@ WORD_RANGE: dict[str, tuple[int, int]] = {"r2r": (15, 45), "rxr": (60, 150)}
 _R2R_P = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0)
 _R2R_WORDS = (9, 12, 14, 17, 20, 22, 25, 28, 31, 35, 42, 48, 70)
 LANDMARK_REACH_M = 1.5  # objects this close to the path count as passed
+STOP_REACH_M = 2.0  # the stop is told by the nearest object this close
 TURN_MIN_DEG = 40.0
 _MUST = math.inf  # the keep of clauses that are always said
 _LINK_WORDS = 0.6  # words that joining adds per clause ("and", "then"), on average
@@ -41,7 +42,7 @@ _TURN = ("turn {}", "make a {}", "take a {}", "turn to your {}")
 _AROUND = ("turn around", "turn back", "turn around to face the other way")
 _THROUGH = ("go through {}", "take {}", "walk through {}", "head through {}")
 _STRAIGHT = ("walk straight", "walk forward", "go straight ahead", "continue straight")
-_DONE = ("that is your destination", "you have arrived", "that is the goal", "wait there")
+_DONE = ("that is your destination", "you have arrived", "that is the goal", "you are done")
 _RXR_PADS = (
     "that is your destination",
     "make sure that you are in the {} before you stop",
@@ -79,7 +80,8 @@ class Visit:
     first: int
     last: int
     door_out: Door | None  # the door to the next visit
-    heading_in: float  # travel heading on entering; the start pose's heading for the first
+    heading_in: float  # travel heading on entering (for the first visit: its first move)
+    axis: int | None  # 0 (x) or 1 (z) for a room at least 1.6 times longer than wide
     choice: DoorChoice | None = None  # how door_out is picked out
 
 
@@ -110,6 +112,7 @@ class Stop:
     phrase: str = ""
     ids: tuple[int, ...] = ()
     facing: bool = False  # the agent ends in front of the object
+    gap_m: float = 0.0  # how far from the object
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,6 +121,7 @@ class PathSemantics:
 
     points: np.ndarray  # (K, 2) distinct positions (x, z)
     arc_m: np.ndarray  # (K,) path length up to each point
+    start_heading: float  # the start pose's heading
     start_turn_deg: float  # from the start heading to the first move (> 0: left)
     visits: tuple[Visit, ...]
     turns: tuple[Turn, ...]
@@ -176,13 +180,14 @@ def extract_semantics(scene: Scene, poses: list[Pose]) -> PathSemantics:
     x, z = pts[:, :1], pts[:, 1:]
     dx = np.maximum(np.maximum(boxes[:, 0] - x, 0.0), x - boxes[:, 1])
     gaps = np.hypot(dx, np.maximum(np.maximum(boxes[:, 2] - z, 0.0), z - boxes[:, 3]))
-    visits = _visits(scene, pts, rooms, poses[0].heading_rad)
+    h0, j = poses[0].heading_rad, int(np.searchsorted(arc, min(0.5, arc[-1])))
+    first_move = _heading(pts[j] - pts[0]) if j > 0 else h0
+    visits = _visits(scene, pts, rooms, first_move)
     stop = _stop(scene, pts, raw[-1] < 0, gaps, refs, visits)
-    j = int(np.searchsorted(arc, min(0.5, arc[-1])))
-    first_move = _heading(pts[j] - pts[0]) if j > 0 else poses[0].heading_rad
-    start_turn = math.degrees(wrap_angle(first_move - poses[0].heading_rad))
+    start_turn = math.degrees(wrap_angle(first_move - h0))
     marks = _landmarks(scene, pts, arc, rooms, gaps, refs, stop)
-    return PathSemantics(pts, arc, start_turn, visits, _turns(pts, arc), marks, refs, stop)
+    turns = _turns(pts, arc)
+    return PathSemantics(pts, arc, h0, start_turn, visits, turns, marks, refs, stop)
 
 
 def _heading(v: np.ndarray) -> float:
@@ -224,7 +229,10 @@ def _visits(scene: Scene, pts: np.ndarray, rooms: np.ndarray, heading0: float) -
             door = min(cands, key=lambda d: math.dist(d.center, mid))
         ahead = pts[min(a + 3, len(pts) - 1)] - pts[max(a - 1, 0)]
         heading = heading0 if a == 0 or not ahead.any() else _heading(ahead)
-        visit = Visit(scene.room(int(rooms[a])), a, b - 1, door, heading)
+        room = scene.room(int(rooms[a]))
+        w, d = room.rect.width_m, room.rect.depth_m
+        axis = 0 if w >= 1.6 * d else (1 if d >= 1.6 * w else None)
+        visit = Visit(room, a, b - 1, door, heading, axis)
         visits.append(replace(visit, choice=_door_choice(scene, visit, pts)))
     return tuple(visits)
 
@@ -258,17 +266,19 @@ def _references(scene: Scene) -> dict[int, tuple[str, tuple[int, ...]]]:
 
 
 def _stop(scene, pts, in_doorway: bool, gaps, refs, visits) -> Stop:
-    room = visits[-1].room
-    if in_doorway:
-        return Stop("doorway", room)
+    room, doors = visits[-1].room, scene.doors_of(visits[-1].room.room_id)
+    if in_doorway and doors:  # name the room the door leads to, not the one left behind
+        door = min(doors, key=lambda d: math.dist(d.center, pts[-1]))
+        return Stop("doorway", scene.room(door.room_a + door.room_b - room.room_id))
     cands = [o for o in scene.objects_in(room.room_id) if o.object_id in refs]
-    cands = [o for o in cands if gaps[-1, o.object_id] <= LANDMARK_REACH_M]
+    cands = [o for o in cands if gaps[-1, o.object_id] <= STOP_REACH_M]
     if cands:
         o = min(cands, key=lambda o: gaps[-1, o.object_id])
         yaw = math.radians(o.yaw_deg)
         to_agent = pts[-1] - np.array(o.center)
         front = -math.sin(yaw) * to_agent[0] - math.cos(yaw) * to_agent[1]
-        return Stop("object", room, *refs[o.object_id], front > 0.7 * np.hypot(*to_agent))
+        facing = bool(front > 0.7 * np.hypot(*to_agent))
+        return Stop("object", room, *refs[o.object_id], facing, float(gaps[-1, o.object_id]))
     door = visits[-2].door_out if len(visits) > 1 else None
     if door is not None and math.dist(door.center, pts[-1]) < 1.3:
         return Stop("entrance", room)
@@ -324,23 +334,14 @@ def _landmarks(scene, pts, arc, rooms, gaps, refs, stop: Stop) -> tuple[Landmark
     return tuple(sorted(out, key=lambda m: m.index))
 
 
-def _long_axis(visit: Visit) -> int | None:
-    """0 (x) or 1 (z) for a room at least 1.6 times longer than wide, else None."""
-    r = visit.room.rect
-    if r.width_m >= 1.6 * r.depth_m:
-        return 0
-    return 1 if r.depth_m >= 1.6 * r.width_m else None
-
-
 def _door_choice(scene: Scene, visit: Visit, pts: np.ndarray) -> DoorChoice | None:
     """Pick out the exit door: by its order along a long room, at its end, or by bearing."""
     door, room_id = visit.door_out, visit.room.room_id
     if door is None:
         return None
-    p0, c, axis = pts[visit.first], np.array(door.center), _long_axis(visit)
+    p0, c, axis = pts[visit.first], np.array(door.center), visit.axis
     if axis is None or abs(c[axis] - p0[axis]) < 0.6:
-        side = _bearing(visit.heading_in, c - p0)
-        return DoorChoice("relative", "left" if side == "behind" else side, 1, True, ())
+        return DoorChoice("relative", _bearing(visit.heading_in, c - p0), 1, True, ())
     u = np.zeros(2)
     u[axis] = 1.0 if c[axis] > p0[axis] else -1.0
     end_axis = "xz"[axis]  # doors in the end walls open along the long axis
@@ -373,6 +374,8 @@ def _door_phrase(choice: DoorChoice, room: str, rng: np.random.Generator) -> str
     if choice.kind == "end":
         return f"the door at the end of the {room}"
     if choice.kind == "relative" or (choice.ordinal == 1 and choice.last):
+        if side == "behind":
+            return "the door behind you"
         if side == "ahead":
             return _pick(rng, ("the door ahead of you", "the doorway in front of you"))
         return _pick(rng, (f"the door on your {side}", f"the doorway to your {side}"))
@@ -381,28 +384,18 @@ def _door_phrase(choice: DoorChoice, room: str, rng: np.random.Generator) -> str
     return f"the {_ORDINALS[min(choice.ordinal, 7) - 1]} door on the {side}"
 
 
-def _turn_text(deg: float, rng: np.random.Generator, fine: bool) -> str:
-    side = "left" if deg > 0 else "right"
-    if abs(deg) > 145:
-        return _pick(rng, _AROUND)
-    if fine and abs(deg) < 65:
-        return _pick(rng, (f"turn slightly {side}", f"bear {side}", f"veer to the {side}"))
-    if fine and abs(deg) > 120:
-        return _pick(rng, (f"turn sharply {side}", f"make a sharp {side}"))
-    return _pick(rng, _TURN).format(side)
-
-
 def _stop_clause(sem: PathSemantics, rng: np.random.Generator) -> _Clause:
     """The stop; its long form names the room, which a one-room path always says."""
     s, room, verb = sem.stop, sem.stop.room.room_type, _pick(rng, _STOP)
     if s.kind == "object":
-        near = _pick(rng, (*_NEAR, "in front of") if s.facing else _NEAR)
+        near = (*_NEAR, "in front of") if s.facing else _NEAR
+        near = _pick(rng, near if s.gap_m < 1.0 else ("near", "close to"))
         text = f"{verb} {near} {s.phrase.removesuffix(f' in the {room}')}"
         long = f"{text} in the {room}"
     else:
         where = {
             "doorway": ("{} in the doorway of the {}", "{} at the entrance to the {}"),
-            "entrance": ("{} just inside the {}", "{} once you are inside the {}"),
+            "entrance": ("{} just inside the door", "{} once you are through the doorway"),
             "middle": ("{} in the middle of the {}", "{} in the center of the {}"),
             "room": ("{} inside the {}", "{} in the {}"),
         }[s.kind]
@@ -416,7 +409,7 @@ def _visit_clauses(sem: PathSemantics, rng: np.random.Generator, fine: bool) -> 
     """Leaving, crossing and entering rooms, with the doors taken and the rooms passed."""
     out, n, seen = [], len(sem.visits), set()
     for v, visit in enumerate(sem.visits):
-        room, choice, axis = visit.room.room_type, visit.choice, _long_axis(visit)
+        room, choice, axis = visit.room.room_type, visit.choice, visit.axis
         name = f"other {room}" if room in seen else room
         seen.add(room)
         door = _door_phrase(choice, room, rng) if choice else ""
@@ -447,16 +440,22 @@ def _visit_clauses(sem: PathSemantics, rng: np.random.Generator, fine: bool) -> 
 
 def _turn_clauses(sem: PathSemantics, rng: np.random.Generator, fine: bool) -> list[_Clause]:
     """The turn at the start, then each turn (r2r leaves out those a door clause says)."""
-    out = []
-    if abs(sem.start_turn_deg) > 50:
-        out.append(_Clause(-1.0, 8.5, _turn_text(sem.start_turn_deg, rng, fine)))
-    for t in sem.turns:
-        side = "left" if t.degrees > 0 else "right"
-        exits = [v for v in sem.visits if v.choice and v.choice.side == side]
-        if fine or not any(0 <= sem.arc_m[v.last] - sem.arc_m[t.index] < 1.2 for v in exits):
-            text = _turn_text(t.degrees, rng, fine)
-            long = f"{text} and {_pick(rng, _STRAIGHT)}"
-            out.append(_Clause(float(t.index), 8 + rng.random(), text, long=long))
+    out, start = [], [(-1, sem.start_turn_deg)] if abs(sem.start_turn_deg) > 50 else []
+    for index, deg in start + [(t.index, t.degrees) for t in sem.turns]:
+        side = "left" if deg > 0 else "right"
+        exits = [v for v in sem.visits if v.choice and v.choice.side == side and index >= 0]
+        if not fine and any(0 <= sem.arc_m[v.last] - sem.arc_m[index] < 1.2 for v in exits):
+            continue
+        if abs(deg) > 145:
+            text = _pick(rng, _AROUND)
+        elif fine and abs(deg) < 65:
+            text = _pick(rng, (f"turn slightly {side}", f"bear {side}", f"veer to the {side}"))
+        elif fine and abs(deg) > 120:
+            text = _pick(rng, (f"turn sharply {side}", f"make a sharp {side}"))
+        else:
+            text = _pick(rng, _TURN).format(side)
+        long = "" if fine else f"{text} and {_pick(rng, _STRAIGHT)}"  # rxr says distances
+        out.append(_Clause(float(index), 8 + rng.random(), text, long=long))
     return out
 
 
@@ -480,13 +479,14 @@ def _landmark_clauses(sem: PathSemantics, rng: np.random.Generator, fine: bool) 
 def _around(sem: PathSemantics, scene: Scene, visit: Visit, rng) -> tuple[str, tuple[int, ...]]:
     """What stands around where a visit begins: 'the red bed on your left and ...'."""
     p, room = sem.points[visit.first], visit.room
+    heading = sem.start_heading if visit.first == 0 else visit.heading_in
     objs = [o for o in scene.objects_in(room.room_id) if o.object_id in sem.references]
     objs = sorted(objs, key=lambda o: math.dist(o.center, p))[: 2 + int(rng.integers(2))]
     groups: dict[str, list[str]] = {}
     ids: tuple[int, ...] = ()
     for o in objs:
         phrase, oids = sem.references[o.object_id]
-        side = _bearing(visit.heading_in, np.array(o.center) - p, 40.0)
+        side = _bearing(heading, np.array(o.center) - p, 40.0)
         where = {"ahead": "in front of you", "behind": "behind you"}.get(side, f"on your {side}")
         groups.setdefault(where, []).append(phrase.removesuffix(f" in the {room.room_type}"))
         ids += oids
@@ -498,22 +498,13 @@ def _and_list(items: list[str]) -> str:
     return ", ".join(items[:-1]) + f" and {items[-1]}" if len(items) > 1 else "".join(items)
 
 
-def _distance_text(d: float, rng: np.random.Generator) -> str:
-    m, steps = round(d), min(round(d / 0.7), 12)
-    if m <= 1:
-        return _pick(rng, ("walk forward a few steps", "take a few steps forward"))
-    num = _NUMBERS[min(m, 12)]
-    options = (f"walk forward about {num} meters", f"go straight for about {num} meters")
-    options += (f"walk about {_NUMBERS[steps]} steps forward", f"continue for roughly {num} meters")
-    return _pick(rng, options)
-
-
 def _clauses(scene: Scene, sem: PathSemantics, rng: np.random.Generator, fine: bool) -> list:
     """Every clause the path offers; `fine` (RxR) adds views and distances."""
     out = _visit_clauses(sem, rng, fine) + _turn_clauses(sem, rng, fine)
     out += [*_landmark_clauses(sem, rng, fine), _stop_clause(sem, rng)]
-    if not fine:
-        return [*out, _Clause(0.5, 1 + rng.random(), _pick(rng, _STRAIGHT))]
+    if not fine:  # r2r: a "walk straight" to spare, unless a start turn says it
+        filler = [] if abs(sem.start_turn_deg) > 50 else [_pick(rng, _STRAIGHT)]
+        return out + [_Clause(0.5, 1 + rng.random(), text) for text in filler]
     for visit in sem.visits:
         room = visit.room.room_type
         around, ids = _around(sem, scene, visit, rng)
@@ -527,9 +518,14 @@ def _clauses(scene: Scene, sem: PathSemantics, rng: np.random.Generator, fine: b
             out.append(_Clause(visit.first - 0.2, 5 + rng.random(), text, ids, alone=True))
     marks = {0, len(sem.points) - 1, *(t.index for t in sem.turns), *(v.first for v in sem.visits)}
     for a, b in itertools.pairwise(sorted(marks)):
+        m = round(sem.arc_m[b] - sem.arc_m[a])
+        steps = _NUMBERS[min(round((sem.arc_m[b] - sem.arc_m[a]) / 0.7), 12)]
+        num = _NUMBERS[min(m, 12)]
+        walk = (f"walk forward about {num} meters", f"go straight for about {num} meters")
+        walk += (f"walk about {steps} steps forward", f"continue for roughly {num} meters")
+        walk = walk if m > 1 else ("walk forward a few steps", "take a few steps forward")
         if sem.arc_m[b] - sem.arc_m[a] >= 0.8:
-            text = _distance_text(sem.arc_m[b] - sem.arc_m[a], rng)
-            out.append(_Clause(a + 0.15, 6 + rng.random(), text))
+            out.append(_Clause(a + 0.15, 6 + rng.random(), _pick(rng, walk)))
     return out
 
 
@@ -546,16 +542,13 @@ def _fit(clauses, pads, target: float, bounds: tuple[int, int], rng) -> Instruct
         if c.long and n + extra / 2 <= target:
             chosen[k], n = replace(c, use_long=True), n + extra
     text, (lo, hi) = _join(chosen, rng), bounds
-    while _words(text) > hi:
+    while _words(text) > hi:  # shorten phrasings first, then drop the least kept
         longs = [k for k, c in enumerate(chosen) if c.use_long]
         optional = [k for k, c in enumerate(chosen) if c.keep != _MUST]
-        if longs:
-            k = min(longs, key=lambda k: chosen[k].keep)
-            chosen[k] = replace(chosen[k], use_long=False)
-        elif optional:
-            chosen.pop(min(optional, key=lambda k: chosen[k].keep))
-        else:
+        if not longs and not optional:
             break
+        k = min(longs or optional, key=lambda k: chosen[k].keep)
+        chosen[k : k + 1] = [replace(chosen[k], use_long=False)] if longs else []
         text = _join(chosen, rng)
     for k, pad in enumerate(pads):
         if _words(text) >= lo:
@@ -578,8 +571,9 @@ def _join(clauses: list[_Clause], rng: np.random.Generator) -> str:
         if alone or c.alone or size >= 3 or rng.random() < (0.3, 0.3, 0.6)[size]:
             sentences.append([c.said])
         else:
-            used_and = "and" in " ".join(sentences[-1]).split()
-            sentences[-1].append(", then " if used_and else _pick(rng, (", ", " and ", ", then ")))
+            used = set(" ".join(["".join(sentences[-1]), c.said]).split())  # one and, one then
+            links = [k for k in (", ", " and ", ", then ") if k.split(" ")[-2] not in used]
+            sentences[-1].append(_pick(rng, links))
             sentences[-1].append(c.said)
         alone = c.alone
     return " ".join(f"{s[0][0].upper()}{''.join(s)[1:]}." for s in sentences)

@@ -40,6 +40,7 @@ class NavGrid:
     room_ids: np.ndarray  # (H, W) int16
     object_ids: np.ndarray  # (H, W) int16
     agent_radius_m: float
+    clearance_m: np.ndarray | None = None  # (H, W) float32: distance to the nearest blocked cell
 
     @classmethod
     def from_scene(
@@ -66,8 +67,14 @@ class NavGrid:
             object_ids[sl] = obj.object_id
         # distance (in cells) from each free cell to the nearest blocked one
         clearance = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        grid.navigable = clearance * res_m > agent_radius_m
+        grid.clearance_m = clearance * res_m
+        grid.navigable = grid.clearance_m > agent_radius_m
         return grid
+
+    def roomy(self, margin_m: float) -> np.ndarray:
+        """Navigable cells with `margin_m` to spare beyond the agent radius."""
+        assert self.clearance_m is not None
+        return self.clearance_m > self.agent_radius_m + margin_m
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -104,34 +111,46 @@ class NavGrid:
             return False
         return bool(self.navigable[int(row), int(col)])
 
-    def nearest_navigable(self, x: float, z: float) -> tuple[float, float]:
-        """The navigable cell centre closest to (x, z)."""
-        if self.is_navigable(x, z):
+    def nearest_navigable(
+        self, x: float, z: float, mask: np.ndarray | None = None
+    ) -> tuple[float, float]:
+        """The navigable cell centre (of `mask`, default `navigable`) closest to (x, z)."""
+        mask = self.navigable if mask is None else mask
+        h, w = self.shape
+        col = (x - self.origin_x) / self.res_m
+        row = (z - self.origin_z) / self.res_m
+        if 0 <= row < h and 0 <= col < w and mask[int(row), int(col)]:
             return float(x), float(z)
-        rows, cols = np.nonzero(self.navigable)
+        rows, cols = np.nonzero(mask)
         px = self.origin_x + (cols + 0.5) * self.res_m
         pz = self.origin_z + (rows + 0.5) * self.res_m
         i = int(np.argmin((px - x) ** 2 + (pz - z) ** 2))
         return float(px[i]), float(pz[i])
 
-    def geodesic_field(self, x: float, z: float) -> DistanceField:
-        """Geodesic distance (m) from every navigable cell to the point (x, z)."""
-        gx, gz = self.nearest_navigable(x, z)
+    def geodesic_field(self, x: float, z: float, margin_m: float = 0.0) -> DistanceField:
+        """Geodesic distance (m) from every navigable cell to the point (x, z).
+
+        With `margin_m` > 0 the field covers only cells with that much clearance to spare:
+        the expert plans on it so that its path never threads a gap the agent's discrete
+        steps cannot hit.
+        """
+        mask = self.navigable if margin_m <= 0 else self.roomy(margin_m)
+        gx, gz = self.nearest_navigable(x, z, mask)
         h, w = self.shape
         cx = self.origin_x + (np.arange(w) + 0.5) * self.res_m
         cz = self.origin_z + (np.arange(h) + 0.5) * self.res_m
         euclid = np.hypot(cx[None, :] - gx, cz[:, None] - gz)
         # zero level set: a small circle around the source; add its radius back afterwards
         r0 = 1.5 * self.res_m
-        phi = np.ma.MaskedArray(euclid - r0, mask=~self.navigable)
+        phi = np.ma.MaskedArray(euclid - r0, mask=~mask)
         dist = skfmm.distance(phi, dx=self.res_m, order=2)
         field = np.asarray(dist.filled(np.inf), np.float64) + r0
-        inner = self.navigable & (euclid <= r0)
+        inner = mask & (euclid <= r0)
         field[inner] = euclid[inner]
         # cells cut off from the source keep FMM's untouched value: mark them unreachable
-        reachable = _reachable(self.navigable, self.to_cell(gx, gz))
+        reachable = _reachable(mask, self.to_cell(gx, gz))
         field[~reachable] = np.inf
-        return DistanceField(self, field.astype(np.float32), (gx, gz))
+        return DistanceField(self, field.astype(np.float32), (gx, gz), mask)
 
     def all_rooms_connected(self) -> bool:
         """Whether one navigable component touches every room."""
@@ -157,6 +176,7 @@ class DistanceField:
     grid: NavGrid
     values: np.ndarray  # (H, W) float32 metres; inf where unreachable or blocked
     target: tuple[float, float]
+    mask: np.ndarray  # (H, W) bool: the cells the field was computed over
 
     def at(self, x: float, z: float) -> float:
         """Geodesic distance (m) from (x, z) to the target.
@@ -168,7 +188,7 @@ class DistanceField:
         v = float(self.values[row, col])
         if math.isfinite(v):
             return v
-        nx, nz = self.grid.nearest_navigable(x, z)
+        nx, nz = self.grid.nearest_navigable(x, z, np.isfinite(self.values))
         row, col = self.grid.to_cell(nx, nz)
         return float(self.values[row, col]) + math.hypot(nx - x, nz - z)
 
@@ -177,7 +197,9 @@ class DistanceField:
         h, w = self.values.shape
         row, col = self.grid.to_cell(x, z)
         if not math.isfinite(self.values[row, col]):
-            row, col = self.grid.to_cell(*self.grid.nearest_navigable(x, z))
+            row, col = self.grid.to_cell(
+                *self.grid.nearest_navigable(x, z, np.isfinite(self.values))
+            )
         path = [self.grid.to_world(row, col)]
         steps = int(length_m / self.grid.res_m) + 1
         for _ in range(steps):

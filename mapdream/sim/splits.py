@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapdream.sim.episode import Episode, EpisodeGT
-from mapdream.sim.expert import ShortestPathExpert
+from mapdream.sim.expert import ExpertConfig, ShortestPathExpert
 from mapdream.sim.house import generate_house
 from mapdream.sim.instructions import describe_path
 from mapdream.sim.motion import Pose
@@ -93,11 +93,13 @@ def sample_episode(
     rng: np.random.Generator, scene: Scene, grid: NavGrid, spec: SplitSpec, episode_id: int
 ) -> tuple[Episode, EpisodeGT] | None:
     """One episode in `scene`, or None when no start-goal pair of the wanted length exists."""
-    rows, cols = np.nonzero(grid.navigable & (grid.room_ids >= 0))
+    config = ExpertConfig()
+    roomy = grid.roomy(config.plan_margin_m)  # starts and goals the expert plans from
+    rows, cols = np.nonzero(roomy & (grid.room_ids >= 0))
     i = int(rng.integers(len(rows)))
     sx, sz = grid.to_world(rows[i], cols[i])
     start_room = int(grid.room_ids[rows[i], cols[i]])
-    from_start = grid.geodesic_field(sx, sz).values
+    from_start = grid.geodesic_field(sx, sz, margin_m=config.plan_margin_m).values
     want = sample_geodesic_m(rng, spec.geodesic_scale)
     ok = np.isfinite(from_start) & (grid.room_ids >= 0) & (grid.room_ids != start_room)
     if not ok.any():
@@ -106,9 +108,9 @@ def sample_episode(
     close = np.flatnonzero(err.ravel() <= max(0.25, float(err.min())))
     k = int(rng.choice(close))
     gx, gz = grid.to_world(*divmod(k, grid.shape[1]))
-    field = grid.geodesic_field(gx, gz)
+    field = grid.geodesic_field(gx, gz)  # the true geodesic, for the episode's info and metrics
     start = Pose(sx, sz, float(rng.uniform(-math.pi, math.pi)))
-    gt, poses = ShortestPathExpert(field).trajectory(start)
+    gt, poses = ShortestPathExpert.toward(grid, gx, gz, config).trajectory(start)
     if gt.actions[-1] != 0:
         raise RuntimeError(  # a bug in the expert or the grid, never data to skip silently
             f"expert did not reach the goal in {scene.scene_id} from {start} to ({gx}, {gz})"

@@ -145,4 +145,3 @@ def top_down_map(
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-

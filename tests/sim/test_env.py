@@ -28,7 +28,7 @@ def episode_and_gt():
     start = grid.nearest_navigable(*scene.rooms[1].rect.center)
     goal = grid.nearest_navigable(*scene.rooms[-1].rect.center)
     field = grid.geodesic_field(*goal)
-    gt, _ = ShortestPathExpert(field).trajectory(Pose(*start, 0.4))
+    gt, _ = ShortestPathExpert.toward(grid, *goal).trajectory(Pose(*start, 0.4))
     episode = Episode(
         episode_id=1,
         trajectory_id=1,

@@ -72,7 +72,7 @@ def test_expert_reaches_the_goal_from_any_pose(house6):
     rows, cols = np.nonzero(grid.navigable)
     gx, gz = grid.nearest_navigable(*scene.rooms[-1].rect.center)
     field = grid.geodesic_field(gx, gz)
-    expert = ShortestPathExpert(field)
+    expert = ShortestPathExpert.toward(grid, gx, gz)
     for _ in range(15):
         k = int(rng.integers(len(rows)))
         x, z = grid.to_world(rows[k], cols[k])
@@ -87,7 +87,6 @@ def test_expert_reaches_the_goal_from_any_pose(house6):
 
 def test_expert_action_is_a_pure_function_of_pose(house6):
     scene, grid = house6
-    field = grid.geodesic_field(*grid.nearest_navigable(*scene.rooms[2].rect.center))
-    expert = ShortestPathExpert(field)
+    expert = ShortestPathExpert.toward(grid, *grid.nearest_navigable(*scene.rooms[2].rect.center))
     pose = Pose(*grid.nearest_navigable(*scene.rooms[4].rect.center), 1.0)
     assert len({expert.action(pose) for _ in range(5)}) == 1

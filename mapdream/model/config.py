@@ -1,0 +1,121 @@
+"""One configuration for the whole model, saved as `config.json` beside the weights.
+
+The compact default follows the paper's design ("Map-in-the-Loop Architecture"): a frame
+encoder, an instruction tokenizer, a BEV VQ tokenizer (16x downsampling: 96 px -> 36
+tokens, 192 -> 144, 384 -> 576, the paper's three budgets), an autoregressive map module
+G(O_t, o_t, I) and a policy pi(O_t, o_t, M_t, I) emitting N = 3 actions. Sizes are chosen so
+that training fits a 2-core CPU budget; a transformers backbone would bring its own config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+BEV_STRIDE = 16
+
+
+@dataclass(frozen=True)
+class FrameEncoderConfig:
+    """CNN over an RGB frame; the current frame keeps a finer grid than history frames."""
+
+    frame_size_px: int = 96
+    channels: tuple[int, ...] = (32, 64, 96, 128)  # one stride-2 stage each: 96 -> 6x6
+    current_grid: int = 3  # current frame -> 3x3 = 9 tokens
+    history_grid: int = 1  # each history frame -> 1 token
+
+
+@dataclass(frozen=True)
+class BEVTokenizerConfig:
+    """VQ autoencoder over the 3-channel BEV image."""
+
+    bev_size_px: int = 96
+    codebook_size: int = 1024
+    code_dim: int = 32
+    channels: tuple[int, ...] = (32, 64, 96, 128)  # 4 stride-2 stages: 16x downsampling
+    commitment_beta: float = 0.25
+    bottleneck_blocks: int = 2  # res blocks at the token grid, in encoder and decoder each
+    ema_decay: float = 0.99  # codebook EMA (the codebook gets no gradient)
+    restart_after: int = 100  # training steps a code may go unused before it is re-seeded
+    distance_weight: float = 5.0  # L1 on the [0, 1] distance: 0.2 ~ 50 grey levels
+    landmark_pos_weight: float = 4.0  # landmarks cover ~1% of pixels
+    dice_weight: float = 1.0  # batch soft-Dice on the landmark channel
+
+    @property
+    def grid(self) -> int:
+        return self.bev_size_px // BEV_STRIDE
+
+    @property
+    def n_tokens(self) -> int:
+        return self.grid * self.grid
+
+
+@dataclass(frozen=True)
+class TransformerConfig:
+    """A decoder-only transformer (pre-norm, GELU MLP, learned positions)."""
+
+    d_model: int = 192
+    n_layers: int = 3
+    n_heads: int = 4
+    mlp_ratio: int = 4
+    dropout: float = 0.0
+    max_len: int = 160
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that defines a MapDream model; serialized with every checkpoint."""
+
+    frame: FrameEncoderConfig = field(default_factory=FrameEncoderConfig)
+    bev: BEVTokenizerConfig = field(default_factory=BEVTokenizerConfig)
+    map_module: TransformerConfig = field(default_factory=TransformerConfig)
+    policy: TransformerConfig = field(default_factory=lambda: TransformerConfig(max_len=128))
+    history_frames: int = 8  # O_t: frames sampled uniformly from the episode so far
+    instruction_max_tokens: int = 48
+    text_vocab_size: int = 2048
+    chunk_actions: int = 3  # N, the actions the policy emits per step
+    use_map: bool = True  # False: the no-map ablation (policy without M_t)
+    bev_channels: tuple[str, ...] = ("occupancy", "distance", "landmark")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Rebuild from `to_dict` output; unknown or missing keys raise ValueError."""
+        return _build(cls, data, "config")
+
+
+def _build(cls: type, data: dict[str, Any], where: str):
+    """Construct nested frozen dataclasses from dicts, rejecting unknown keys."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected an object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ValueError(
+            f"{where}: unknown keys {sorted(unknown)}; expected some of {sorted(fields)}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        default = getattr(cls(), name) if _has_defaults(cls) else None
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _has_defaults(cls: type) -> bool:
+    return all(
+        f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        for f in dataclasses.fields(cls)
+    )

@@ -1,0 +1,112 @@
+"""Autoregressive decoding shared by the map module and the policy.
+
+Both modules read a prefix of embeddings and then emit a fixed number of tokens. GRPO
+(Stage 2) needs two views of the same distribution: the log-probabilities of tokens as they
+were sampled (with a KV cache) and, later, teacher-forced log-probabilities of those same
+tokens with gradients. Both use `log_softmax(logits / temperature)`; top-k only restricts
+which tokens may be drawn, so the two views agree exactly (to float error).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from mapdream.model.transformer import KVCache, Transformer
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """How tokens are chosen: greedy (argmax), or sampled with temperature and top-k."""
+
+    greedy: bool = True
+    temperature: float = 1.0
+    top_k: int = 0  # 0: no restriction
+
+    def __post_init__(self) -> None:
+        if self.temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if self.top_k < 0:
+            raise ValueError(f"top_k must be >= 0, got {self.top_k}")
+
+
+GREEDY = SamplingConfig()
+
+
+@dataclass
+class Generated:
+    """Tokens (B, n) and their log-probabilities (B, n) under the sampling distribution."""
+
+    tokens: torch.Tensor
+    logprobs: torch.Tensor
+
+
+Embed = Callable[[torch.Tensor], torch.Tensor]  # token ids (B, T) -> embeddings (B, T, C)
+Head = Callable[[torch.Tensor], torch.Tensor]  # hidden (B, T, C) -> logits (B, T, V)
+
+
+def _choose(
+    logits: torch.Tensor, sampling: SamplingConfig, generator: torch.Generator | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One token per row of logits (B, V), and its log-probability."""
+    logp = F.log_softmax(logits / sampling.temperature, dim=-1)
+    if sampling.greedy:
+        token = logp.argmax(dim=-1)
+    else:
+        weights = logp
+        if sampling.top_k:
+            kth = torch.topk(logp, min(sampling.top_k, logp.shape[-1]), dim=-1).values[:, -1:]
+            weights = logp.masked_fill(logp < kth, float("-inf"))
+        token = torch.multinomial(weights.exp(), 1, generator=generator).squeeze(-1)
+    return token, logp.gather(-1, token[:, None]).squeeze(-1)
+
+
+@torch.no_grad()
+def generate(
+    net: Transformer,
+    prefix: torch.Tensor,
+    prefix_mask: torch.Tensor,
+    bos: torch.Tensor,
+    embed: Embed,
+    head: Head,
+    n_tokens: int,
+    sampling: SamplingConfig = GREEDY,
+    generator: torch.Generator | None = None,
+) -> Generated:
+    """Emit `n_tokens` after prefix (B, P, C) + bos (1, 1, C), with a KV cache."""
+    b = prefix.shape[0]
+    cache = KVCache.empty(net.cfg, b, prefix.device, prefix.dtype)
+    x = torch.cat([prefix, bos.expand(b, 1, -1)], dim=1)
+    mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, 1)], dim=1)
+    h = net(x, mask, cache)[:, -1]  # (B, C)
+    ones = prefix_mask.new_ones(b, 1)
+    tokens, logprobs = [], []
+    for i in range(n_tokens):
+        token, lp = _choose(head(h), sampling, generator)
+        tokens.append(token)
+        logprobs.append(lp)
+        if i + 1 < n_tokens:
+            h = net(embed(token[:, None]), ones, cache)[:, -1]
+    return Generated(torch.stack(tokens, 1), torch.stack(logprobs, 1))
+
+
+def teacher_forced_logprobs(
+    net: Transformer,
+    prefix: torch.Tensor,
+    prefix_mask: torch.Tensor,
+    bos: torch.Tensor,
+    embed: Embed,
+    head: Head,
+    tokens: torch.Tensor,
+    temperature: float = 1.0,
+) -> torch.Tensor:
+    """log p(tokens | prefix) per token, (B, n), differentiable; one full forward pass."""
+    b, n = tokens.shape
+    x = torch.cat([prefix, bos.expand(b, 1, -1), embed(tokens[:, :-1])], dim=1)
+    mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, n)], dim=1)
+    h = net(x, mask)[:, prefix.shape[1] :]  # (B, n, C): position P + i predicts token i
+    logp = F.log_softmax(head(h) / temperature, dim=-1)
+    return logp.gather(-1, tokens[..., None]).squeeze(-1)

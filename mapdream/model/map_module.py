@@ -1,0 +1,88 @@
+"""The map module G(O_t, o_t, I): generates the BEV tokens M_t autoregressively.
+
+Paper: "Pre-training the Map Module", L_Map = -sum_t log p(y_t | y_<t, O_t, o_t, I). The
+sequence is [instruction | history frames | current frame | BOS | y_1 .. y_n]; the BEV
+tokens are codes of the VQ tokenizer (36 at 96 px). Its output embedding is tied to its
+input embedding of BEV codes.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mapdream.model.config import ModelConfig
+from mapdream.model.context import StepContext
+from mapdream.model.decoding import (
+    GREEDY,
+    Generated,
+    SamplingConfig,
+    generate,
+    teacher_forced_logprobs,
+)
+from mapdream.model.transformer import Transformer, init_weights
+
+
+class MapModule(nn.Module):
+    """Decoder-only transformer from (I, O_t, o_t) to BEV tokens."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        tc = cfg.map_module
+        self.n_tokens = cfg.bev.n_tokens
+        self.text = nn.Embedding(cfg.text_vocab_size, tc.d_model)
+        self.codes = nn.Embedding(cfg.bev.codebook_size, tc.d_model)
+        self.bos = nn.Parameter(torch.zeros(1, 1, tc.d_model))
+        self.net = Transformer(tc)
+        init_weights(self)
+        needed = cfg.instruction_max_tokens + _frame_slots(cfg) + self.n_tokens
+        if needed > tc.max_len:
+            raise ValueError(
+                f"map_module.max_len {tc.max_len} < the {needed} tokens its layout needs"
+            )
+
+    def _prefix(self, ctx: StepContext) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([self.text(ctx.instr_ids), ctx.history, ctx.current], dim=1)
+        current_mask = ctx.instr_mask.new_ones(ctx.current.shape[:2])
+        return x, torch.cat([ctx.instr_mask, ctx.history_mask, current_mask], dim=1)
+
+    def _head(self, h: torch.Tensor) -> torch.Tensor:
+        return h @ self.codes.weight.T  # (..., codebook_size)
+
+    def generate(
+        self,
+        ctx: StepContext,
+        sampling: SamplingConfig = GREEDY,
+        generator: torch.Generator | None = None,
+    ) -> Generated:
+        """BEV tokens (B, n) and their log-probs, with a KV cache."""
+        prefix, mask = self._prefix(ctx)
+        return generate(
+            self.net,
+            prefix,
+            mask,
+            self.bos,
+            self.codes,
+            self._head,
+            self.n_tokens,
+            sampling,
+            generator,
+        )
+
+    def logprobs(
+        self, ctx: StepContext, tokens: torch.Tensor, temperature: float = 1.0
+    ) -> torch.Tensor:
+        """Teacher-forced log p(tokens), (B, n), differentiable."""
+        prefix, mask = self._prefix(ctx)
+        return teacher_forced_logprobs(
+            self.net, prefix, mask, self.bos, self.codes, self._head, tokens, temperature
+        )
+
+    def loss(self, ctx: StepContext, tokens: torch.Tensor) -> torch.Tensor:
+        """L_Map: mean cross-entropy over the GT BEV tokens."""
+        return -self.logprobs(ctx, tokens).mean()
+
+
+def _frame_slots(cfg: ModelConfig) -> int:
+    """Tokens the history and current frame take in the sequence."""
+    return cfg.history_frames * cfg.frame.history_grid**2 + cfg.frame.current_grid**2

@@ -1,0 +1,140 @@
+"""The VLN policy pi(O_t, o_t, M_t, I): emits the next N = 3 actions as text tokens.
+
+Paper: "Pre-training the VLN Policy", L_Action = -log pi(a*_{t:t+N-1} | O_t, o_t, M_t, I).
+Actions are special tokens of the instruction vocabulary and the output head spans that
+whole vocabulary, so a malformed chunk (a word, too few actions, no end token) is possible
+and the format reward of Stage 2 has something to shape. The map enters only as the BEV
+tokens' code vectors: it is the sole spatial information passed from the map module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from mapdream.model.config import ModelConfig
+from mapdream.model.context import StepContext
+from mapdream.model.decoding import (
+    GREEDY,
+    Generated,
+    SamplingConfig,
+    generate,
+    teacher_forced_logprobs,
+)
+from mapdream.model.transformer import Transformer, init_weights
+
+
+@dataclass(frozen=True)
+class ParsedChunk:
+    """Actions read from a policy output, and whether the output was well-formed."""
+
+    actions: tuple[int, ...]  # habitat ids, at most N; the prefix up to the first non-action
+    valid: bool  # exactly N action tokens, then the end token
+
+
+class ActionVocab:
+    """Which text-token ids are actions (habitat order 0..3) and which ends a chunk."""
+
+    def __init__(self, action_ids: tuple[int, ...], end_id: int, chunk: int = 3) -> None:
+        if len(action_ids) != 4 or len(set(action_ids) | {end_id}) != 5:
+            raise ValueError(
+                f"need 4 distinct action ids and a distinct end id, got {action_ids}, {end_id}"
+            )
+        self.action_ids = tuple(action_ids)
+        self.end_id = end_id
+        self.chunk = chunk
+        self._to_action = {t: a for a, t in enumerate(action_ids)}
+
+    def encode(self, actions: list[int] | tuple[int, ...]) -> list[int]:
+        """A valid output for `actions` (N habitat ids): their tokens, then the end token."""
+        if len(actions) != self.chunk:
+            raise ValueError(f"a chunk has {self.chunk} actions, got {len(actions)}")
+        return [self.action_ids[a] for a in actions] + [self.end_id]
+
+    def parse(self, tokens: list[int] | tuple[int, ...]) -> ParsedChunk:
+        """Read actions from output tokens; valid only for N actions then the end token."""
+        actions = []
+        for t in tokens[: self.chunk]:
+            if t not in self._to_action:
+                break
+            actions.append(self._to_action[t])
+        valid = (
+            len(actions) == self.chunk
+            and len(tokens) == self.chunk + 1
+            and tokens[self.chunk] == self.end_id
+        )
+        return ParsedChunk(tuple(actions), valid)
+
+
+class Policy(nn.Module):
+    """Transformer from (I, O_t, o_t, M_t) to N action tokens and an end token."""
+
+    def __init__(self, cfg: ModelConfig, d_frame: int, d_code: int) -> None:
+        super().__init__()
+        tc = cfg.policy
+        self.use_map = cfg.use_map
+        self.n_out = cfg.chunk_actions + 1
+        self.text = nn.Embedding(cfg.text_vocab_size, tc.d_model)  # also the output head
+        self.frame_proj = nn.Linear(d_frame, tc.d_model)
+        self.map_proj = nn.Linear(d_code, tc.d_model)
+        self.map_pos = nn.Parameter(torch.zeros(1, cfg.bev.n_tokens, tc.d_model))
+        self.bos = nn.Parameter(torch.zeros(1, 1, tc.d_model))
+        self.net = Transformer(tc)
+        init_weights(self)
+        frames = cfg.history_frames * cfg.frame.history_grid**2 + cfg.frame.current_grid**2
+        needed = cfg.instruction_max_tokens + frames + cfg.bev.n_tokens * cfg.use_map + self.n_out
+        if needed > tc.max_len:
+            raise ValueError(f"policy.max_len {tc.max_len} < the {needed} tokens its layout needs")
+
+    def _prefix(
+        self, ctx: StepContext, map_codes: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        parts = [
+            self.text(ctx.instr_ids),
+            self.frame_proj(ctx.history),
+            self.frame_proj(ctx.current),
+        ]
+        masks = [ctx.instr_mask, ctx.history_mask, ctx.instr_mask.new_ones(ctx.current.shape[:2])]
+        if self.use_map:
+            if map_codes is None:
+                raise ValueError("this policy reads the map: pass map_codes (B, n, code_dim)")
+            parts.append(self.map_proj(map_codes) + self.map_pos)
+            masks.append(ctx.instr_mask.new_ones(map_codes.shape[:2]))
+        return torch.cat(parts, dim=1), torch.cat(masks, dim=1)
+
+    def _head(self, h: torch.Tensor) -> torch.Tensor:
+        return h @ self.text.weight.T
+
+    def generate(
+        self,
+        ctx: StepContext,
+        map_codes: torch.Tensor | None,
+        sampling: SamplingConfig = GREEDY,
+        generator: torch.Generator | None = None,
+    ) -> Generated:
+        """Output tokens (B, N + 1) and their log-probs."""
+        prefix, mask = self._prefix(ctx, map_codes)
+        return generate(
+            self.net, prefix, mask, self.bos, self.text, self._head, self.n_out, sampling, generator
+        )
+
+    def logprobs(
+        self,
+        ctx: StepContext,
+        map_codes: torch.Tensor | None,
+        tokens: torch.Tensor,
+        temperature: float = 1.0,
+    ) -> torch.Tensor:
+        """Teacher-forced log pi(tokens), (B, N + 1), differentiable."""
+        prefix, mask = self._prefix(ctx, map_codes)
+        return teacher_forced_logprobs(
+            self.net, prefix, mask, self.bos, self.text, self._head, tokens, temperature
+        )
+
+    def loss(
+        self, ctx: StepContext, map_codes: torch.Tensor | None, tokens: torch.Tensor
+    ) -> torch.Tensor:
+        """L_Action: cross-entropy over the expert's chunk (N actions and the end token)."""
+        return -self.logprobs(ctx, map_codes, tokens).mean()

@@ -1,0 +1,72 @@
+"""`mapdream-trainer data ...` end to end on a tiny split."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mapdream.sim.r2r_format import read_split
+from mapdream_trainer.cli import main
+
+TINY = ["--split", "val_unseen", "--scenes", "2", "--episodes-per-scene", "2"]
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    out = tmp_path_factory.mktemp("episodes")
+    assert main(["data", "episodes", *TINY, "--out", str(out)]) == 0
+    return out
+
+
+def test_episodes_are_written_in_r2r_ce_format(written):
+    episodes, gt, vocab = read_split(written, "val_unseen")
+    assert len(episodes) == 4 and set(gt) == {e.episode_id for e in episodes}
+    assert all(e.instruction_tokens[0] != 0 for e in episodes)
+    assert vocab.stoi["<pad>"] == 0
+
+
+def test_stats_json_has_both_sides(written, capsys):
+    try:
+        code = main(["data", "stats", *TINY, "--data-dir", str(written), "--json"])
+    except FileNotFoundError:
+        pytest.skip("the real R2R-CE reference files are not on this machine")
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and set(out) == {"synthetic", "reference"}
+    for side in out.values():
+        for key in ("geodesic_m", "gt_steps", "instruction_words"):
+            assert set(side[key]) == {"mean", "deciles"} and len(side[key]["deciles"]) == 9
+        assert set(side["action_mix"]) == {"STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"}
+    assert out["reference"]["episodes"] == 1839
+
+
+def test_render_writes_the_pictures(written, tmp_path, capsys):
+    args = ["data", "render", *TINY, "--data-dir", str(written), "--episode", "2"]
+    assert main([*args, "--out", str(tmp_path), "--size", "64"]) == 0
+    names = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert names == [f"val_unseen_episode_2_{k}.png" for k in ("bev", "frames", "topdown")]
+    assert "instruction:" in capsys.readouterr().out
+
+
+def test_bad_arguments_fail_clearly(written, tmp_path):
+    with pytest.raises(SystemExit, match="unknown split 'nope'"):
+        main(["data", "episodes", "--split", "nope", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="no episode 99"):
+        main(
+            [
+                "data",
+                "render",
+                *TINY,
+                "--data-dir",
+                str(written),
+                "--episode",
+                "99",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+
+
+def test_commands_not_built_yet_say_so(capsys):
+    assert main(["spt"]) == 2
+    assert "not built yet" in capsys.readouterr().err
