@@ -61,7 +61,14 @@ def cmd_stats(spec: SplitSpec, data_dir: Path | None, as_json: bool, check: bool
     ep_path, gt_path = reference_split_paths("val_unseen")
     ref_episodes, _ = read_episodes(ep_path)
     reference = split_stats(ref_episodes, read_gt(gt_path))
-    failures = compare_stats(synthetic, reference)
+    if spec.style == "r2r":
+        failures = compare_stats(synthetic, reference)
+    else:  # RxR-like splits are longer by design; R2R-CE is shown for scale only
+        failures = []
+        print(
+            f"note: {spec.name} is RxR-like; the R2R-CE reference is shown for scale",
+            file=sys.stderr,
+        )
     if as_json:
         print(json.dumps({"synthetic": synthetic, "reference": reference}))
     else:
@@ -72,7 +79,8 @@ def cmd_stats(spec: SplitSpec, data_dir: Path | None, as_json: bool, check: bool
 
 
 def _stats_table(synthetic: dict, reference: dict) -> str:
-    lines = [f"{'statistic':<22}{'synthetic':>12}{'R2R-CE':>12}"]
+    w = 26
+    lines = [f"{'statistic':<{w}}{'synthetic':>12}{'R2R-CE':>12}"]
     for key in ("geodesic_m", "gt_steps", "instruction_words"):
         lines.append(
             f"{key + ' (mean)':<22}{synthetic[key]['mean']:>12.2f}{reference[key]['mean']:>12.2f}"

@@ -8,7 +8,8 @@ default 96 px over 9.6 m; 192 and 384 px keep the extent and refine the resoluti
   "Observed" is what the camera has actually seen this episode: rays over the 90 deg field
   of view up to `max_range_m`, stopped by walls and by furniture taller than the camera
   (fridges, shelves, wardrobes, tall plants); lower furniture is seen (as impassable) but
-  does not hide what is behind it.
+  does not hide what is behind it. Blocked cells within 0.1 m of seen floor count as
+  seen too, so that walls met at grazing angles show as solid lines.
 - channel 1, Distance: the geodesic distance d to the goal, relative to the agent's own d_a,
   `128 + 127 * (d_a - d) / distance_range_m`, clipped to [1, 255]: brighter is closer to the
   goal, 128 is as far as the agent, and 0 marks cells the agent's centre cannot occupy.
@@ -120,8 +121,13 @@ class BEVBuilder:
         s = self.spec.size_px
         m = self._affine(pose)
         flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
+        # a blocked cell next to seen floor counts as seen: rays graze walls at shallow angles
+        # and would otherwise leave them dotted
+        seen_floor = (self.seen & self.grid.free).astype(np.uint8)
+        near_floor = cv2.dilate(seen_floor, np.ones((5, 5), np.uint8)).astype(bool)
+        seen = self.seen | (near_floor & ~self.grid.free)
         occ_src = np.where(
-            self.seen, np.where(self.grid.free, OBSERVED_FREE, OBSERVED_BLOCKED), UNOBSERVED
+            seen, np.where(self.grid.free, OBSERVED_FREE, OBSERVED_BLOCKED), UNOBSERVED
         )
         occ = cv2.warpAffine(
             occ_src.astype(np.uint8), m, (s, s), flags=flags, borderValue=UNOBSERVED
