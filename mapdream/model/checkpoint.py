@@ -169,6 +169,10 @@ def load_component(directory: Path, name: str, module: nn.Module) -> None:
     try:
         module.load_state_dict(load_file(path), strict=True)
     except RuntimeError as err:
+        details = [line.strip() for line in str(err).splitlines()[1:] if line.strip()]
+        more = f" (and {len(details) - 2} more)" if len(details) > 2 else ""
         raise CheckpointError(
-            f"checkpoint {directory}: {path.name} does not fit the config: {err}"
+            f"checkpoint {directory}: {path.name} does not fit config.json: "
+            + "; ".join(details[:2])
+            + more
         ) from None

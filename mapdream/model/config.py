@@ -39,6 +39,7 @@ class BEVTokenizerConfig:
     bottleneck_blocks: int = 2  # res blocks at the token grid, in encoder and decoder each
     ema_decay: float = 0.99  # codebook EMA (the codebook gets no gradient)
     restart_after: int = 100  # training steps a code may go unused before it is re-seeded
+    vq_warmup_steps: int = 200  # first training steps run as a plain autoencoder
     distance_weight: float = 5.0  # L1 on the [0, 1] distance: 0.2 ~ 50 grey levels
     landmark_pos_weight: float = 4.0  # landmarks cover ~1% of pixels
     dice_weight: float = 1.0  # batch soft-Dice on the landmark channel
@@ -119,3 +120,18 @@ def _has_defaults(cls: type) -> bool:
         f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
         for f in dataclasses.fields(cls)
     )
+
+
+def with_bev_size(config: ModelConfig, bev_size_px: int) -> ModelConfig:
+    """The same model at another token budget (96 -> 36, 192 -> 144, 384 -> 576 tokens).
+
+    The map module's sequence grows by the extra BEV tokens, and so does the policy's when
+    it reads the map; everything else is unchanged.
+    """
+    bev = dataclasses.replace(config.bev, bev_size_px=bev_size_px)
+    extra = bev.n_tokens - config.bev.n_tokens
+    map_module = dataclasses.replace(config.map_module, max_len=config.map_module.max_len + extra)
+    policy = dataclasses.replace(
+        config.policy, max_len=config.policy.max_len + extra * config.use_map
+    )
+    return dataclasses.replace(config, bev=bev, map_module=map_module, policy=policy)

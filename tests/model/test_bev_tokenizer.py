@@ -22,16 +22,17 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-def tiny(size: int = 96) -> BEVTokenizer:
+def tiny(size: int = 96, warmup: int = 10) -> BEVTokenizer:
     """A small, seeded tokenizer (same architecture, fewer channels)."""
     torch.manual_seed(0)
     cfg = BEVTokenizerConfig(
         bev_size_px=size,
         codebook_size=64,
         code_dim=8,
-        channels=(8, 16, 16, 32),
+        channels=(16, 16, 32, 32),
         bottleneck_blocks=1,
         restart_after=5,
+        vq_warmup_steps=warmup,
     )
     return BEVTokenizer(cfg)
 
@@ -89,8 +90,9 @@ def test_encode_decode_round_trip_runs_and_is_deterministic():
 
 
 def test_straight_through_gradients_reach_the_encoder():
-    model = tiny().train()
+    model = tiny(warmup=0).train()  # quantized from the first step
     out, tokens, _ = model(random_bev(2, 96))
+    assert bool(model.quantizer.initialized) and tokens.shape == (2, 36)
     out.square().mean().backward()  # decoder output only: no commitment term
     first = model.encoder.net[0].weight.grad
     assert first is not None and torch.isfinite(first).all() and first.abs().sum() > 0

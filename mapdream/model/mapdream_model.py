@@ -1,0 +1,111 @@
+"""The whole MapDream model: frame encoder, BEV tokenizer, map module, policy, tokenizer.
+
+Components are separate modules saved as separate safetensors files, so stages can train or
+freeze them one at a time (SPT trains tokenizer, then map module, then policy; RFT may freeze
+either module) and a checkpoint can be checked file by file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from mapdream.model.bev_tokenizer import BEVTokenizer
+from mapdream.model.checkpoint import (
+    CONFIG,
+    CheckpointError,
+    Manifest,
+    load_component,
+    read_manifest,
+    write_checkpoint,
+)
+from mapdream.model.config import ModelConfig
+from mapdream.model.frame_encoder import FrameEncoder
+from mapdream.model.map_module import MapModule
+from mapdream.model.policy import ActionVocab, Policy
+from mapdream.model.text_tokenizer import TextTokenizer
+
+COMPONENTS = ("frame_encoder", "bev_tokenizer", "map_module", "policy")
+
+
+class MapDreamModel(nn.Module):
+    """All trainable parts plus the instruction tokenizer and action vocabulary."""
+
+    def __init__(
+        self, config: ModelConfig, tokenizer: TextTokenizer, version: str = "untrained"
+    ) -> None:
+        super().__init__()
+        if tokenizer.vocab_size != config.text_vocab_size:
+            raise ValueError(
+                f"tokenizer has {tokenizer.vocab_size} ids but config.text_vocab_size is "
+                f"{config.text_vocab_size}; build the config from the tokenizer"
+            )
+        self.config = config
+        self.tokenizer = tokenizer
+        self.version = version
+        d = config.map_module.d_model
+        self.frame_encoder = FrameEncoder(config.frame, d)
+        self.bev_tokenizer = BEVTokenizer(config.bev)
+        self.map_module = MapModule(config)
+        self.policy = Policy(config, d_frame=d, d_code=config.bev.code_dim)
+        self.actions = ActionVocab(
+            tokenizer.action_token_ids, tokenizer.end_id, config.chunk_actions
+        )
+
+    def components(self) -> dict[str, nn.Module]:
+        """The trainable parts by name (the checkpoint's file names)."""
+        return {name: getattr(self, name) for name in COMPONENTS}
+
+    def save(
+        self, directory: str | os.PathLike, version: str | None = None, command: str | None = None
+    ) -> Path:
+        """Write a verified checkpoint directory (atomically)."""
+        if version is not None:
+            self.version = version
+        return write_checkpoint(
+            directory,
+            self.config.to_json(),
+            self.components(),
+            self.tokenizer.save,
+            self.version,
+            command,
+        )
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike, map_location: str = "cpu") -> MapDreamModel:
+        """Load a checkpoint after verifying every file's hash; raises CheckpointError."""
+        d = Path(directory)
+        manifest: Manifest = read_manifest(d)
+        try:
+            config = ModelConfig.from_dict(json.loads((d / CONFIG).read_text()))
+        except (ValueError, TypeError) as err:
+            raise CheckpointError(
+                f"checkpoint {d}: {CONFIG} is not a valid MapDream config: {err}"
+            ) from None
+        try:
+            tokenizer = TextTokenizer.load(d)
+        except Exception as err:  # the tokenizers library raises its own exception types
+            raise CheckpointError(f"checkpoint {d}: the tokenizer does not load: {err}") from None
+        model = cls(config, tokenizer, manifest.model_version)
+        for name, module in model.components().items():
+            load_component(d, name, module)
+        return model.to(map_location).eval()
+
+    def n_parameters(self) -> dict[str, int]:
+        """Parameter count per component."""
+        return {
+            name: sum(p.numel() for p in m.parameters()) for name, m in self.components().items()
+        }
+
+
+def build_model(config: ModelConfig, tokenizer: TextTokenizer, seed: int = 0) -> MapDreamModel:
+    """A freshly initialized model whose text vocabulary matches the tokenizer."""
+    import dataclasses
+
+    torch.manual_seed(seed)
+    config = dataclasses.replace(config, text_vocab_size=tokenizer.vocab_size)
+    return MapDreamModel(config, tokenizer)

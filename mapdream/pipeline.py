@@ -1,0 +1,181 @@
+"""The step: the one function every caller uses (server, evaluator, RFT rollouts, benches).
+
+(session states, newest frame(s) per session) -> per session: the BEV image, its tokens, the
+next 3 actions with the validity flag, and per-stage timings. Each new frame is encoded once;
+its history embedding is cached in the session, and O_t is a uniform sample of those cached
+embeddings (always including the first and the latest previous frame). Sessions are batched
+into one forward pass per stage. A session's state changes only after its step succeeded,
+so a failing request never leaves it half-updated.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from mapdream.model.context import StepContext
+from mapdream.model.decoding import GREEDY, SamplingConfig
+from mapdream.model.frame_encoder import resize_frames
+from mapdream.model.mapdream_model import MapDreamModel
+
+
+@dataclass
+class SessionState:
+    """What the server (or evaluator) keeps per robot between steps."""
+
+    instruction: str
+    instr_ids: torch.Tensor  # (L,) long
+    instr_mask: torch.Tensor  # (L,) bool
+    history: list[torch.Tensor] = field(default_factory=list)  # per previous frame: (Gh^2, C)
+    current: torch.Tensor | None = None  # (Gc^2, C) tokens of the newest frame
+    frames_seen: int = 0
+    steps: int = 0
+
+
+@dataclass
+class StepResult:
+    """One session's output of a step."""
+
+    bev: np.ndarray | None  # (S, S, 3) uint8, or None for the no-map policy / when not asked
+    bev_tokens: np.ndarray | None  # (n,) int64
+    actions: tuple[int, ...]  # habitat ids; at most N (fewer when the output was malformed)
+    valid: bool
+    action_tokens: list[int]
+    map_logprobs: np.ndarray | None  # (n,) of the BEV tokens as sampled
+    action_logprobs: np.ndarray  # (N + 1,)
+    timings_ms: dict[str, float]
+
+
+def new_session(model: MapDreamModel, instruction: str) -> SessionState:
+    """Start an episode: tokenize the instruction (head and tail kept if too long)."""
+    if not instruction.strip():
+        raise ValueError("the instruction is empty")
+    ids, mask = model.tokenizer.encode_batch([instruction], model.config.instruction_max_tokens)
+    return SessionState(instruction, ids[0], mask[0])
+
+
+def history_slots(n_previous: int, n_slots: int) -> list[int]:
+    """Indices of the previous frames O_t shows: uniform over the episode, first and last kept."""
+    if n_previous <= n_slots:
+        return list(range(n_previous))
+    return np.linspace(0, n_previous - 1, n_slots).round().astype(int).tolist()
+
+
+def _context(
+    model: MapDreamModel, sessions: list[SessionState], currents: list, histories: list
+) -> StepContext:
+    cfg = model.config
+    h_tokens = cfg.frame.history_grid**2
+    d = cfg.map_module.d_model
+    b = len(sessions)
+    history = torch.zeros(b, cfg.history_frames * h_tokens, d)
+    history_mask = torch.zeros(b, cfg.history_frames * h_tokens, dtype=torch.bool)
+    for i, past in enumerate(histories):
+        picks = history_slots(len(past), cfg.history_frames)
+        for slot, j in enumerate(picks):
+            history[i, slot * h_tokens : (slot + 1) * h_tokens] = past[j]
+            history_mask[i, slot * h_tokens : (slot + 1) * h_tokens] = True
+    return StepContext(
+        torch.stack([s.instr_ids for s in sessions]),
+        torch.stack([s.instr_mask for s in sessions]),
+        history,
+        history_mask,
+        torch.stack(currents),
+    )
+
+
+@torch.inference_mode()
+def step(
+    model: MapDreamModel,
+    sessions: list[SessionState],
+    new_frames: list[list[np.ndarray]],
+    sampling: SamplingConfig = GREEDY,
+    generator: torch.Generator | None = None,
+    return_bev: bool = True,
+    map_tokens_override: torch.Tensor | None = None,
+) -> list[StepResult]:
+    """Advance every session by one decision step, batched.
+
+    Args:
+        new_frames: per session, its frames since the last step (oldest first, at least one);
+            uint8 RGB (H, W, 3) of any size (resized to the model's frame size).
+        map_tokens_override: (B, n) BEV tokens to feed the policy instead of generated ones
+            (the GT-map upper bound); the map module is then skipped.
+    Raises:
+        ValueError: mismatched lengths, a session with no new frame, or a malformed frame;
+            nothing in any session has changed then.
+    """
+    if len(sessions) != len(new_frames):
+        raise ValueError(f"{len(sessions)} sessions but {len(new_frames)} frame lists")
+    if not sessions:
+        return []
+    t0 = time.perf_counter()
+    size = model.config.frame.frame_size_px
+    counts = [len(f) for f in new_frames]
+    if min(counts) < 1:
+        raise ValueError("every session needs at least one new frame per step")
+    flat = np.concatenate(
+        [resize_frames(np.stack(f) if len(f) > 1 else f[0], size) for f in new_frames]
+    )
+    current, hist = model.frame_encoder(torch.from_numpy(flat))  # (F, Gc^2, C), (F, Gh^2, C)
+    t_enc = time.perf_counter()
+    currents, histories, offset = [], [], 0
+    for s, n in zip(sessions, counts, strict=True):
+        # previous frames: the session's cache plus all but the newest of this step's frames
+        histories.append(s.history + list(hist[offset : offset + n - 1]))
+        currents.append(current[offset + n - 1])
+        offset += n
+    ctx = _context(model, sessions, currents, histories)
+    map_lp = None
+    if map_tokens_override is not None:
+        map_tokens = map_tokens_override
+    elif model.config.use_map or return_bev:
+        generated = model.map_module.generate(ctx, sampling, generator)
+        map_tokens, map_lp = generated.tokens, generated.logprobs
+    else:
+        map_tokens = None
+    t_map = time.perf_counter()
+    codes = model.bev_tokenizer.embed_codes(map_tokens) if model.config.use_map else None
+    out = model.policy.generate(ctx, codes, sampling, generator)
+    t_policy = time.perf_counter()
+    bev = (
+        model.bev_tokenizer.decode(map_tokens).numpy()
+        if return_bev and map_tokens is not None
+        else None
+    )
+    t_bev = time.perf_counter()
+    timings = {
+        "encode_ms": (t_enc - t0) * 1e3,
+        "map_ms": (t_map - t_enc) * 1e3,
+        "policy_ms": (t_policy - t_map) * 1e3,
+        "bev_decode_ms": (t_bev - t_policy) * 1e3,
+        "total_ms": (t_bev - t0) * 1e3,
+    }
+    results = []
+    for i in range(len(sessions)):
+        tokens = out.tokens[i].tolist()
+        parsed = model.actions.parse(tokens)
+        results.append(
+            StepResult(
+                bev=None if bev is None else bev[i],
+                bev_tokens=None if map_tokens is None else map_tokens[i].numpy().copy(),
+                actions=parsed.actions,
+                valid=parsed.valid,
+                action_tokens=tokens,
+                map_logprobs=None if map_lp is None else map_lp[i].numpy().copy(),
+                action_logprobs=out.logprobs[i].numpy().copy(),
+                timings_ms=dict(timings),
+            )
+        )
+    # commit: only now do the sessions change; the newest frame joins the history
+    offset = 0
+    for i, (s, n) in enumerate(zip(sessions, counts, strict=True)):
+        s.history = [*histories[i], hist[offset + n - 1]]
+        s.current = currents[i]
+        s.frames_seen += n
+        s.steps += 1
+        offset += n
+    return results

@@ -1,0 +1,86 @@
+"""The step pipeline: one encoding per new frame, history cache, batching, state safety."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from mapdream.pipeline import history_slots, new_session, step
+
+
+def _frames(n: int, seed: int, size: int = 48) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def test_step_outputs(tiny_model):
+    s = new_session(tiny_model, "walk past the blue sofa")
+    r = step(tiny_model, [s], [_frames(1, 0)])[0]
+    cfg = tiny_model.config
+    assert r.bev.shape == (cfg.bev.bev_size_px,) * 2 + (3,) and r.bev.dtype == np.uint8
+    assert r.bev_tokens.shape == (cfg.bev.n_tokens,)
+    assert len(r.action_tokens) == cfg.chunk_actions + 1 and len(r.actions) <= cfg.chunk_actions
+    assert set(r.timings_ms) == {"encode_ms", "map_ms", "policy_ms", "bev_decode_ms", "total_ms"}
+    assert s.steps == 1 and s.frames_seen == 1 and len(s.history) == 1
+
+
+def test_each_frame_is_encoded_once(tiny_model):
+    seen = []
+    hook = tiny_model.frame_encoder.register_forward_hook(
+        lambda m, i, o: seen.append(i[0].shape[0])
+    )
+    s = new_session(tiny_model, "go to the kitchen")
+    step(tiny_model, [s], [_frames(3, 1)])
+    step(tiny_model, [s], [_frames(1, 2)])
+    step(tiny_model, [s], [_frames(2, 3)])
+    hook.remove()
+    assert seen == [3, 1, 2] and len(s.history) == 6 and s.frames_seen == 6
+
+
+def test_batched_sessions_equal_one_by_one(tiny_model):
+    texts = ["walk past the blue sofa", "exit the bedroom and turn left"]
+    frames = [_frames(2, 10), _frames(1, 11)]
+    alone = []
+    for text, f in zip(texts, frames, strict=True):
+        alone.append(step(tiny_model, [new_session(tiny_model, text)], [f])[0])
+    sessions = [new_session(tiny_model, t) for t in texts]
+    together = step(tiny_model, sessions, frames)
+    for a, b in zip(alone, together, strict=True):
+        assert np.array_equal(a.bev_tokens, b.bev_tokens)
+        assert a.action_tokens == b.action_tokens
+        np.testing.assert_allclose(a.action_logprobs, b.action_logprobs, atol=1e-5)
+
+
+def test_a_failing_step_changes_no_session(tiny_model):
+    s = new_session(tiny_model, "go to the kitchen")
+    step(tiny_model, [s], [_frames(1, 4)])
+    before = copy.deepcopy(s)
+    bad = np.zeros((48, 48), np.uint8)  # no channel axis
+    with pytest.raises(ValueError, match="uint8"):
+        step(tiny_model, [s], [[bad]])
+    with pytest.raises(ValueError, match="at least one new frame"):
+        step(tiny_model, [s], [[]])
+    assert s.steps == before.steps and len(s.history) == len(before.history)
+    assert all(torch.equal(a, b) for a, b in zip(s.history, before.history, strict=True))
+
+
+def test_map_override_feeds_the_policy_given_tokens(tiny_model):
+    s = new_session(tiny_model, "go to the kitchen")
+    tokens = torch.zeros(1, tiny_model.config.bev.n_tokens, dtype=torch.long)
+    r = step(tiny_model, [s], [_frames(1, 5)], map_tokens_override=tokens)[0]
+    assert (r.bev_tokens == 0).all() and r.map_logprobs is None
+
+
+def test_history_slots_are_uniform_and_keep_first_and_last():
+    assert history_slots(3, 8) == [0, 1, 2]
+    picks = history_slots(40, 8)
+    assert len(picks) == 8 and picks[0] == 0 and picks[-1] == 39
+    assert picks == sorted(set(picks))
+
+
+def test_empty_instruction_is_refused(tiny_model):
+    with pytest.raises(ValueError, match="instruction is empty"):
+        new_session(tiny_model, "   ")
