@@ -52,7 +52,9 @@ def _choose(
     logits: torch.Tensor, sampling: SamplingConfig, generator: torch.Generator | None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One token per row of logits (B, V), and its log-probability."""
-    logp = F.log_softmax(logits / sampling.temperature, dim=-1)
+    if sampling.temperature != 1.0:
+        logits = logits / sampling.temperature
+    logp = F.log_softmax(logits, dim=-1)
     if sampling.greedy:
         token = logp.argmax(dim=-1)
     else:

@@ -114,9 +114,11 @@ class Transformer(nn.Module):
             keys = cache.key_mask[:, : start + t]
         else:
             keys = key_mask
-        # query i (absolute start + i) sees real keys at positions <= start + i
-        causal = torch.ones(t, start + t, dtype=torch.bool, device=x.device).tril(start)
-        mask = (causal[None] & keys[:, None, :])[:, None]  # (B, 1, T, T_keys)
+        if t == 1:  # a decode step: the one query sees every real key so far
+            mask = keys[:, None, None, :]  # (B, 1, 1, T_keys)
+        else:  # query i (absolute start + i) sees real keys at positions <= start + i
+            causal = torch.ones(t, start + t, dtype=torch.bool, device=x.device).tril(start)
+            mask = (causal[None] & keys[:, None, :])[:, None]  # (B, 1, T, T_keys)
         for i, block in enumerate(self.blocks):
             x = block(x, mask, cache, i)
         if cache is not None:
