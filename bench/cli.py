@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 
 def _pin_one_core() -> int:
@@ -27,19 +28,32 @@ def main(argv: list[str] | None = None) -> int:
     sim.add_argument("--runs", type=int, default=3, help="runs; medians are reported (default 3)")
     sim.add_argument("--rgb", type=int, default=128, help="RGB frame size in px (default 128)")
     sim.add_argument("--bev", type=int, default=96, help="BEV size in px (default 96)")
-    sub.add_parser("model", help="step latency of the model [not built yet: issue 3]")
+    mdl = sub.add_parser("model", help="step latency, throughput, FLOPs and token budgets")
+    mdl.add_argument("--json", action="store_true", help="print one JSON object")
+    mdl.add_argument(
+        "--checkpoint", type=Path, help="checkpoint directory (default: untrained model)"
+    )
+    mdl.add_argument("--steps", type=int, default=30, help="timed steps at batch 1 (default 30)")
+    mdl.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     sub.add_parser("serve", help="serving latency over HTTP and Zenoh [not built yet: issue 7]")
     args = parser.parse_args(argv)
-    if args.command != "sim":
-        print(f"mapdream-bench {args.command}: not built yet", file=sys.stderr)
+    if args.command == "serve":
+        print("mapdream-bench serve: not built yet (issue 7)", file=sys.stderr)
         return 2
-    if args.steps < 1 or args.runs < 1:
-        parser.error("--steps and --runs must be positive")
-    cpu = _pin_one_core()
-    from mapdream_bench.sim_bench import run_sim_bench  # after pinning: GL reads LP_NUM_THREADS
+    if args.command == "model":
+        if args.steps < 5 or args.threads < 1:
+            parser.error("--steps must be >= 5 and --threads >= 1")
+        from mapdream_bench.model_bench import run_model_bench
 
-    result = run_sim_bench(args.steps, args.runs, args.rgb, args.bev)
-    result["cpu"] = f"1 core (cpu {cpu})"
+        result = run_model_bench(args.checkpoint, args.steps, args.threads)
+    else:
+        if args.steps < 1 or args.runs < 1:
+            parser.error("--steps and --runs must be positive")
+        cpu = _pin_one_core()
+        from mapdream_bench.sim_bench import run_sim_bench  # after pinning: GL reads LP_NUM_THREADS
+
+        result = run_sim_bench(args.steps, args.runs, args.rgb, args.bev)
+        result["cpu"] = f"1 core (cpu {cpu})"
     if args.json:
         print(json.dumps(result))
     else:

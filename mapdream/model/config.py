@@ -36,7 +36,7 @@ class BEVTokenizerConfig:
     code_dim: int = 32
     channels: tuple[int, ...] = (32, 64, 96, 128)  # 4 stride-2 stages: 16x downsampling
     commitment_beta: float = 0.25
-    bottleneck_blocks: int = 2  # res blocks at the token grid, in encoder and decoder each
+    bottleneck_blocks: int = 1  # res blocks at the token grid, in encoder and decoder each
     ema_decay: float = 0.99  # codebook EMA (the codebook gets no gradient)
     restart_after: int = 100  # training steps a code may go unused before it is re-seeded
     vq_warmup_steps: int = 200  # first training steps run as a plain autoencoder

@@ -22,6 +22,7 @@ from torch import nn
 from mapdream.model.config import FrameEncoderConfig
 
 N_STAGES = 4  # stride-2 stages: the trunk downsamples 16x
+RESIDUAL_STAGES = (2, 3)  # an extra conv at 12x12 and 6x6 (96 px): depth where it is cheap
 RGB_MEAN, RGB_STD = 0.45, 0.25  # rough indoor-image statistics, to centre the input
 
 
@@ -31,18 +32,20 @@ def _groups(channels: int) -> int:
 
 
 class Stage(nn.Module):
-    """Stride-2 3x3 conv, then a residual 3x3 conv; GroupNorm + GELU after each conv."""
+    """Stride-2 3x3 conv, optionally a residual 3x3 conv; GroupNorm + GELU after each conv."""
 
-    def __init__(self, c_in: int, c_out: int) -> None:
+    def __init__(self, c_in: int, c_out: int, residual: bool) -> None:
         super().__init__()
         self.down = nn.Conv2d(c_in, c_out, 3, stride=2, padding=1, bias=False)
         self.norm1 = nn.GroupNorm(_groups(c_out), c_out)
-        self.conv = nn.Conv2d(c_out, c_out, 3, padding=1, bias=False)
-        self.norm2 = nn.GroupNorm(_groups(c_out), c_out)
+        self.conv = nn.Conv2d(c_out, c_out, 3, padding=1, bias=False) if residual else None
+        self.norm2 = nn.GroupNorm(_groups(c_out), c_out) if residual else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = F.gelu(self.norm1(self.down(x)))  # (B, C_out, H/2, W/2)
-        return x + F.gelu(self.norm2(self.conv(x)))
+        if self.conv is not None:
+            x = x + F.gelu(self.norm2(self.conv(x)))
+        return x
 
 
 class GridTokens(nn.Module):
@@ -84,7 +87,12 @@ class FrameEncoder(nn.Module):
         self.config = config
         self.d_model = d_model
         c_in = (3, *channels[:-1])
-        self.stages = nn.Sequential(*(Stage(a, b) for a, b in zip(c_in, channels, strict=True)))
+        self.stages = nn.Sequential(
+            *(
+                Stage(a, b, i in RESIDUAL_STAGES)
+                for i, (a, b) in enumerate(zip(c_in, channels, strict=True))
+            )
+        )
         self.current = GridTokens(channels[-1], config.current_grid, d_model)
         self.history = GridTokens(channels[-1], config.history_grid, d_model)
 
@@ -113,7 +121,9 @@ class FrameEncoder(nn.Module):
 
     def trunk(self, frames: torch.Tensor) -> torch.Tensor:
         """The CNN feature map of checked frames: (B, C, S/16, S/16)."""
-        x = frames.permute(0, 3, 1, 2).float()  # (B, 3, S, S), channels-last memory
+        # (B, 3, S, S); NCHW-contiguous: on CPU, GroupNorm and GELU backward in channels-last
+        # memory take twice as long
+        x = frames.permute(0, 3, 1, 2).contiguous().float()
         x = (x / 255.0 - RGB_MEAN) / RGB_STD
         return self.stages(x)
 

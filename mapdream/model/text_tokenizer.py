@@ -22,12 +22,22 @@ instruction is the part a navigating agent can best do without. Deterministic.
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import torch
-from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
+from tokenizers import (
+    Encoding,
+    Regex,
+    Tokenizer,
+    decoders,
+    models,
+    normalizers,
+    pre_tokenizers,
+    trainers,
+)
 
 # Reserved ids, fixed in every tokenizer we train (checked on load).
 PAD, BOS, EOS, CUT = "<pad>", "<bos>", "<eos>", "<cut>"
@@ -42,6 +52,7 @@ MIN_VOCAB_SIZE = len(SPECIAL_TOKENS) + N_BYTES
 _SPACE = "\u0120"  # "Ġ": how the byte-level alphabet writes a space (a word start)
 MIN_MAX_TOKENS = 5  # <bos> head <cut> tail <eos>
 TOKENIZER_FILE = "tokenizer.json"
+_SURROGATE = re.compile("[\ud800-\udfff]")
 DEFAULT_TRAIN_SCENES = 120
 DEFAULT_TRAIN_EPISODES_PER_SCENE = 4
 
@@ -84,7 +95,7 @@ class TextTokenizer:
             initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
             show_progress=False,
         )
-        tok.train_from_iterator(texts, trainer=trainer)
+        tok.train_from_iterator((_clean(t) for t in texts), trainer=trainer)
         return cls(tok)
 
     def save(self, directory: str | os.PathLike) -> Path:
@@ -142,15 +153,15 @@ class TextTokenizer:
 
     def normalize(self, text: str) -> str:
         """The text as the tokenizer sees it (NFKC, lower-case, whitespace collapsed)."""
-        return self._tok.normalizer.normalize_str(text)
+        return self._tok.normalizer.normalize_str(_clean(text))
 
     def encode(self, text: str) -> list[int]:
         """The BPE ids of text alone: no <bos>/<eos>, no truncation, never a special id."""
-        return self._tok.encode(text, add_special_tokens=False).ids
+        return self._tok.encode(_clean(text), add_special_tokens=False).ids
 
     def encode_instruction(self, text: str, max_tokens: int) -> list[int]:
         """`<bos> text <eos>` in at most max_tokens ids, head and tail kept if too long."""
-        return self._fit(self._tok.encode(text, add_special_tokens=False), max_tokens)
+        return self._fit(self._tok.encode(_clean(text), add_special_tokens=False), max_tokens)
 
     def encode_batch(
         self, texts: Sequence[str], max_tokens: int
@@ -158,7 +169,7 @@ class TextTokenizer:
         """Instructions as ids (B, max_tokens) int64, zero-padded, and mask (B, max_tokens) bool."""
         if isinstance(texts, str):
             raise ValueError("encode_batch expects a sequence of strings, got one str")
-        encodings = self._tok.encode_batch(list(texts), add_special_tokens=False)
+        encodings = self._tok.encode_batch([_clean(t) for t in texts], add_special_tokens=False)
         ids = torch.full((len(texts), max_tokens), PAD_ID, dtype=torch.long)  # (B, L)
         mask = torch.zeros((len(texts), max_tokens), dtype=torch.bool)  # (B, L)
         for b, enc in enumerate(encodings):
@@ -183,7 +194,7 @@ class TextTokenizer:
 
     # ---- truncation ----
 
-    def _fit(self, enc, max_tokens: int) -> list[int]:
+    def _fit(self, enc: Encoding, max_tokens: int) -> list[int]:
         """Wrap an Encoding's ids in <bos>/<eos>, keeping its head and tail if too long."""
         if max_tokens < MIN_MAX_TOKENS:
             raise ValueError(f"max_tokens must be >= {MIN_MAX_TOKENS}, got {max_tokens}")
@@ -195,6 +206,17 @@ class TextTokenizer:
         head_end = _word_start_at_or_before(starts, head_n)
         tail_start = _word_start_at_or_after(starts, len(ids) - tail_n)
         return [BOS_ID, *ids[:head_end], CUT_ID, *ids[tail_start:], EOS_ID]
+
+
+def _clean(text: str) -> str:
+    """text, checked to be a str, with lone surrogates (not encodable as UTF-8) as U+FFFD."""
+    if not isinstance(text, str):
+        raise ValueError(f"expected instruction text as str, got {type(text).__name__}")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        text = _SURROGATE.sub("\ufffd", text)
+    return text
 
 
 def head_tail_sizes(budget: int) -> tuple[int, int]:
@@ -226,7 +248,9 @@ def default_corpus(
 ) -> list[str]:
     """Instruction text to train on: synthetic `train` split text, then real R2R-CE val_unseen.
 
-    The zero-shot evaluation splits (val_unseen, rxr_val_unseen) are never read.
+    Our synthetic evaluation splits (val_unseen, rxr_val_unseen) are never read, so their
+    longer RxR-like wording is seen zero-shot; the real R2R-CE text (Matterport houses we do
+    not simulate) adds human phrasing. Imports the simulator lazily: it is an optional extra.
     """
     from mapdream.sim.r2r_format import ReferenceDataNotFoundError
     from mapdream.sim.splits import get_split, iter_split

@@ -130,3 +130,11 @@ def test_policy_without_map_needs_no_codes(tokenizer):
     assert out.tokens.shape == (2, cfg.chunk_actions + 1)
     with pytest.raises(ValueError, match="pass map_codes"):
         Policy(tiny_config(tokenizer.vocab_size), 32, 8).generate(random_context(cfg, 1), None)
+
+
+def test_default_modules_implement_the_backbone_interfaces(tiny_model):
+    from mapdream.model.interfaces import BEVCodec, MapGenerator, NavPolicy
+
+    assert isinstance(tiny_model.map_module, MapGenerator)
+    assert isinstance(tiny_model.policy, NavPolicy)
+    assert isinstance(tiny_model.bev_tokenizer, BEVCodec)

@@ -1,0 +1,170 @@
+"""`mapdream-bench model`: the step's latency and throughput, where the time goes, and why.
+
+Measures `mapdream.pipeline.step` (the path every caller uses) on this machine at the default
+96 px / 36-token budget, batch 1 and batch 8, with the per-stage breakdown; counts the FLOPs
+of one step (torch's FlopCounterMode) and relates them to the machine's measured fp32 matmul
+throughput; times the 144- and 576-token budgets as in the paper's token-capacity table; and
+times the design alternatives the default was chosen against (no KV cache, a d256 x 4 map
+module) so the report can say what each choice bought.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from mapdream.model.config import ModelConfig, TransformerConfig, with_bev_size
+from mapdream.model.mapdream_model import MapDreamModel, build_model
+from mapdream.model.text_tokenizer import TextTokenizer, reference_instructions
+from mapdream.pipeline import new_session, step
+
+INSTRUCTION = (
+    "Exit the bedroom and turn left. Walk down the hallway past the blue sofa and go through "
+    "the second door on the right into the kitchen. Stop next to the white fridge."
+)
+
+
+def _bench_tokenizer() -> TextTokenizer:
+    """A tokenizer for an untrained model: speed does not depend on what it learned."""
+    texts = reference_instructions() or [INSTRUCTION] * 50
+    return TextTokenizer.train(texts, vocab_size=2048)
+
+
+def load_or_build(checkpoint: Path | None, config: ModelConfig | None = None) -> MapDreamModel:
+    """The given checkpoint, or an untrained model of `config` (default: ModelConfig())."""
+    if checkpoint is not None:
+        return MapDreamModel.load(checkpoint)
+    return build_model(config or ModelConfig(), _bench_tokenizer(), seed=0).eval()
+
+
+def _frames(rng: np.random.Generator, n: int, size: int = 128) -> list[np.ndarray]:
+    return [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def time_steps(model: MapDreamModel, batch: int, steps: int, warmup: int = 9) -> dict:
+    """Latency of `steps` steps of `batch` sessions, after `warmup` steps fill the history."""
+    rng = np.random.default_rng(0)
+    sessions = [new_session(model, INSTRUCTION) for _ in range(batch)]
+    for _ in range(warmup):
+        step(model, sessions, [_frames(rng, 1) for _ in sessions])
+    totals, stages = [], {}
+    for _ in range(steps):
+        frames = [_frames(rng, 1) for _ in sessions]
+        t0 = time.perf_counter()
+        result = step(model, sessions, frames)[0]
+        totals.append((time.perf_counter() - t0) * 1e3)
+        for key, ms in result.timings_ms.items():
+            stages.setdefault(key, []).append(ms)
+    return {
+        "p50_ms": round(float(np.percentile(totals, 50)), 2),
+        "p95_ms": round(float(np.percentile(totals, 95)), 2),
+        "steps_per_s": round(batch * 1e3 / statistics.mean(totals), 2),
+        "stages_p50_ms": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
+    }
+
+
+def step_flops(model: MapDreamModel) -> int:
+    """FLOPs of one batch-1 step with a full history (matmuls, convolutions, attention)."""
+    rng = np.random.default_rng(1)
+    s = new_session(model, INSTRUCTION)
+    for _ in range(model.config.history_frames):
+        step(model, [s], [_frames(rng, 1)])
+    counter = FlopCounterMode(display=False)
+    with counter:
+        step(model, [s], [_frames(rng, 1)])
+    return int(counter.get_total_flops())
+
+
+def matmul_gflops(n: int = 512, repeats: int = 40) -> float:
+    """Measured fp32 matmul throughput of this machine at the current thread count."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(5):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+@torch.inference_mode()
+def no_cache_map_ms(model: MapDreamModel, repeats: int = 3) -> float:
+    """The map module decoding without its KV cache (the whole sequence rerun per token)."""
+    m = model.map_module
+    cfg = model.config
+    d = cfg.map_module.d_model
+    hs = cfg.history_frames * cfg.frame.history_grid**2
+    prefix = torch.randn(1, cfg.instruction_max_tokens + hs + cfg.frame.current_grid**2, d)
+    mask = torch.ones(1, prefix.shape[1], dtype=torch.bool)
+    times = []
+    for _ in range(repeats):
+        x = torch.cat([prefix, m.bos], dim=1)
+        t0 = time.perf_counter()
+        for _ in range(m.n_tokens):
+            full = torch.ones(1, x.shape[1], dtype=torch.bool)
+            full[:, : mask.shape[1]] = mask
+            logits = m.net(x, full)[:, -1] @ m.codes.weight.T
+            x = torch.cat([x, m.codes(logits.argmax(-1, keepdim=True))], dim=1)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return round(statistics.median(times), 2)
+
+
+def run_model_bench(checkpoint: Path | None, steps: int = 30, threads: int = 2) -> dict:
+    """All figures of `mapdream-bench model`, as one dict."""
+    torch.set_num_threads(threads)
+    model = load_or_build(checkpoint)
+    b1 = time_steps(model, 1, steps)
+    b8 = time_steps(model, 8, max(steps // 3, 5))
+    flops = step_flops(model)
+    peak = matmul_gflops()
+    achieved = flops / (b1["p50_ms"] / 1e3) / 1e9
+    budgets = {}
+    for size in (96, 192, 384):
+        if size == 96:
+            budgets["36"] = {
+                "bev_px": 96,
+                "p50_ms_batch1": b1["p50_ms"],
+                "map_ms": b1["stages_p50_ms"]["map_ms"],
+            }
+            continue
+        bigger = load_or_build(None, with_bev_size(model.config, size))
+        t = time_steps(bigger, 1, 5 if size == 384 else 10, warmup=2)
+        budgets[str(bigger.config.bev.n_tokens)] = {
+            "bev_px": size,
+            "p50_ms_batch1": t["p50_ms"],
+            "map_ms": t["stages_p50_ms"]["map_ms"],
+        }
+    wide = dataclasses.replace(
+        ModelConfig(), map_module=TransformerConfig(d_model=256, n_layers=4, n_heads=4, max_len=160)
+    )
+    wide_model = load_or_build(None, wide)
+    alternatives = {
+        "map_ms_default_kv_cache": b1["stages_p50_ms"]["map_ms"],
+        "map_ms_without_kv_cache": no_cache_map_ms(model),
+        "map_ms_d256_l4": time_steps(wide_model, 1, 10, warmup=2)["stages_p50_ms"]["map_ms"],
+    }
+    return {
+        "model_version": model.version,
+        "threads": threads,
+        "bev_tokens": model.config.bev.n_tokens,
+        "p50_ms_batch1": b1["p50_ms"],
+        "p95_ms_batch1": b1["p95_ms"],
+        "steps_per_s_batch1": b1["steps_per_s"],
+        "p50_ms_batch8": b8["p50_ms"],
+        "steps_per_s_batch8": b8["steps_per_s"],
+        "batch8_speedup": round(b8["steps_per_s"] / b1["steps_per_s"], 2),
+        "stages_p50_ms_batch1": b1["stages_p50_ms"],
+        "stages_p50_ms_batch8": b8["stages_p50_ms"],
+        "flops_per_step": flops,
+        "matmul_gflops": round(peak, 1),
+        "achieved_gflops_batch1": round(achieved, 2),
+        "share_of_matmul_peak_batch1": round(achieved / peak, 4),
+        "parameters": model.n_parameters(),
+        "token_budgets": budgets,
+        "alternatives": alternatives,
+    }
