@@ -62,8 +62,7 @@ class ResBlock(nn.Module):
         super().__init__()
         self.conv1 = nn.Conv2d(ch, ch, 3, padding=1)
         self.conv2 = nn.Conv2d(ch, ch, 3, padding=1)
-        nn.init.zeros_(self.conv2.weight)  # start as identity: stable without norm layers
-        nn.init.zeros_(self.conv2.bias)
+        self.conv2.zero_init = True  # start as identity: stable without norm layers
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.conv2(F.gelu(self.conv1(F.gelu(x))))
@@ -92,7 +91,12 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """(B, code_dim, S/16, S/16) -> (B, 6, S, S) logits/regressions; mirror of the encoder."""
+    """(B, code_dim, S/16, S/16) -> (B, 6, S, S): the encoder's mirror, sub-pixel last stage.
+
+    Three transposed-conv stages reach S/2; the last 2x is a pixel shuffle of 4 x 6 planes
+    predicted at S/2. Full-resolution conv layers cost most of the time on a CPU for little
+    gain: at S/2 each position still predicts its own 2x2 pixels, so 1-px walls survive.
+    """
 
     def __init__(self, cfg: BEVTokenizerConfig) -> None:
         super().__init__()
@@ -100,19 +104,18 @@ class Decoder(nn.Module):
         layers: list[nn.Module] = [nn.Conv2d(cfg.code_dim, chans[0], 3, padding=1)]
         for _ in range(cfg.bottleneck_blocks):
             layers.append(ResBlock(chans[0]))
-        outs = [*chans[1:], cfg.channels[0] // 2]  # e.g. 96, 64, 32, 16: full res stays thin
-        c_in = chans[0]
-        for i, c in enumerate(outs):
+        for i, c in enumerate(chans[1:]):
             if i == 1:  # one res block at S/8, mirroring the encoder
-                layers.append(ResBlock(c_in))
+                layers.append(ResBlock(chans[i]))
             layers.append(nn.GELU())
-            layers.append(nn.ConvTranspose2d(c_in, c, 4, stride=2, padding=1))  # doubles H, W
-            c_in = c
+            layers.append(nn.ConvTranspose2d(chans[i], c, 4, stride=2, padding=1))  # 2x H, W
+        c = chans[-1]
         layers += [
             nn.GELU(),
-            nn.Conv2d(c_in, c_in, 3, padding=1),  # one full-res conv sharpens thin walls
+            nn.Conv2d(c, c, 3, padding=1),  # (B, c, S/2, S/2)
             nn.GELU(),
-            nn.Conv2d(c_in, N_OUT, 1),
+            nn.Conv2d(c, 4 * N_OUT, 1),  # (B, 24, S/2, S/2)
+            nn.PixelShuffle(2),  # (B, 6, S, S)
         ]
         self.net = nn.Sequential(*layers)
 
@@ -124,37 +127,47 @@ class CosineVQ(nn.Module):
     """Nearest-code quantizer on the unit sphere, EMA codebook, dead-code restarts.
 
     Codes and encoder outputs are l2-normalized, so assignment is by cosine similarity and
-    no code can win by norm alone (a common cause of codebook collapse). The codebook is an
-    EMA of the (normalized) vectors assigned to each code (spherical k-means), not trained by
-    gradient; codes unused for `restart_after` training steps are re-seeded from random
-    encoder outputs of the current batch, so the whole codebook stays in use.
+    no code can win by norm alone. The codebook is an EMA of the (normalized) vectors assigned
+    to each code (spherical k-means), not trained by gradient. Two guards against collapse:
+    for the first `vq_warmup_steps` training steps the quantizer is bypassed (a plain
+    autoencoder spreads the encoder outputs; quantizing from step 0 pulls them all onto one
+    code), then the codebook is seeded from that batch; and codes unused for `restart_after`
+    steps are re-seeded from the batch vectors worst served by their current code.
     """
 
     def __init__(self, cfg: BEVTokenizerConfig) -> None:
         super().__init__()
         self.decay = cfg.ema_decay
         self.restart_after = cfg.restart_after
+        self.warmup = cfg.vq_warmup_steps
         k, d = cfg.codebook_size, cfg.code_dim
         self.register_buffer("codebook", F.normalize(torch.randn(k, d), dim=1))  # (K, D)
         self.register_buffer("embed_sum", self.codebook.clone())  # (K, D) EMA of sums
         self.register_buffer("idle_steps", torch.zeros(k, dtype=torch.long))  # (K,)
+        self.register_buffer("steps", torch.tensor(0))  # training steps seen
         self.register_buffer("initialized", torch.tensor(False))
 
     def nearest(self, z: torch.Tensor) -> torch.Tensor:
         """Unit vectors (N, D) -> code indices (N,)."""
         return (z @ self.codebook.t()).argmax(dim=1)
 
+    def _sample_far(self, z: torch.Tensor, n: int) -> torch.Tensor:
+        """n vectors from z (N, D), drawn in proportion to their distance to the codebook."""
+        err = 1 - (z @ self.codebook.t()).amax(dim=1)  # (N,) cosine distance to nearest code
+        w = err.clamp(min=0) + 1e-6
+        pick = torch.multinomial(w, n, replacement=n > z.shape[0])
+        return F.normalize(z[pick] + 1e-3 * torch.randn_like(z[pick]), dim=1)  # (n, D)
+
     @torch.no_grad()
-    def _update(self, z: torch.Tensor, idx: torch.Tensor) -> None:
-        """EMA step and dead-code restart from a training batch z (N, D), idx (N,)."""
+    def _update(self, z: torch.Tensor) -> None:
+        """EMA step and dead-code restart from a training batch of unit vectors z (N, D)."""
         k = self.codebook.shape[0]
         if not bool(self.initialized):
-            # seed the codebook with the first batch's vectors (k-means++-lite)
             pick = torch.randint(0, z.shape[0], (k,), device=z.device)
             self.codebook.copy_(F.normalize(z[pick] + 1e-3 * torch.randn_like(z[pick]), dim=1))
             self.embed_sum.copy_(self.codebook)
             self.initialized.fill_(True)
-            idx = self.nearest(z)
+        idx = self.nearest(z)  # (N,)
         sums = torch.zeros_like(self.embed_sum).index_add_(0, idx, z)  # (K, D)
         used = torch.bincount(idx, minlength=k) > 0  # (K,)
         self.embed_sum[used] = self.decay * self.embed_sum[used] + (1 - self.decay) * sums[used]
@@ -163,8 +176,7 @@ class CosineVQ(nn.Module):
         dead = self.idle_steps >= self.restart_after
         n_dead = int(dead.sum())
         if n_dead:
-            pick = torch.randint(0, z.shape[0], (n_dead,), device=z.device)
-            fresh = F.normalize(z[pick] + 1e-2 * torch.randn_like(z[pick]), dim=1)
+            fresh = self._sample_far(z, n_dead)
             self.codebook[dead] = fresh
             self.embed_sum[dead] = fresh
             self.idle_steps[dead] = 0
@@ -174,20 +186,40 @@ class CosineVQ(nn.Module):
         b, d, g, _ = z.shape
         flat = F.normalize(z.permute(0, 2, 3, 1).reshape(-1, d), dim=1)  # (B*g*g, D)
         if self.training:
-            self._update(flat.detach(), self.nearest(flat.detach()))
+            self.steps += 1
+            if self.steps <= self.warmup:  # autoencoder warm-up: no quantization yet
+                idx = self.nearest(flat.detach())
+                return (
+                    flat.reshape(b, g, g, d).permute(0, 3, 1, 2),
+                    idx.reshape(b, -1),
+                    flat.new_zeros(()),
+                )
+            self._update(flat.detach())
         idx = self.nearest(flat.detach())  # (B*g*g,)
         q = self.codebook[idx]  # (B*g*g, D)
-        commit = F.mse_loss(flat, q) * d  # per-vector squared distance, pulls z toward codes
+        commit = F.mse_loss(flat, q) * d  # mean squared distance to the code: z stays near it
         q_st = flat + (q - flat).detach()  # straight-through: decoder grads reach the encoder
         z_q = q_st.reshape(b, g, g, d).permute(0, 3, 1, 2)
         return z_q, idx.reshape(b, g * g), commit
 
 
+def _init_weights(module: nn.Module) -> None:
+    """He init, zero biases: PyTorch's default shrinks the signal layer by layer until the
+    biases dominate and every encoder output points the same way (one code for all)."""
+    if isinstance(module, nn.Conv2d | nn.ConvTranspose2d):
+        if getattr(module, "zero_init", False):
+            nn.init.zeros_(module.weight)
+        else:
+            nn.init.kaiming_normal_(module.weight, nonlinearity="relu")
+        nn.init.zeros_(module.bias)
+
+
 class BEVTokenizer(nn.Module):
     """VQ autoencoder over the 3-channel BEV image; `encode`/`decode` are the token interface."""
 
-    def __init__(self, config: BEVTokenizerConfig = BEVTokenizerConfig()) -> None:
+    def __init__(self, config: BEVTokenizerConfig | None = None) -> None:
         super().__init__()
+        config = BEVTokenizerConfig() if config is None else config
         if len(config.channels) != 4:
             raise ValueError(
                 f"BEVTokenizerConfig.channels must have 4 stride-2 stages (16x), "
@@ -201,6 +233,7 @@ class BEVTokenizer(nn.Module):
         self.encoder = Encoder(config)
         self.quantizer = CosineVQ(config)
         self.decoder = Decoder(config)
+        self.apply(_init_weights)
 
     @property
     def n_tokens(self) -> int:

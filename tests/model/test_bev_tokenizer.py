@@ -54,7 +54,8 @@ def real_maps() -> torch.Tensor:
     episode, gt = next(iter_split(get_split("train", n_scenes=1, episodes_per_scene=1)))
     maps = episode_bev_maps(episode, gt, BEVSpec(size_px=96), every=4)
     assert maps.dtype == np.uint8 and maps.shape[1:] == (96, 96, 3) and len(maps) >= 4
-    return torch.from_numpy(maps[:6].copy())
+    pick = np.linspace(0, len(maps) - 1, 4).astype(int)  # spread along the path
+    return torch.from_numpy(maps[pick])
 
 
 @pytest.mark.parametrize(("size", "n_tokens"), [(96, 36), (192, 144), (384, 576)])
@@ -108,19 +109,19 @@ def test_eval_does_not_move_the_codebook():
 
 def test_tiny_tokenizer_overfits_a_handful_of_maps(real_maps):
     model = tiny().train()
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
     losses = []
-    for _ in range(40):
+    for _ in range(80):
         loss, parts = model.loss(real_maps)
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(loss.item())
     assert set(parts) >= {"occupancy", "distance", "traversable", "landmark_bce", "commit"}
-    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3])
+    assert np.mean(losses[-5:]) < 0.4 * np.mean(losses[:3])
     model.eval()
     m = reconstruction_metrics(model.decode(model.encode(real_maps)), real_maps)
-    assert m["occupancy_accuracy"] > 0.8
+    assert m["occupancy_accuracy"] > 0.85 and m["distance_mae"] < 30
 
 
 def test_metrics_perfect():
