@@ -139,7 +139,8 @@ def read_manifest(directory: str | os.PathLike) -> Manifest:
         ) from None
     if manifest.format_version != FORMAT_VERSION:
         raise CheckpointError(
-            f"checkpoint {d} has format_version {manifest.format_version}; this MapDream reads {FORMAT_VERSION}"
+            f"checkpoint {d} has format_version {manifest.format_version}; "
+            f"this MapDream reads {FORMAT_VERSION}"
         )
     for name, entry in manifest.files.items():
         p = d / name
@@ -150,7 +151,8 @@ def read_manifest(directory: str | os.PathLike) -> Manifest:
         size = p.stat().st_size
         if size != entry["bytes"]:
             raise CheckpointError(
-                f"checkpoint {d}: {name} has {size} bytes, the manifest says {entry['bytes']} (truncated copy?)"
+                f"checkpoint {d}: {name} has {size} bytes, the manifest says "
+                f"{entry['bytes']} (truncated copy?)"
             )
         if sha256_of(p) != entry["sha256"]:
             raise CheckpointError(

@@ -120,4 +120,3 @@ class ShortestPathExpert:
                 locations.append(pose.position3())
         forward = sum(1 for a in actions if a == Action.MOVE_FORWARD)
         return EpisodeGT(locations, actions, forward), poses
-
