@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from mapdream.model.bev_data import collect_bev_maps
 from mapdream.model.bev_tokenizer import BEVTokenizer, codebook_usage, reconstruction_metrics
 from mapdream.model.config import BEVTokenizerConfig
+from mapdream.sim.bev_maps import collect_bev_maps
 
 METRIC_KEYS = (
     "occupancy_accuracy",

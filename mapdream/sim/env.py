@@ -37,13 +37,17 @@ class MiniWorldSimulator:
     def _load(self, scene_id: str) -> None:
         if scene_id == self._scene_id:
             return
-        from mapdream.sim.render import MiniWorldRenderer  # GL only when frames are wanted
-
         scene = load_scene(scene_id)
         if self._renderer is not None:
             self._renderer.close()
+            self._renderer = None
         self.scene = scene
         self.grid = NavGrid.from_scene(scene)
+        self._scene_id = scene_id
+        if not self.config.rgb:
+            return
+        from mapdream.sim.render import MiniWorldRenderer  # GL only when frames are wanted
+
         size = self.config.rgb_size_px
         self._renderer = MiniWorldRenderer(
             scene,
@@ -53,7 +57,6 @@ class MiniWorldSimulator:
             camera_height_m=self.config.camera_height_m,
             depth=self.config.depth,
         )
-        self._scene_id = scene_id
 
     def reset(self, episode: Episode) -> Observations:
         """Load the episode's scene (cached) and put the agent at its start."""
@@ -98,6 +101,8 @@ class MiniWorldSimulator:
         return self._observe(collided)
 
     def _observe(self, collided: bool) -> Observations:
+        if self._renderer is None:
+            return Observations(None, None, self._pose, self._steps, collided, self.episode_over)
         view = self._renderer.render(self._pose.x, self._pose.z, self._pose.heading_rad)
         return Observations(
             view.rgb, view.depth_m, self._pose, self._steps, collided, self.episode_over

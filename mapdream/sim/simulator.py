@@ -28,6 +28,7 @@ class SimConfig:
     hfov_deg: float = 90.0
     camera_height_m: float = 1.25
     depth: bool = False
+    rgb: bool = True  # False: no renderer (poses, BEV and metrics only)
     max_steps: int = 500
     allow_sliding: bool = True
 
@@ -42,7 +43,7 @@ class SimConfig:
 class Observations:
     """What the agent senses after reset or a step, plus its pose."""
 
-    rgb: np.ndarray  # (H, W, 3) uint8
+    rgb: np.ndarray | None  # (H, W, 3) uint8; None when SimConfig.rgb is False
     depth_m: np.ndarray | None  # (H, W) float32 metres, when SimConfig.depth
     pose: Pose
     step_index: int

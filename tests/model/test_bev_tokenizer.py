@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from mapdream.model.bev_data import episode_bev_maps
 from mapdream.model.bev_tokenizer import BEVTokenizer, codebook_usage, reconstruction_metrics
 from mapdream.model.config import BEVTokenizerConfig
 from mapdream.sim.bev import BEVSpec
+from mapdream.sim.bev_maps import episode_bev_maps
 from mapdream.sim.splits import get_split, iter_split
 
 
