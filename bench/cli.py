@@ -1,4 +1,8 @@
-"""`mapdream-bench`: print benchmark figures as JSON (sim now; model and serve later)."""
+"""`mapdream-bench`: benchmark scripts that print their figures (JSON with --json).
+
+sim: simulator steps/s and BEV maps/s on one core; model: the step's latency, throughput,
+FLOPs and token budgets; serve (issue 7): latency over HTTP and Zenoh.
+"""
 
 from __future__ import annotations
 
