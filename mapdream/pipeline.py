@@ -64,20 +64,34 @@ def history_slots(n_previous: int, n_slots: int) -> list[int]:
     return np.linspace(0, n_previous - 1, n_slots).round().astype(int).tolist()
 
 
+def pack_history(
+    histories: list[list[torch.Tensor]],
+    n_slots: int,
+    tokens_per_frame: int,
+    dim: int,
+    device: torch.device | str = "cpu",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per row, previous frames' tokens (each (Gh^2, C)) -> O_t slots (B, Hs, C) and mask.
+
+    The one layout of O_t: the step and the trainers both build contexts with it.
+    """
+    shape = (len(histories), n_slots * tokens_per_frame)
+    history = torch.zeros(*shape, dim, device=device)
+    history_mask = torch.zeros(shape, dtype=torch.bool, device=device)
+    for i, past in enumerate(histories):
+        for slot, j in enumerate(history_slots(len(past), n_slots)):
+            history[i, slot * tokens_per_frame : (slot + 1) * tokens_per_frame] = past[j]
+            history_mask[i, slot * tokens_per_frame : (slot + 1) * tokens_per_frame] = True
+    return history, history_mask
+
+
 def _context(
     model: MapDreamModel, sessions: list[SessionState], currents: list, histories: list
 ) -> StepContext:
     cfg = model.config
-    h_tokens = cfg.frame.history_grid**2
-    d = cfg.map_module.d_model
-    b = len(sessions)
-    history = torch.zeros(b, cfg.history_frames * h_tokens, d)
-    history_mask = torch.zeros(b, cfg.history_frames * h_tokens, dtype=torch.bool)
-    for i, past in enumerate(histories):
-        picks = history_slots(len(past), cfg.history_frames)
-        for slot, j in enumerate(picks):
-            history[i, slot * h_tokens : (slot + 1) * h_tokens] = past[j]
-            history_mask[i, slot * h_tokens : (slot + 1) * h_tokens] = True
+    history, history_mask = pack_history(
+        histories, cfg.history_frames, cfg.frame.history_grid**2, cfg.map_module.d_model
+    )
     return StepContext(
         torch.stack([s.instr_ids for s in sessions]),
         torch.stack([s.instr_mask for s in sessions]),

@@ -7,11 +7,9 @@ import sys
 from pathlib import Path
 
 from mapdream.sim.splits import SPLITS
+from mapdream_trainer import collect, evaluate, spt
 
 _NOT_YET = {
-    "collect": "collect step-level oracle and DAgger samples (issue 4)",
-    "spt": "stage 1: supervised pre-training of map module and policy (issue 4)",
-    "eval": "closed-loop evaluation on a split (issue 4)",
     "rft": "stage 2: GRPO joint fine-tuning (issue 6)",
     "push": "announce a checkpoint to running servers (issue 6)",
 }
@@ -34,14 +32,15 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--scenes", type=int, help="use only the first N houses of the split")
         p.add_argument("--episodes-per-scene", type=int, help="episodes drawn in each house")
 
-    ep = data_sub.add_parser(
-        "episodes", help="write SPLIT.json.gz and SPLIT_gt.json.gz (R2R-CE format) to --out"
-    )
+    text = "write SPLIT.json.gz and SPLIT_gt.json.gz (R2R-CE format, docs/episode-format.md)"
+    ep = data_sub.add_parser("episodes", help=text, description=text)
     split_args(ep)
     ep.add_argument("--out", type=Path, required=True, help="output directory")
-    st = data_sub.add_parser(
-        "stats", help="compare a split's statistics with the real R2R-CE val_unseen file"
+    text = (
+        "compare a split's statistics (geodesic, ground-truth steps, instruction words, "
+        "action mix) with the real R2R-CE val_unseen file"
     )
+    st = data_sub.add_parser("stats", help=text, description=text)
     split_args(st)
     st.add_argument(
         "--data-dir", type=Path, help="read the split from here if written (else generate it)"
@@ -61,6 +60,33 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", type=Path, required=True, help="output directory")
     rd.add_argument("--data-dir", type=Path, help="read the split from here if written")
     rd.add_argument("--size", type=int, default=224, help="frame size in pixels (default 224)")
+    collect.add_arguments(
+        sub.add_parser(
+            "collect",
+            help="collect step-level oracle and DAgger samples (shards + manifest) for training",
+            description="Roll out a split's episodes (oracle replays and DAgger rollouts), label "
+            "every state with the expert's next 3 actions, and write frames, GT BEV maps and "
+            "labels as shards that StepSampleDataset streams. Rerunning resumes.",
+        )
+    )
+    spt.add_arguments(
+        sub.add_parser(
+            "spt",
+            help="stage 1: supervised pre-training of BEV tokenizer, map module and policy",
+            description="Train the BEV tokenizer, then frame encoder + map module (L_Map), then "
+            "the policy (L_Action) on cached generated maps; resumable, torchrun/DDP-ready. "
+            "Writes --out/checkpoint, --out/metrics.jsonl and --out/plots.",
+        )
+    )
+    evaluate.add_arguments(
+        sub.add_parser(
+            "eval",
+            help="closed-loop evaluation on a split: episodes.jsonl, summary.json, pictures",
+            description="Run an agent (a checkpoint through the pipeline's step, the random "
+            "agent or the shortest-path expert) closed-loop on a split's episodes and write "
+            "--out/episodes.jsonl and --out/summary.json (docs/evaluation-format.md).",
+        )
+    )
     for name, text in _NOT_YET.items():
         sub.add_parser(name, help=f"{text} [not built yet]")
     return parser
@@ -75,6 +101,12 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.command == "collect":
+        return collect.run_cli(args)
+    if args.command == "spt":
+        return spt.run_cli(args)
+    if args.command == "eval":
+        return evaluate.run_cli(args)
     from mapdream_trainer import data
 
     spec = data.resolve_split(args.split, args.scenes, args.episodes_per_scene)

@@ -7,7 +7,8 @@ rollouts keeps every frame once, and the history O_t of sample t is chosen at re
 `pipeline.history_slots`, the function the served model uses. Shards are safetensors files
 (no pickle) holding per-frame PNGs (lossless, ~3x on frames and ~6x on BEV maps, decodable
 one frame at a time) concatenated with offsets, plus the rollouts' JSON in the header.
-This module needs no GL, so DataLoader workers stay light. See docs/samples-format.md.
+Shards are memory-mapped, so random access reads only the PNGs a sample needs. This module
+needs no GL, so DataLoader workers stay light. See docs/samples-format.md.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import cv2
 import numpy as np
 import torch
 from safetensors import safe_open
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import save_file
 from torch.utils.data import IterableDataset, get_worker_info
 
 from mapdream.pipeline import history_slots
@@ -64,8 +65,7 @@ class ShardWriter:
 
     def __init__(self, png_level: int = 1) -> None:
         self.png_level = png_level
-        self._frames: list[bytes] = []
-        self._bev: list[bytes] = []
+        self._png: dict[str, list[bytes]] = {"frames": [], "bev": []}
         self._arrays: dict[str, list[np.ndarray]] = {"labels": [], "actions": [], "poses": []}
         self.metas: list[dict] = []
 
@@ -77,8 +77,8 @@ class ShardWriter:
             raise ValueError(f"a rollout needs n >= 1 states in every array, got {shapes}, {n}")
         if rollout.meta.get("kind") not in KINDS:
             raise ValueError(f"rollout kind must be one of {KINDS}, got {rollout.meta.get('kind')}")
-        self._frames += _encode(rollout.frames, self.png_level)
-        self._bev += _encode(rollout.bev, self.png_level)
+        self._png["frames"] += _encode(rollout.frames, self.png_level)
+        self._png["bev"] += _encode(rollout.bev, self.png_level)
         self._arrays["labels"].append(rollout.labels.astype(np.int8))
         self._arrays["actions"].append(rollout.actions.astype(np.int8))
         self._arrays["poses"].append(rollout.poses.astype(np.float32))
@@ -94,7 +94,7 @@ class ShardWriter:
             "rollout_offsets": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
             **{k: np.concatenate(v) for k, v in self._arrays.items()},
         }
-        for name, blobs in (("frames", self._frames), ("bev", self._bev)):
+        for name, blobs in self._png.items():
             lengths = [len(b) for b in blobs]
             tensors[f"{name}_png"] = np.frombuffer(b"".join(blobs), np.uint8)
             tensors[f"{name}_offsets"] = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -105,17 +105,34 @@ class ShardWriter:
 
 
 class Shard:
-    """One shard file in memory (still PNG-compressed); decodes states on demand."""
+    """One shard file, memory-mapped: small arrays loaded, PNGs read and decoded on demand."""
 
-    def __init__(self, path: str | os.PathLike) -> None:
-        with safe_open(str(path), framework="numpy") as f:
-            header = f.metadata() or {}
+    _SMALL = ("rollout_offsets", "frames_offsets", "bev_offsets", "labels", "actions", "poses")
+
+    def __init__(self, path: str | os.PathLike, first_rollout: int = 0) -> None:
+        self.path, self.first_rollout = Path(path), first_rollout
+        f = self._file()
+        header = f.metadata() or {}
         if header.get("format") != FORMAT:
             raise ValueError(f"{path}: not a {FORMAT} shard (format {header.get('format')!r})")
-        self.path = Path(path)
         self.rollouts: list[dict] = json.loads(header["rollouts"])
-        self._t = load_file(str(path))
+        self._t = {k: f.get_tensor(k) for k in self._SMALL}
         self.offsets = self._t["rollout_offsets"]
+
+    def _file(self):
+        """The open safetensors file (reopened after a pickle, e.g. in a spawned worker)."""
+        if getattr(self, "_f", None) is None:
+            self._f = safe_open(str(self.path), framework="numpy")
+            self._png = {k: self._f.get_slice(f"{k}_png") for k in ("frames", "bev")}
+        return self._f
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in ("_f", "_png")}
+
+    def _image(self, name: str, r: int, t: int) -> np.ndarray:
+        self._file()
+        i, off = self._row(r, t), self._t[f"{name}_offsets"]
+        return _decode(self._png[name][int(off[i]) : int(off[i + 1])])
 
     def __len__(self) -> int:
         """Number of samples (states) in the shard."""
@@ -129,13 +146,11 @@ class Shard:
 
     def frame(self, r: int, t: int) -> np.ndarray:
         """RGB frame (S, S, 3) uint8 of rollout r at state t."""
-        i, off = self._row(r, t), self._t["frames_offsets"]
-        return _decode(self._t["frames_png"][off[i] : off[i + 1]])
+        return self._image("frames", r, t)
 
     def bev(self, r: int, t: int) -> np.ndarray:
         """GT BEV map (B, B, 3) uint8 of rollout r at state t."""
-        i, off = self._row(r, t), self._t["bev_offsets"]
-        return _decode(self._t["bev_png"][off[i] : off[i + 1]])
+        return self._image("bev", r, t)
 
     def rollout(self, r: int) -> Rollout:
         """Every state of rollout r, decoded."""
@@ -170,6 +185,7 @@ class Shard:
             "action": torch.tensor(int(self._t["actions"][i])),
             "pose": torch.from_numpy(self._t["poses"][i].copy()),
             "t": torch.tensor(t),
+            "rollout": torch.tensor(self.first_rollout + r),
             "episode_id": torch.tensor(int(meta["episode_id"])),
             "instruction": meta["instruction"],
             "kind": meta["kind"],
@@ -201,7 +217,7 @@ class SampleShards:
         self.sample_counts = np.array([s["samples"] for s in self.shards], np.int64)
         self._rollout_starts = np.concatenate([[0], np.cumsum(self.rollout_counts)])
         self._sample_starts = np.concatenate([[0], np.cumsum(self.sample_counts)])
-        self._cache: tuple[int, Shard] | None = None
+        self._open: dict[int, Shard] = {}
 
     def __len__(self) -> int:
         """Number of samples."""
@@ -212,10 +228,11 @@ class SampleShards:
         return int(self._rollout_starts[-1])
 
     def shard(self, k: int) -> Shard:
-        """The k-th shard (in manifest order), loaded (the last one is kept)."""
-        if self._cache is None or self._cache[0] != k:
-            self._cache = (k, Shard(self.directory / self.shards[k]["file"]))
-        return self._cache[1]
+        """The k-th shard (in manifest order), opened once (memory-mapped, so cheap to keep)."""
+        if k not in self._open:
+            path = self.directory / self.shards[k]["file"]
+            self._open[k] = Shard(path, int(self._rollout_starts[k]))
+        return self._open[k]
 
     def _locate_rollout(self, rollout: int) -> tuple[int, int]:
         if not 0 <= rollout < self.n_rollouts:

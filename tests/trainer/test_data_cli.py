@@ -68,5 +68,5 @@ def test_bad_arguments_fail_clearly(written, tmp_path):
 
 
 def test_commands_not_built_yet_say_so(capsys):
-    assert main(["spt"]) == 2
+    assert main(["rft"]) == 2
     assert "not built yet" in capsys.readouterr().err

@@ -1,0 +1,233 @@
+"""`mapdream-trainer collect` and the sample format, on a tiny collection (2 houses)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import load_file
+from torch.utils.data import DataLoader
+
+from mapdream.data.samples import MANIFEST, SampleShards, Shard, StepSampleDataset
+from mapdream.pipeline import history_slots
+from mapdream.sim.bev_maps import episode_bev_maps
+from mapdream.sim.episode import Action
+from mapdream.sim.expert import ShortestPathExpert
+from mapdream.sim.house import load_scene
+from mapdream.sim.motion import Pose, apply_action
+from mapdream.sim.navgrid import NavGrid
+from mapdream.sim.r2r_format import read_split
+from mapdream.sim.scene import quaternion_to_heading
+from mapdream_trainer.cli import main
+from mapdream_trainer.collect import CollectConfig, collect
+
+# 2 houses x 2 episodes, one DAgger rollout per episode: 8 rollouts in shards of 3, 3, 2
+ARGS = ["--smoke", "--episodes-per-scene", "2", "--dagger-fraction", "0.5", "--shard-size", "3"]
+CONFIG = CollectConfig(n_scenes=2, episodes_per_scene=2, dagger_fraction=0.5, shard_size=3)
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    out = tmp_path_factory.mktemp("samples")
+    assert main(["collect", *ARGS, "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def shards(collected):
+    return SampleShards(collected)
+
+
+@pytest.fixture(scope="module")
+def episodes(collected):
+    episodes, gt, _ = read_split(collected / "episodes", "train")
+    return {e.episode_id: (e, gt[e.episode_id]) for e in episodes}
+
+
+def _rollouts(shards, kind):
+    return [shards.rollout(i) for i in range(shards.n_rollouts) if _meta(shards, i)["kind"] == kind]
+
+
+def _meta(shards, i):
+    k, r = shards._locate_rollout(i)
+    return shards.shard(k).rollouts[r]
+
+
+def _same_shard(a, b) -> bool:
+    """Equal tensors and rollouts (safetensors may order its header's keys differently)."""
+    if Shard(a).rollouts != Shard(b).rollouts:
+        return False
+    ta, tb = load_file(str(a)), load_file(str(b))
+    return ta.keys() == tb.keys() and all(np.array_equal(ta[k], tb[k]) for k in ta)
+
+
+def _start(episode):
+    x, _, z = episode.start_position
+    return Pose(float(x), float(z), quaternion_to_heading(episode.start_rotation))
+
+
+def test_smoke_collection_writes_consistent_shards_and_manifest(collected, shards):
+    m = json.loads((collected / MANIFEST).read_text())
+    assert m["complete"] and m["config"] == {**m["config"], **{"n_scenes": 2, "seed": 0}}
+    assert [s["rollouts"] for s in m["shards"]] == [3, 3, 2]
+    c = m["counts"]
+    assert c["rollouts"] == shards.n_rollouts == 8 and c["oracle_rollouts"] == 4
+    assert c["samples"] == len(shards) == c["oracle_samples"] + c["dagger_samples"]
+    for entry in m["shards"]:
+        shard = Shard(collected / entry["file"])
+        assert len(shard) == entry["samples"] and len(shard.rollouts) == entry["rollouts"]
+        kinds = Counter(r["kind"] for r in shard.rollouts)
+        assert kinds["dagger"] == entry["dagger_rollouts"]
+    assert not list(collected.glob(".*tmp*"))
+    r = shards.rollout(0)
+    assert r.frames.shape[1:] == (96, 96, 3) and r.bev.shape[1:] == (96, 96, 3)
+    assert r.frames.dtype == np.uint8 and r.labels.shape[1] == 3
+
+
+def test_oracle_rollouts_replay_gt_and_are_labelled_with_its_next_3_actions(shards, episodes):
+    oracle = _rollouts(shards, "oracle")
+    assert len(oracle) == 4
+    for r in oracle:
+        episode, gt = episodes[r.meta["episode_id"]]
+        assert r.actions.tolist() == gt.actions and r.meta["ended"] == "stop"
+        padded = [*gt.actions, 0, 0, 0]
+        assert r.labels.tolist() == [padded[t : t + 3] for t in range(len(gt.actions))]
+        # the GT BEV maps equal the ones replayed without rendering (PNG is lossless)
+        np.testing.assert_array_equal(r.bev, episode_bev_maps(episode, gt))
+
+
+def test_dagger_rollouts_leave_the_path_and_are_labelled_by_the_expert(shards, episodes):
+    dagger = _rollouts(shards, "dagger")
+    assert len(dagger) == 4
+    max_offsets = []
+    for r in dagger:
+        episode, gt = episodes[r.meta["episode_id"]]
+        grid = NavGrid.from_scene(load_scene(episode.scene_id))
+        gx, _, gz = episode.goal_position
+        expert = ShortestPathExpert.toward(grid, gx, gz)
+        poses, pose = [], _start(episode)
+        for a in r.actions:  # replay in float64: the exact poses the labels were made at
+            poses.append(pose)
+            pose, _ = apply_action(grid, pose, Action(int(a)))
+        stored = np.array([(p.x, p.z, p.heading_rad) for p in poses], np.float32)
+        np.testing.assert_allclose(r.poses, stored, atol=1e-5)
+        assert [int(expert.action(p)) for p in poses] == r.labels[:, 0].tolist()
+        for t in range(0, len(poses), 7):  # the whole chunk: the expert rolled 3 steps on
+            p, chunk = poses[t], []
+            for _ in range(3):
+                chunk.append(int(expert.action(p)) if not chunk or chunk[-1] else 0)
+                p, _ = apply_action(grid, p, Action(chunk[-1]))
+            assert r.labels[t].tolist() == chunk
+        assert r.actions[-1] == 0 and r.labels[-1].tolist() == [0, 0, 0]
+        assert (r.actions[:-1] != 0).all()  # STOP only where the expert says so
+        path, p = [], _start(episode)
+        for a in gt.actions:
+            path.append((p.x, p.z))
+            p, _ = apply_action(grid, p, Action(a))
+        path = np.array(path)
+        off = [np.hypot(*(path - (q.x, q.z)).T).min() for q in poses]
+        max_offsets.append(max(off))
+        assert len(r.actions) != len(gt.actions) or r.actions.tolist() != gt.actions
+    assert max(max_offsets) > 0.5, max_offsets
+
+
+def test_history_indices_are_the_pipelines(shards):
+    r = shards.rollout(0)
+    n = len(r.actions)
+    for t in sorted({0, 1, 5, 8, 9, n // 2, n - 1}):
+        s = shards.sample(0, t)
+        slots = history_slots(t, 8)
+        assert s["history_index"][: len(slots)].tolist() == slots
+        assert s["history_mask"].tolist() == [True] * len(slots) + [False] * (8 - len(slots))
+        np.testing.assert_array_equal(s["frame"].numpy(), r.frames[t])
+        np.testing.assert_array_equal(s["history"][: len(slots)].numpy(), r.frames[slots])
+        assert not s["history"][len(slots) :].any()
+        np.testing.assert_array_equal(s["bev"].numpy(), r.bev[t])
+        assert s["labels"].dtype == torch.long and s["labels"].tolist() == r.labels[t].tolist()
+    assert shards[n]["rollout"].item() == 1 and shards[n]["t"].item() == 0
+
+
+def _keys(loader):
+    return [(int(r), int(t)) for b in loader for r, t in zip(b["rollout"], b["t"], strict=True)]
+
+
+def test_dataset_with_two_workers_yields_every_sample_once_per_epoch(collected, shards):
+    every = {(r, t) for r in range(shards.n_rollouts) for t in range(_meta(shards, r)["n_states"])}
+    ds = StepSampleDataset(collected, buffer_size=64, seed=3)
+    loader = DataLoader(ds, batch_size=32, num_workers=2)
+    first = _keys(loader)
+    assert len(first) == len(every) == len(ds) and set(first) == every
+    assert first != sorted(first)  # shuffled
+    batch = next(iter(DataLoader(ds, batch_size=4)))
+    assert batch["history"].shape == (4, 8, 96, 96, 3) and batch["history_mask"].shape == (4, 8)
+    assert batch["bev"].dtype == torch.uint8 and isinstance(batch["instruction"][0], str)
+    assert set(batch["kind"]) <= {"oracle", "dagger"}
+    # the order depends on the seed and the epoch only (fewer history frames: faster)
+    light = StepSampleDataset(collected, history_frames=1, buffer_size=64, seed=3)
+    loader = DataLoader(light, batch_size=32, num_workers=2)
+    assert _keys(loader) == first
+    light.set_epoch(1)
+    second = _keys(loader)
+    assert second != first and set(second) == every
+    ranks = [StepSampleDataset(collected, 1, seed=3, rank=k, world_size=2) for k in (0, 1)]
+    got = [_keys(DataLoader(d, batch_size=16, num_workers=2)) for d in ranks]
+    assert not set(got[0]) & set(got[1]) and set(got[0]) | set(got[1]) == every
+    assert [len(k) for k in got] == [len(d) for d in ranks]
+
+
+def test_rerun_resumes_and_skips_finished_shards(collected, tmp_path):
+    out = tmp_path / "samples"
+    shutil.copytree(collected, out)
+    manifest = (out / MANIFEST).read_bytes()
+    times = {p.name: p.stat().st_mtime_ns for p in out.glob("shard-*")}
+    assert collect(CONFIG, out, workers=1, progress=False)["complete"]
+    assert (out / MANIFEST).read_bytes() == manifest
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("shard-*")} == times
+    # a crash in shard 1: its file was never renamed into place nor listed
+    m = json.loads(manifest)
+    m["shards"], m["complete"] = [s for s in m["shards"] if s["index"] != 1], False
+    (out / MANIFEST).write_text(json.dumps(m))
+    (out / "shard-00001.safetensors").unlink()
+    (out / ".shard-00001.safetensors.tmp.123").write_bytes(b"partial")
+    assert len(SampleShards(out)) < len(SampleShards(collected))  # only listed shards count
+    m = collect(CONFIG, out, workers=1, progress=False)
+    assert m["complete"] and [s["index"] for s in m["shards"]] == [0, 1, 2]
+    assert _same_shard(out / "shard-00001.safetensors", collected / "shard-00001.safetensors")
+    assert (out / "shard-00000.safetensors").stat().st_mtime_ns == times["shard-00000.safetensors"]
+    assert not list(out.glob(".*tmp*"))
+
+
+def test_conflicting_or_bad_runs_are_refused(collected, tmp_path, capsys):
+    out = tmp_path / "samples"
+    shutil.copytree(collected, out)
+    with pytest.raises(SystemExit, match=r"seed 0 -> 1.*delete"):
+        main(["collect", *ARGS, "--seed", "1", "--out", str(out), "--workers", "1"])
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("x")
+    with pytest.raises(SystemExit, match="not empty"):
+        collect(CONFIG, tmp_path / "other", workers=1, progress=False)
+    with pytest.raises(SystemExit, match="unknown split"):
+        main(["collect", "--split", "training", "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="dagger-fraction"):
+        main(["collect", "--dagger-fraction", "1.5", "--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
+
+
+def test_two_worker_processes_write_the_same_shards(collected, tmp_path):
+    out = tmp_path / "samples"  # first house only: its first shard is the same 3 rollouts
+    args = [*ARGS, "--scenes", "1", "--workers", "2", "--no-progress"]
+    assert main(["collect", *args, "--out", str(out)]) == 0
+    first = "shard-00000.safetensors"
+    assert _same_shard(out / first, collected / first)
+
+
+def test_sample_format_imports_no_gl():
+    code = "import sys, mapdream.data; print(sorted(m for m in sys.modules if 'pyglet' in m or 'miniworld' in m or m == 'mapdream.sim.render'))"  # noqa: E501
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

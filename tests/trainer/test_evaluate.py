@@ -1,0 +1,193 @@
+"""`mapdream-trainer eval`: closed-loop episodes, records, agents and the execution policy."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mapdream.pipeline
+from mapdream.model.mapdream_model import build_model
+from mapdream.sim.bev import BEVSpec
+from mapdream.sim.env import MiniWorldSimulator
+from mapdream.sim.episode import Action
+from mapdream.sim.metrics import METRIC_UUIDS, read_records
+from mapdream.sim.r2r_format import InstructionVocab, write_split
+from mapdream.sim.simulator import SimConfig
+from mapdream.sim.splits import get_split, iter_split
+from mapdream_trainer import evaluate as ev
+from mapdream_trainer.cli import main
+from mapdream_trainer.evaluate import EvalConfig, ModelAgent, evaluate, run_episode
+from tests.tiny_models import tiny_config
+
+STOP, FORWARD, LEFT, RIGHT = (int(a) for a in Action)
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    """The tiny split: the first two val_unseen episodes (one house)."""
+    return list(iter_split(get_split("val_unseen", n_scenes=1, episodes_per_scene=2)))
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory, pairs) -> Path:
+    """The tiny split written as val_unseen.json.gz / val_unseen_gt.json.gz."""
+    d = tmp_path_factory.mktemp("data")
+    episodes = [e for e, _ in pairs]
+    vocab = InstructionVocab.from_texts(e.instruction_text for e in episodes)
+    write_split(d, "val_unseen", episodes, {e.episode_id: g for e, g in pairs}, vocab)
+    return d
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, tokenizer) -> Path:
+    """A saved tiny model (frames at 32 px)."""
+    model = build_model(tiny_config(tokenizer.vocab_size), tokenizer, seed=0).eval()
+    return model.save(tmp_path_factory.mktemp("ckpt") / "checkpoint", version="tiny-test")
+
+
+def cfg_for(data_dir: Path, out: Path, **overrides) -> EvalConfig:
+    """An EvalConfig on the tiny split (short episodes)."""
+    values = {"episodes": 2, "data_dir": data_dir, "out": out, "max_steps": 60} | overrides
+    return EvalConfig(**values)
+
+
+def test_model_agent_writes_valid_records_and_summary(data_dir, checkpoint, tmp_path):
+    out = tmp_path / "eval"
+    summary = evaluate(cfg_for(data_dir, out, checkpoint=checkpoint, pictures=1), progress=False)
+    records = read_records(out / "episodes.jsonl")
+    assert [r["episode_id"] for r in records] == [1, 2]
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk == summary and summary["episodes"] == 2
+    assert summary["split"] == "val_unseen" and summary["agent"] == "model"
+    assert summary["checkpoint"] == str(checkpoint) and summary["model_version"] == "tiny-test"
+    assert 0.0 <= summary["format_valid_rate"] <= 1.0 and summary["step_latency_ms"] > 0
+    for r in records:
+        assert r["steps"] == len(r["actions"]) <= 60
+        for key in ("osr", "sr", "spl", "ndtw", "sdtw"):
+            assert 0.0 <= r[key] <= 1.0
+    for key in METRIC_UUIDS:
+        assert summary[key] == pytest.approx(np.mean([r[key] for r in records]), abs=1e-6)
+    assert (out / "pictures" / "episode_1_topdown.png").stat().st_size > 0
+    assert (out / "pictures" / "episode_1_bev.png").stat().st_size > 0
+    assert not (out / "pictures" / "episode_2_topdown.png").exists()
+
+
+def test_expert_reaches_every_goal(data_dir, tmp_path):
+    summary = evaluate(cfg_for(data_dir, tmp_path, agent="expert", max_steps=500), progress=False)
+    assert summary["sr"] == 1.0 and summary["spl"] > 0.9 and summary["checkpoint"] is None
+
+
+def test_generated_split_matches_the_written_one(data_dir, tmp_path):
+    read = evaluate(cfg_for(data_dir, tmp_path / "a", agent="expert"), progress=False)
+    made = evaluate(cfg_for(None, tmp_path / "b", agent="expert"), progress=False)
+    assert read_records(tmp_path / "a" / "episodes.jsonl") == read_records(
+        tmp_path / "b" / "episodes.jsonl"
+    )
+    assert read["sr"] == made["sr"]
+
+
+def test_random_agent_is_seeded(data_dir, tmp_path):
+    runs = {}
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        evaluate(cfg_for(data_dir, tmp_path / name, agent="random", seed=seed), progress=False)
+        runs[name] = read_records(tmp_path / name / "episodes.jsonl")
+    assert runs["a"] == runs["b"]
+    assert runs["a"] != runs["c"]
+
+
+def test_workers_give_the_same_records(data_dir, checkpoint, tmp_path):
+    for agent in ("random", "model"):
+        for workers in (1, 2):
+            cfg = cfg_for(data_dir, tmp_path / f"{agent}{workers}", agent=agent, workers=workers)
+            evaluate(cfg if agent == "random" else _with_ckpt(cfg, checkpoint), progress=False)
+        one = read_records(tmp_path / f"{agent}1" / "episodes.jsonl")
+        assert one == read_records(tmp_path / f"{agent}2" / "episodes.jsonl")
+
+
+def _with_ckpt(cfg: EvalConfig, checkpoint: Path) -> EvalConfig:
+    import dataclasses
+
+    return dataclasses.replace(cfg, checkpoint=checkpoint)
+
+
+class ScriptedAgent:
+    """Returns fixed chunks and remembers how many observations each decision got."""
+
+    def __init__(self, chunks: list[list[int]]) -> None:
+        self.chunks, self.seen = chunks, []
+
+    def reset(self, episode, obs) -> None:
+        self.calls = iter(self.chunks)
+        self.seen = []
+
+    def act(self, observations) -> list[int]:
+        self.seen.append(len(observations))
+        return next(self.calls, [])
+
+
+@pytest.mark.parametrize(
+    ("chunks", "max_steps", "actions", "seen"),
+    [
+        ([[]], 500, [STOP], [1]),  # a malformed (empty) chunk is STOP
+        ([[LEFT, FORWARD, RIGHT], [RIGHT]], 500, [LEFT, FORWARD, RIGHT, RIGHT, STOP], [1, 3, 1]),
+        ([[LEFT, STOP, FORWARD]], 500, [LEFT, STOP], [1]),  # stops early at STOP
+        ([[LEFT, LEFT, LEFT], [LEFT, LEFT, LEFT]], 4, [LEFT] * 4, [1, 3]),  # and at max_steps
+    ],
+)
+def test_execution_policy(pairs, chunks, max_steps, actions, seen):
+    episode, gt = pairs[0]
+    sim = MiniWorldSimulator(SimConfig(rgb=False, max_steps=max_steps))
+    agent = ScriptedAgent(chunks)
+    record, decisions = run_episode(sim, agent, episode, gt)
+    assert record["actions"] == [Action(a).name for a in actions]
+    assert agent.seen == seen and decisions == len(seen)
+    assert len(record["positions"]) == len(actions) + 1
+
+
+def test_model_agent_sends_every_frame_and_gt_maps(monkeypatch, pairs, tiny_model):
+    real_step, calls = mapdream.pipeline.step, []
+
+    def scripted_step(model, sessions, new_frames, sampling, generator, return_bev, override):
+        calls.append((len(new_frames[0]), override))
+        (result,) = real_step(
+            model, sessions, new_frames, sampling, generator, return_bev, override
+        )
+        result.actions = (LEFT, FORWARD, RIGHT) if len(calls) < 3 else ()
+        return [result]
+
+    monkeypatch.setattr(mapdream.pipeline, "step", scripted_step)
+    episode, gt = pairs[0]
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32), bev_spec=BEVSpec(size_px=96))
+    agent = ModelAgent(tiny_model, sim, gt_maps=True, seed=0)
+    record, decisions = run_episode(sim, agent, episode, gt)
+    sim.close()
+    assert record["actions"] == ["TURN_LEFT", "MOVE_FORWARD", "TURN_RIGHT"] * 2 + ["STOP"]
+    assert [n for n, _ in calls] == [1, 3, 3] and decisions == 3
+    assert agent.session.frames_seen == 7 and len(agent.session.history) == 7
+    n_tokens = tiny_model.bev_tokenizer.n_tokens
+    assert all(o is not None and o.shape == (1, n_tokens) for _, o in calls)
+
+
+def test_gt_maps_run_end_to_end(data_dir, checkpoint, tmp_path):
+    cfg = cfg_for(data_dir, tmp_path, checkpoint=checkpoint, gt_maps=True, episodes=1)
+    assert evaluate(cfg, progress=False)["gt_maps"] is True
+
+
+def test_cli_table_and_errors(data_dir, tmp_path, monkeypatch, capsys):
+    argv = ["eval", "--agent", "expert", "--episodes", "1", "--no-progress"]
+    assert main([*argv, "--data-dir", str(data_dir), "--out", str(tmp_path / "e")]) == 0
+    assert "sr" in capsys.readouterr().out
+    monkeypatch.setattr(ev, "DEFAULT_CHECKPOINT", tmp_path / "missing")
+    with pytest.raises(SystemExit, match="not there.*mapdream-trainer spt"):
+        main(["eval", "--episodes", "1", "--out", str(tmp_path / "m")])
+    with pytest.raises(SystemExit, match="not there"):
+        main(["eval", "--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "m")])
+    with pytest.raises(SystemExit, match="unknown split"):
+        main(["eval", "--agent", "random", "--split", "val_nowhere"])
+    with pytest.raises(SystemExit, match="--episodes must be >= 1"):
+        main(["eval", "--agent", "random", "--episodes", "0"])
+    with pytest.raises(ValueError, match="--gt-maps needs the model agent"):
+        EvalConfig(agent="expert", gt_maps=True)

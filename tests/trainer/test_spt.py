@@ -1,0 +1,194 @@
+"""`mapdream-trainer spt` end to end on a tiny synthetic sample set (no simulator needed)."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+from safetensors.torch import load_file, save_file
+from torch.utils.data import DataLoader, default_collate
+
+from mapdream.data.samples import (
+    FORMAT,
+    MANIFEST,
+    Rollout,
+    SampleShards,
+    ShardWriter,
+    StepSampleDataset,
+)
+from mapdream.model.mapdream_model import MapDreamModel, build_model
+from mapdream.pipeline import new_session, step
+from mapdream_trainer.cli import main
+from mapdream_trainer.spt import (
+    SMOKE,
+    STAGES,
+    SPTConfig,
+    map_loss,
+    model_config,
+    run_spt,
+    step_context,
+)
+from tests.tiny_models import CORPUS
+
+
+def write_samples(out: Path, shards: int = 2, rollouts: int = 2, states: int = 6) -> Path:
+    """A collected-samples directory of random but structured rollouts (oracle and DAgger)."""
+    rng = np.random.default_rng(0)
+    out.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for k in range(shards):
+        writer = ShardWriter()
+        for r in range(rollouts):
+            n = states
+            occ = rng.choice(np.array([0, 128, 255], np.uint8), (n, 6, 6))
+            occ = occ.repeat(16, 1).repeat(16, 2)  # (n, 96, 96): 16 px cells
+            dist = np.where(occ == 255, rng.integers(1, 256, (n, 1, 1)), 0).astype(np.uint8)
+            lm = np.zeros_like(occ)
+            lm[:, 40:48, 40:48] = 255 * (r % 2)
+            frames = rng.integers(0, 256, (n, 6, 6, 3), dtype=np.uint8).repeat(16, 1).repeat(16, 2)
+            i = k * rollouts + r
+            meta = {"episode_id": i + 1, "scene_id": "s", "instruction": CORPUS[i % 3],
+                    "kind": "oracle" if r % 2 == 0 else "dagger"}  # fmt: skip
+            writer.add(Rollout(
+                frames, np.stack([occ, dist, lm], -1), rng.integers(0, 4, (n, 3)).astype(np.int8),
+                rng.integers(0, 4, n).astype(np.int8), np.zeros((n, 3), np.float32), meta,
+            ))  # fmt: skip
+        name = f"shard-{k:05d}.safetensors"
+        writer.write(out / name)
+        entries.append({"index": k, "file": name, "rollouts": rollouts, "samples": rollouts * n})
+    manifest = {"format": FORMAT, "complete": True, "config": {}, "shards": entries}
+    (out / MANIFEST).write_text(json.dumps(manifest))
+    return out
+
+
+SHORT = {"tokenizer_steps": 12, "map_steps": 12, "policy_steps": 12, "checkpoint_every": 6}
+
+
+@pytest.fixture(scope="module")
+def samples(tmp_path_factory) -> Path:
+    return write_samples(tmp_path_factory.mktemp("samples"))
+
+
+def smoke(samples: Path, out: Path, **overrides) -> SPTConfig:
+    """The --smoke settings on the tiny sample set (one thread: bitwise-repeatable)."""
+    paths = {"data": str(samples), "out": str(out)}
+    return SPTConfig(**{**SMOKE, **SHORT, **paths, "shuffle_buffer": 64, **overrides})
+
+
+def weights(model) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+@pytest.fixture(scope="module")
+def full_run(samples, tmp_path_factory):
+    """One uninterrupted smoke run through the CLI."""
+    out = tmp_path_factory.mktemp("spt") / "run"
+    argv = ["spt", "--smoke", "--data", str(samples), "--out", str(out), "--shuffle-buffer", "64"]
+    argv += [f"--{k.replace('_', '-')}={v}" for k, v in SHORT.items()]
+    assert main(argv) == 0
+    return out
+
+
+def test_smoke_run_writes_a_checkpoint_that_steps(full_run, samples):
+    model = MapDreamModel.load(full_run / "checkpoint")
+    assert model.version == "spt-map-seed0"
+    shards = SampleShards(samples, model.config.history_frames)
+    rollout = shards.rollout(0)
+    session = new_session(model, rollout.meta["instruction"])
+    for t in range(3):
+        (res,) = step(model, [session], [[rollout.frames[t]]])
+        assert res.bev.shape == (96, 96, 3) and len(res.action_tokens) == 4
+    records = [json.loads(line) for line in (full_run / "metrics.jsonl").read_text().splitlines()]
+    for stage in STAGES:
+        rows = [r for r in records if r["stage"] == stage]
+        assert [r["step"] for r in rows] == list(range(1, 13))
+        assert all(r["samples_per_s"] > 0 and np.isfinite(r["loss"]) for r in rows)
+        assert (full_run / "plots" / f"{stage}_loss.png").stat().st_size > 1000
+    cache = [r for r in records if r["stage"] == "map_cache"]
+    assert cache[0]["samples"] == len(shards)  # every sample's map generated once
+
+
+def test_training_context_matches_the_served_step(samples, tokenizer):
+    """The map module sees in training exactly what `pipeline.step` gives it (O_t sampled)."""
+    cfg = model_config(smoke(samples, Path("unused")), 96, 96)
+    model = build_model(cfg, tokenizer, seed=0).eval()
+    shards = SampleShards(samples, cfg.history_frames)
+    rollout = shards.rollout(1)
+    session = new_session(model, rollout.meta["instruction"])
+    served = [step(model, [session], [[f]])[0] for f in rollout.frames]
+    batch = default_collate([shards.sample(1, t) for t in range(len(rollout.frames))])
+    assert batch["history_mask"][-1].all()  # the last states sample O_t from more frames
+    with torch.no_grad():
+        ctx = step_context(model, batch, torch.device("cpu"))
+        gen = model.map_module.generate(ctx)
+    assert torch.equal(gen.tokens, torch.from_numpy(np.stack([r.bev_tokens for r in served])))
+    lp = torch.from_numpy(np.stack([r.map_logprobs for r in served]))
+    torch.testing.assert_close(gen.logprobs, lp, atol=1e-4, rtol=1e-4)
+
+
+def test_map_loss_falls_on_a_tiny_batch(samples, tokenizer):
+    cfg = model_config(smoke(samples, Path("unused")), 96, 96)
+    model = build_model(cfg, tokenizer, seed=0)
+    batch = next(iter(DataLoader(StepSampleDataset(samples, cfg.history_frames), 8)))
+    params = [*model.frame_encoder.parameters(), *model.map_module.parameters()]
+    opt = torch.optim.AdamW(params, lr=3e-3)
+    losses = []
+    for _ in range(30):
+        loss = map_loss(model, batch, torch.device("cpu"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0], losses
+
+
+def test_resume_continues_and_matches_an_uninterrupted_run(samples, full_run, tmp_path):
+    out = tmp_path / "run"
+    assert run_spt(smoke(samples, out, stop_after_steps=15)) is None  # 12 tokenizer + 3 map
+    state = json.loads((out / "state" / "state.json").read_text())
+    assert (state["stage"], state["step"], state["done"]) == ("map", 3, ["tokenizer"])
+    with pytest.raises(FileExistsError):
+        run_spt(smoke(samples, out))  # a run is there: refuse to start over silently
+    resumed = run_spt(smoke(samples, out, resume=True))
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if r["stage"] == "map"] == list(range(1, 13))
+    reference = MapDreamModel.load(full_run / "checkpoint").state_dict()
+    for name, value in resumed.state_dict().items():
+        assert torch.equal(value, reference[name]), name
+
+
+def _ddp_worker(rank: int, port: int, samples: str, out: str) -> None:
+    env = {"RANK": str(rank), "WORLD_SIZE": "2", "LOCAL_RANK": str(rank)}
+    os.environ.update({**env, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    cfg = smoke(Path(samples), Path(out), tokenizer_steps=4, map_steps=3, policy_steps=3)
+    model = run_spt(cfg)
+    save_file(weights(model), Path(out) / f"weights{rank}.safetensors")
+
+
+def test_ddp_two_cpu_ranks_keep_identical_parameters(samples, tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_ddp_worker, args=(port, str(samples), str(tmp_path)), nprocs=2, join=True)
+    w0, w1 = (load_file(tmp_path / f"weights{r}.safetensors") for r in (0, 1))
+    assert w0.keys() == w1.keys()
+    for name in w0:
+        assert torch.equal(w0[name], w1[name]), name
+    assert MapDreamModel.load(tmp_path / "checkpoint").version == "spt-map-seed0"
+    assert len(list((tmp_path / "map_cache").glob("rank*of2.safetensors"))) == 2
+
+
+@pytest.mark.parametrize("variant", ["no-map", "gt-maps"])
+def test_policy_variants(samples, tmp_path, variant):
+    cfg = smoke(samples, tmp_path, tokenizer_steps=3, map_steps=2, policy_steps=3, variant=variant)
+    run_spt(cfg)
+    model = MapDreamModel.load(tmp_path / "checkpoint")
+    assert model.config.use_map == (variant != "no-map")
+    assert model.version == f"spt-{variant}-seed0"
+    assert not (tmp_path / "map_cache").exists()  # only the generated-map policy needs it

@@ -1,0 +1,386 @@
+"""`mapdream-trainer eval`: closed-loop evaluation of an agent on a split's episodes.
+
+Why: the paper's numbers (NE, OSR, SR, SPL, nDTW, SDTW on R2R-CE / RxR-CE val_unseen) come
+from running the agent in the simulator, re-planning after every action chunk, so this is
+the one place a checkpoint meets the benchmark. The model agent goes through
+`mapdream.pipeline.step` (as the server does); the random and expert agents bound the
+numbers from below and above, and `--gt-maps` feeds the policy the tokenized GT map (the
+GT-map upper bound). Metrics come only from `mapdream.sim.metrics`; the execution policy is
+documented in docs/evaluation-format.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+import mapdream
+from mapdream.model.decoding import GREEDY
+from mapdream.sim.episode import Action, Episode, EpisodeGT
+from mapdream.sim.metrics import build_record, summarize, write_records
+from mapdream.sim.simulator import Observations
+from mapdream.sim.splits import SPLITS, get_split, iter_split
+
+DEFAULT_CHECKPOINT = Path(mapdream.__file__).resolve().parent / "checkpoints" / "default"
+AGENTS = ("model", "random", "expert")
+PICTURE_MAPS = 4  # decision steps shown in a BEV picture
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation run."""
+
+    split: str = "val_unseen"
+    agent: str = "model"
+    checkpoint: Path | None = None  # None: DEFAULT_CHECKPOINT (model agent only)
+    episodes: int | None = None  # the first N episodes; None: all
+    data_dir: Path | None = None  # read SPLIT.json.gz from here when present
+    out: Path = Path("runs/eval")
+    workers: int = 1
+    pictures: int = 0
+    gt_maps: bool = False
+    seed: int = 0
+    max_steps: int = 500
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise ValueError(f"unknown split {self.split!r}; expected one of {sorted(SPLITS)}")
+        if self.agent not in AGENTS:
+            raise ValueError(f"unknown agent {self.agent!r}; expected one of {list(AGENTS)}")
+        if self.episodes is not None and self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.workers < 1 or self.pictures < 0 or self.max_steps < 1:
+            raise ValueError("--workers and max_steps must be >= 1, --pictures >= 0")
+        if self.gt_maps and self.agent != "model":
+            raise ValueError("--gt-maps needs the model agent")
+
+    def checkpoint_path(self) -> Path:
+        """The checkpoint to evaluate; raises FileNotFoundError with how to make one."""
+        path = Path(self.checkpoint) if self.checkpoint is not None else DEFAULT_CHECKPOINT
+        if not path.is_dir():
+            what = "the default checkpoint" if self.checkpoint is None else "checkpoint"
+            raise FileNotFoundError(
+                f"{what} {path} is not there (yet): train one with `mapdream-trainer spt "
+                f"--out DIR` and pass --checkpoint DIR/checkpoint (or copy it to "
+                f"{DEFAULT_CHECKPOINT}), or use --agent expert|random"
+            )
+        return path
+
+
+class Agent(Protocol):
+    """What the evaluator drives: a fresh episode, then action chunks until it ends."""
+
+    def reset(self, episode: Episode, obs: Observations) -> None:
+        """Start an episode at the observation `obs`."""
+        ...
+
+    def act(self, observations: list[Observations]) -> list[int]:
+        """The next chunk (habitat ids) given every observation since the last call."""
+        ...
+
+
+class RandomAgent:
+    """Uniform over all 4 actions (STOP included), seeded by (seed, episode_id)."""
+
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, episode: Episode, obs: Observations) -> None:
+        """Reseed for this episode (so results do not depend on episode order or workers)."""
+        self.rng = np.random.default_rng([self.seed, int(episode.episode_id)])
+
+    def act(self, observations: list[Observations]) -> list[int]:
+        """One uniform action."""
+        return [int(self.rng.integers(len(Action)))]
+
+
+class ExpertAgent:
+    """The shortest-path expert, one action per decision (a sanity bound, not a baseline)."""
+
+    def __init__(self, sim) -> None:
+        self.sim = sim
+
+    def reset(self, episode: Episode, obs: Observations) -> None:
+        """Plan toward this episode's goal."""
+        from mapdream.sim.expert import ShortestPathExpert
+
+        gx, _, gz = episode.goal_position
+        self.expert = ShortestPathExpert.toward(self.sim.grid, gx, gz, motion=self.sim.motion)
+
+    def act(self, observations: list[Observations]) -> list[int]:
+        """The oracle action at the newest pose."""
+        return [int(self.expert.action(observations[-1].pose))]
+
+
+class ModelAgent:
+    """A MapDream checkpoint through `pipeline.step`: every new frame joins the history."""
+
+    def __init__(self, model, sim, gt_maps: bool, seed: int) -> None:
+        self.model, self.sim, self.gt_maps, self.seed = model, sim, gt_maps, seed
+        self.keep_maps = False  # set per episode: keep (step, generated, GT) BEVs for pictures
+        self.valid, self.latency_ms, self.maps = [], [], []
+
+    def reset(self, episode: Episode, obs: Observations) -> None:
+        """New session for the episode's instruction."""
+        from mapdream.pipeline import new_session
+
+        self.session = new_session(self.model, episode.instruction_text)
+        self.generator = torch.Generator().manual_seed(self.seed * 1_000_003 + episode.episode_id)
+        self.valid, self.latency_ms, self.maps = [], [], []
+
+    def act(self, observations: list[Observations]) -> list[int]:
+        """One step of the model on the frames since the last step; its parsed actions."""
+        from mapdream.pipeline import step
+
+        override, gt = None, None
+        if self.gt_maps or self.keep_maps:
+            gt = self.sim.ground_truth_bev()
+        if self.gt_maps:
+            override = self.model.bev_tokenizer.encode(torch.from_numpy(gt)[None])
+        frames = [o.rgb for o in observations]
+        (result,) = step(  # sampling, generator, return_bev, map_tokens_override
+            self.model, [self.session], [frames], GREEDY, self.generator, self.keep_maps, override
+        )
+        self.valid.append(result.valid)
+        self.latency_ms.append(result.timings_ms["total_ms"])
+        if self.keep_maps and result.bev is not None:
+            self.maps.append((observations[-1].step_index, result.bev, gt))
+        return list(result.actions)
+
+
+@dataclass
+class EpisodeResult:
+    """One episode's record plus the model agent's per-decision stats (not in the record)."""
+
+    record: dict
+    decisions: int
+    valid: list[bool] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+
+
+def run_episode(sim, agent: Agent, episode: Episode, gt: EpisodeGT) -> tuple[dict, int]:
+    """Roll one episode out under the execution policy; its record and number of decisions.
+
+    Each chunk's actions run in order until the episode ends (STOP or the step budget); an
+    empty chunk is STOP. The agent then gets every observation since its last decision.
+    """
+    obs = sim.reset(episode)
+    agent.reset(episode, obs)
+    positions, distances = [sim.pose.position3()], [sim.distance_to_goal()]
+    actions: list[int] = []
+    pending, decisions = [obs], 0
+    while not sim.episode_over:
+        chunk = list(agent.act(pending)) or [int(Action.STOP)]
+        decisions += 1
+        pending = []
+        for action in chunk:
+            obs = sim.step(action)
+            pending.append(obs)
+            actions.append(int(action))
+            positions.append(sim.pose.position3())
+            distances.append(sim.distance_to_goal())
+            if sim.episode_over:
+                break
+    record = build_record(
+        episode.episode_id, positions, distances, actions, gt.locations, episode.geodesic_distance_m
+    )
+    record["scene_id"] = episode.scene_id
+    return record, decisions
+
+
+class Runner:
+    """A simulator and an agent (in the main process or in one worker) that run episodes."""
+
+    def __init__(self, cfg: EvalConfig, model=None) -> None:
+        from mapdream.sim.bev import BEVSpec
+        from mapdream.sim.env import MiniWorldSimulator
+        from mapdream.sim.simulator import SimConfig
+
+        self.cfg, self.model = cfg, model
+        if cfg.agent == "model":
+            self.model = model if model is not None else load_model(cfg)
+            size, bev = self.model.config.frame.frame_size_px, self.model.config.bev.bev_size_px
+            sim_cfg = SimConfig(rgb_size_px=size, max_steps=cfg.max_steps)
+            self.sim = MiniWorldSimulator(sim_cfg, bev_spec=BEVSpec(size_px=bev))
+            self.agent: Agent = ModelAgent(self.model, self.sim, cfg.gt_maps, cfg.seed)
+        else:
+            self.sim = MiniWorldSimulator(SimConfig(rgb=False, max_steps=cfg.max_steps))
+            self.agent = ExpertAgent(self.sim) if cfg.agent == "expert" else RandomAgent(cfg.seed)
+
+    def run(self, index: int, episode: Episode, gt: EpisodeGT) -> EpisodeResult:
+        """Run one episode; the first `pictures` episodes also write their PNGs."""
+        picture = index < self.cfg.pictures
+        if isinstance(self.agent, ModelAgent):
+            self.agent.keep_maps = picture
+        record, decisions = run_episode(self.sim, self.agent, episode, gt)
+        result = EpisodeResult(record, decisions)
+        if isinstance(self.agent, ModelAgent):
+            result.valid, result.latency_ms = self.agent.valid, self.agent.latency_ms
+        if picture:
+            self._pictures(episode, gt, record)
+        return result
+
+    def _pictures(self, episode: Episode, gt: EpisodeGT, record: dict) -> None:
+        from mapdream.sim.visualize import save_rgb, top_down_map
+
+        out = self.cfg.out / "pictures"
+        out.mkdir(parents=True, exist_ok=True)
+        stem = f"episode_{episode.episode_id}"
+        top_down_map(out / f"{stem}_topdown.png", self.sim.scene, episode, gt, record["positions"])
+        if isinstance(self.agent, ModelAgent) and self.agent.maps:
+            save_rgb(out / f"{stem}_bev.png", bev_comparison(self.agent.maps))
+
+    def close(self) -> None:
+        """Release the simulator's GL context."""
+        self.sim.close()
+
+
+def bev_comparison(maps: list[tuple[int, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Generated BEVs (left) beside the GT BEVs (right) at up to PICTURE_MAPS decisions."""
+    from mapdream.sim.visualize import bev_panel
+
+    picks = sorted({round(i * (len(maps) - 1) / (PICTURE_MAPS - 1)) for i in range(PICTURE_MAPS)})
+    steps = [maps[i][0] for i in picks]
+    generated = bev_panel([maps[i][1] for i in picks], [f"t={s} gen" for s in steps])
+    truth = bev_panel([maps[i][2] for i in picks], [f"t={s} GT" for s in steps])
+    gap = np.full((generated.shape[0], 12, 3), 255, np.uint8)
+    return np.concatenate([generated, gap, truth], axis=1)
+
+
+def load_model(cfg: EvalConfig):
+    """The checkpoint's model, checked against the run (raises ValueError / FileNotFoundError)."""
+    from mapdream.model.mapdream_model import MapDreamModel
+
+    model = MapDreamModel.load(cfg.checkpoint_path())
+    if cfg.gt_maps and not model.config.use_map:
+        raise ValueError("--gt-maps needs a model with a map (this checkpoint is no-map)")
+    return model
+
+
+def load_episodes(cfg: EvalConfig) -> list[tuple[Episode, EpisodeGT]]:
+    """The split's first `episodes` episodes with their ground truth (read or generated)."""
+    from mapdream.sim.r2r_format import split_paths
+    from mapdream_trainer.data import load_or_generate
+
+    spec = get_split(cfg.split)
+    if cfg.data_dir is not None and split_paths(cfg.data_dir, cfg.split)[0].exists():
+        episodes, gt = load_or_generate(spec, cfg.data_dir)
+        return [(e, gt[e.episode_id]) for e in episodes[: cfg.episodes]]
+    return list(itertools.islice(iter_split(spec), cfg.episodes))  # lazy: only as far as needed
+
+
+_WORKER: Runner | None = None
+
+
+def _init_worker(cfg: EvalConfig) -> None:
+    """A worker process: one thread, its own simulator and model."""
+    global _WORKER
+    torch.set_num_threads(1)
+    _WORKER = Runner(cfg)
+
+
+def _run_in_worker(job: tuple[int, Episode, EpisodeGT]) -> EpisodeResult:
+    assert _WORKER is not None
+    return _WORKER.run(*job)
+
+
+def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
+    """Run the evaluation; writes OUT/episodes.jsonl and OUT/summary.json; returns the summary."""
+    from tqdm import tqdm
+
+    model = load_model(cfg) if cfg.agent == "model" else None  # fail here, not in workers
+    pairs = load_episodes(cfg)
+    if not pairs:
+        raise ValueError(f"split {cfg.split!r} has no episodes")
+    jobs = [(i, e, g) for i, (e, g) in enumerate(pairs)]
+    desc = f"eval {cfg.agent} {cfg.split}"
+    bar = tqdm(total=len(jobs), desc=desc, unit="ep", file=sys.stderr, disable=not progress)
+    t0 = time.perf_counter()
+    results: list[EpisodeResult] = []
+    if cfg.workers <= 1 or len(jobs) == 1:
+        runner = Runner(cfg, model)
+        try:
+            for job in jobs:
+                results.append(runner.run(*job))
+                bar.update()
+        finally:
+            runner.close()
+    else:
+        ctx = mp.get_context("spawn")  # GL contexts and torch threads do not survive fork
+        n = min(cfg.workers, len(jobs))
+        with ctx.Pool(n, initializer=_init_worker, initargs=(cfg,)) as pool:
+            for result in pool.imap(_run_in_worker, jobs):  # in episode order
+                results.append(result)
+                bar.update()
+    bar.close()
+    wall = time.perf_counter() - t0
+    records = [r.record for r in results]
+    summary = summarize(records)
+    summary |= {
+        "split": cfg.split,
+        "agent": cfg.agent,
+        "checkpoint": None if model is None else str(cfg.checkpoint_path()),
+        "model_version": None if model is None else model.version,
+        "gt_maps": cfg.gt_maps,
+        "seed": cfg.seed,
+        "decisions": sum(r.decisions for r in results),
+        "wall_s": round(wall, 3),
+        "episodes_per_s": round(len(records) / wall, 4),
+    }
+    if cfg.agent == "model":
+        valid = [v for r in results for v in r.valid]
+        latency = [t for r in results for t in r.latency_ms]
+        summary["format_valid_rate"] = round(float(np.mean(valid)), 6) if valid else None
+        summary["step_latency_ms"] = round(float(np.mean(latency)), 3) if latency else None
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    write_records(cfg.out / "episodes.jsonl", records)
+    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def format_table(summary: dict) -> str:
+    """The means as a small table."""
+    keys = ["sr", "spl", "osr", "ne", "ndtw", "sdtw", "path_length_m", "steps"]
+    keys += [k for k in ("format_valid_rate", "step_latency_ms") if summary.get(k) is not None]
+    head = f"{summary['agent']} on {summary['split']}: {summary['episodes']} episodes"
+    return "\n".join([head, *(f"  {k:<18}{summary[k]:>10.3f}" for k in keys)])
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The `eval` flags."""
+    d = EvalConfig()
+    p.add_argument("--checkpoint", type=Path, help=f"checkpoint dir (default {DEFAULT_CHECKPOINT})")
+    p.add_argument("--agent", choices=AGENTS, default=d.agent, help="default model")
+    p.add_argument("--split", default=d.split, help=f"one of {', '.join(SPLITS)}")
+    p.add_argument("--episodes", type=int, help="evaluate the first N episodes (default all)")
+    p.add_argument("--data-dir", type=Path, help="read the split's json.gz from here if written")
+    p.add_argument("--out", type=Path, default=d.out, help=f"output dir (default {d.out})")
+    p.add_argument("--workers", type=int, default=d.workers, help="worker processes (default 1)")
+    p.add_argument("--pictures", type=int, default=0, help="PNGs for the first N episodes")
+    p.add_argument("--gt-maps", action="store_true", help="feed the policy GT map tokens")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed (random agent, sampling)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """Entry point of `mapdream-trainer eval`."""
+    try:
+        names = [f.name for f in fields(EvalConfig) if hasattr(args, f.name)]
+        cfg = EvalConfig(**{name: getattr(args, name) for name in names})
+        summary = evaluate(cfg, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"error: {err}") from None
+    print(format_table(summary))
+    print(f"wrote {cfg.out / 'episodes.jsonl'} and {cfg.out / 'summary.json'}")
+    return 0
