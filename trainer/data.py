@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -134,17 +135,22 @@ def cmd_render(
     return 0
 
 
-def _find_episode(spec: SplitSpec, data_dir: Path | None, episode_id: int):
-    """Episodes of the split up to `episode_id` (generating only as far as needed)."""
+def first_episodes(
+    spec: SplitSpec, data_dir: Path | None, n: int
+) -> list[tuple[Episode, EpisodeGT]]:
+    """The split's first `n` episodes with their ground truth: read from `data_dir` when the
+    split is written there, else generated only as far as needed."""
     if data_dir is not None and split_paths(data_dir, spec.name)[0].exists():
         episodes, gt, _ = read_split(data_dir, spec.name)
-    else:
-        episodes, gt = [], {}
-        for episode, truth in iter_split(spec):
-            episodes.append(episode)
-            gt[episode.episode_id] = truth
-            if episode.episode_id >= episode_id:
-                break
+        return [(e, gt[e.episode_id]) for e in episodes[:n]]
+    return list(itertools.islice(iter_split(spec), n))
+
+
+def _find_episode(spec: SplitSpec, data_dir: Path | None, episode_id: int):
+    """Episodes of the split up to `episode_id` (ids run 1, 2, ... in split order)."""
+    pairs = first_episodes(spec, data_dir, max(episode_id, 1))
+    episodes = [e for e, _ in pairs]
+    gt = {e.episode_id: g for e, g in pairs}
     if episode_id not in gt:
         last = max(gt) if gt else 0
         raise SystemExit(

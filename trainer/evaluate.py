@@ -12,7 +12,6 @@ documented in docs/evaluation-format.md.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import multiprocessing as mp
 import sys
@@ -29,7 +28,7 @@ from mapdream.model.decoding import GREEDY
 from mapdream.sim.episode import Action, Episode, EpisodeGT
 from mapdream.sim.metrics import build_record, summarize, write_records
 from mapdream.sim.simulator import Observations
-from mapdream.sim.splits import SPLITS, get_split, iter_split
+from mapdream.sim.splits import SPLITS, get_split
 
 DEFAULT_CHECKPOINT = Path(mapdream.__file__).resolve().parent / "checkpoints" / "default"
 AGENTS = ("model", "random", "expert")
@@ -270,14 +269,10 @@ def load_model(cfg: EvalConfig):
 
 def load_episodes(cfg: EvalConfig) -> list[tuple[Episode, EpisodeGT]]:
     """The split's first `episodes` episodes with their ground truth (read or generated)."""
-    from mapdream.sim.r2r_format import split_paths
-    from mapdream_trainer.data import load_or_generate
+    from mapdream_trainer.data import first_episodes
 
-    spec = get_split(cfg.split)
-    if cfg.data_dir is not None and split_paths(cfg.data_dir, cfg.split)[0].exists():
-        episodes, gt = load_or_generate(spec, cfg.data_dir)
-        return [(e, gt[e.episode_id]) for e in episodes[: cfg.episodes]]
-    return list(itertools.islice(iter_split(spec), cfg.episodes))  # lazy: only as far as needed
+    data_dir = None if cfg.data_dir is None else Path(cfg.data_dir)
+    return first_episodes(get_split(cfg.split), data_dir, cfg.episodes)
 
 
 _WORKER: Runner | None = None
