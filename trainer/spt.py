@@ -28,6 +28,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
@@ -68,12 +69,13 @@ class SPTConfig:
     seed: int = _f(0, "seed of initialization, data order and every RNG")
     variant: str = _f("map", "policy input: map (generated maps), no-map, gt-maps")
     batch_size: int = _f(32, "samples per optimizer step per rank")
+    map_cache_batch_size: int = _f(256, "samples per forward pass when caching generated maps")
     tokenizer_epochs: float = _f(1.0, "passes over the samples in the tokenizer stage")
     map_epochs: float = _f(1.0, "passes in the map stage (the paper: one epoch)")
     policy_epochs: float = _f(2.0, "passes in the policy stage")
-    tokenizer_steps: int = _f(0, "optimizer steps of the tokenizer stage (0: from epochs)")
-    map_steps: int = _f(0, "optimizer steps of the map stage (0: from epochs)")
-    policy_steps: int = _f(0, "optimizer steps of the policy stage (0: from epochs)")
+    tokenizer_steps: int = _f(1500, "optimizer steps of the tokenizer stage (0: from epochs)")
+    map_steps: int = _f(2000, "optimizer steps of the map stage (0: from epochs)")
+    policy_steps: int = _f(3000, "optimizer steps of the policy stage (0: from epochs)")
     tokenizer_lr: float = _f(1e-3, "peak LR of the tokenizer stage")
     map_lr: float = _f(3e-4, "peak LR of the map stage (paper 1e-4 for pretrained Janus-Pro)")
     policy_lr: float = _f(3e-4, "peak LR of the policy stage (paper 1e-5 for pretrained NVILA)")
@@ -92,6 +94,11 @@ class SPTConfig:
     threads: int = _f(0, "torch intra-op threads per rank (0: leave torch's default)")
     stop_after_steps: int = _f(0, "save and stop after N steps in this run (0: run to the end)")
     resume: bool = _f(False, "continue from --out/state (else --out must hold no state)")
+    init_from: str = _f(
+        "", "a run directory whose tokenizer and map stages are done: train only the policy"
+        " from its state (how the no-map and GT-map variants share one frame encoder and map"
+        " module)",
+    )  # fmt: skip
 
 
 SMOKE = dict(
@@ -117,22 +124,119 @@ def model_config(cfg: SPTConfig, frame_px: int, bev_px: int) -> ModelConfig:
     return dataclasses.replace(mc, frame=frame, bev=bev, use_map=cfg.variant != "no-map")
 
 
-def step_context(model: MapDreamModel, batch: dict, device: torch.device) -> StepContext:
-    """The StepContext of a batch of samples, laid out exactly as `pipeline.step` builds it."""
+def _context(
+    model: MapDreamModel, batch: dict, current: torch.Tensor, past: list, device: torch.device
+) -> StepContext:
+    """StepContext from current-frame tokens (B, Gc^2, C) and each sample's history tokens."""
     cfg = model.config
+    history, history_mask = pack_history(
+        past, cfg.history_frames, cfg.frame.history_grid**2, current.shape[-1], device
+    )
+    ids, mask = model.tokenizer.encode_batch(batch["instruction"], cfg.instruction_max_tokens)
+    return StepContext(ids.to(device), mask.to(device), history, history_mask, current)
+
+
+def step_context(
+    model: MapDreamModel, batch: dict, device: torch.device, history_grad: bool = True
+) -> StepContext:
+    """The StepContext of a batch of samples, laid out exactly as `pipeline.step` builds it.
+
+    history_grad=False runs the CNN trunk of the history frames without autograd (their
+    token head still learns): 8 of a sample's 9 frames are history, so this cuts the map
+    stage's time 1.6x, and the trunk still learns through the current frame.
+    """
+    cfg, enc = model.config, model.frame_encoder
     frames, hist, hmask = batch["frame"], batch["history"], batch["history_mask"]
     b = frames.shape[0]
     flat = torch.cat([frames, hist[hmask]])  # current frames, then every valid history frame
     if flat.shape[1] != cfg.frame.frame_size_px:
         flat = torch.from_numpy(resize_frames(flat.numpy(), cfg.frame.frame_size_px))
-    current, past = model.frame_encoder(flat.to(device))  # (F, Gc^2, C), (F, Gh^2, C)
-    rows = past[b:].split(hmask.sum(1).tolist())  # per sample: its previous frames, in order
-    history, history_mask = pack_history(
-        [list(r) for r in rows], cfg.history_frames, cfg.frame.history_grid**2, past.shape[-1],
-        device,
-    )  # fmt: skip
-    ids, mask = model.tokenizer.encode_batch(batch["instruction"], cfg.instruction_max_tokens)
-    return StepContext(ids.to(device), mask.to(device), history, history_mask, current[:b])
+    flat = flat.to(device)
+    if history_grad or flat.shape[0] == b:
+        current, past = enc(flat)  # (F, Gc^2, C), (F, Gh^2, C)
+        current, past = current[:b], past[b:]
+    else:
+        current = enc(flat[:b])[0]
+        with torch.no_grad():
+            feat = enc.trunk(flat[b:])
+        past = enc.history(feat)
+    rows = past.split(hmask.sum(1).tolist())  # per sample: its previous frames, in order
+    return _context(model, batch, current, [list(r) for r in rows], device)
+
+
+class FrameFeatures:
+    """Tokens of every collected frame under the frozen frame encoder, looked up by sample.
+
+    Why: after the map stage the frame encoder no longer changes, and a frame appears in up
+    to 9 samples (as o_t and in O_t of later steps); encoding each once makes the map cache
+    and the policy stage run at the transformers' speed.
+    """
+
+    FILE = "frame_features.safetensors"
+
+    def __init__(self, rows: torch.Tensor, current: torch.Tensor, history: torch.Tensor) -> None:
+        self.rows, self.current, self.history = rows, current, history
+
+    @classmethod
+    def load_or_compute(cls, model: MapDreamModel, cfg: SPTConfig, d: tu.Dist) -> FrameFeatures:
+        """From --out (or --init-from) when made by this frame encoder on these samples."""
+        key = _features_key(model, cfg)
+        for where in filter(None, (cfg.out, cfg.init_from)):
+            path = Path(where) / cls.FILE
+            if path.is_file():
+                with safe_open(str(path), "pt") as f:
+                    if (f.metadata() or {}).get("key") == key:
+                        return cls(*(f.get_tensor(k) for k in ("rows", "current", "history")))
+        features = cls.compute(model, cfg, d)
+        if d.is_main:
+            tmp = Path(cfg.out) / f".{cls.FILE}.tmp"
+            tensors = {"rows": features.rows, "current": features.current}
+            save_file({**tensors, "history": features.history}, tmp, metadata={"key": key})
+            os.replace(tmp, Path(cfg.out) / cls.FILE)
+        return features
+
+    @classmethod
+    def compute(cls, model: MapDreamModel, cfg: SPTConfig, d: tu.Dist) -> FrameFeatures:
+        """Encode every frame of --data once (inference mode, batches of 256)."""
+        index = SampleShards(cfg.data, model.config.history_frames)
+        size, enc = model.config.frame.frame_size_px, model.frame_encoder.eval()
+        current, history = [], []
+        bar = tqdm(total=len(index), desc="frame features", disable=not d.is_main, file=sys.stderr)
+        with torch.inference_mode():
+            for k in range(len(index.shards)):
+                shard = index.shard(k)
+                frames = np.concatenate([shard.frames(r) for r in range(len(shard.rollouts))])
+                for chunk in np.array_split(frames, max(1, len(frames) // 256)):
+                    c, h = enc(torch.from_numpy(resize_frames(chunk, size)).to(d.device))
+                    current.append(c.cpu())
+                    history.append(h.cpu())
+                bar.update(len(frames))
+        bar.close()
+        rows = torch.from_numpy(index.rollout_rows())
+        return cls(rows, torch.cat(current), torch.cat(history))
+
+    def sample_rows(self, batch: dict) -> torch.Tensor:
+        """Feature row of each sample's current frame."""
+        return self.rows[batch["rollout"]] + batch["t"]
+
+    def context(self, model: MapDreamModel, batch: dict, device: torch.device) -> StepContext:
+        """The same StepContext as `step_context`, from cached tokens (no frames needed)."""
+        first = self.rows[batch["rollout"]]
+        index, mask = batch["history_index"], batch["history_mask"]
+        past = [
+            list(self.history[first[i] + index[i][mask[i]]].to(device)) for i in range(len(first))
+        ]
+        current = self.current[first + batch["t"]].to(device)
+        return _context(model, batch, current, past, device)
+
+
+def _features_key(model: MapDreamModel, cfg: SPTConfig) -> str:
+    """Digest of the frame encoder's weights and the samples' manifest."""
+    h = hashlib.sha256((Path(cfg.data) / "manifest.json").read_bytes())
+    for name, t in sorted(model.frame_encoder.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def tokenizer_loss(model: MapDreamModel, batch: dict, device: torch.device) -> torch.Tensor:
@@ -146,38 +250,33 @@ def tokenizer_loss(model: MapDreamModel, batch: dict, device: torch.device) -> t
 def map_loss(model: MapDreamModel, batch: dict, device: torch.device) -> torch.Tensor:
     """L_Map: cross-entropy over the (frozen) tokenizer's codes of the GT BEV map."""
     targets = model.bev_tokenizer.encode(batch["bev"].to(device))  # (B, n)
-    return model.map_module.loss(step_context(model, batch, device), targets)
+    ctx = step_context(model, batch, device, history_grad=False)
+    return model.map_module.loss(ctx, targets)
 
 
 def policy_loss(
-    model: MapDreamModel, batch: dict, map_tokens: torch.Tensor | None, device: torch.device
+    model: MapDreamModel, ctx: StepContext, batch: dict, map_tokens: torch.Tensor | None
 ) -> torch.Tensor:
     """L_Action: cross-entropy over the expert's N actions + <END>; frame encoder frozen."""
-    with torch.no_grad():
-        ctx = step_context(model, batch, device)
-        codes = None if map_tokens is None else model.bev_tokenizer.embed_codes(map_tokens)
+    codes = None if map_tokens is None else model.bev_tokenizer.embed_codes(map_tokens)
     chunk = torch.tensor([model.actions.encode(a) for a in batch["labels"].tolist()])
-    return model.policy.loss(ctx, codes, chunk.to(device))
-
-
-def sample_keys(batch: dict) -> list[bytes]:
-    """A digest of each sample's inputs (I, O_t, o_t): equal inputs give the same greedy map."""
-    keys = []
-    for i, text in enumerate(batch["instruction"]):
-        h = hashlib.blake2b(text.encode(), digest_size=16)
-        m = batch["history_mask"][i]
-        for t in (batch["frame"][i], m, batch["history"][i][m]):
-            h.update(t.numpy().tobytes())
-        keys.append(h.digest())
-    return keys
+    return model.policy.loss(ctx, codes, chunk.to(ctx.current.device))
 
 
 class StageLoss(nn.Module):
     """The loss of one stage as a module, so DDP can wrap it (frozen parts need no grad)."""
 
-    def __init__(self, model: MapDreamModel, stage: str, variant: str, maps: dict | None) -> None:
+    def __init__(
+        self,
+        model: MapDreamModel,
+        stage: str,
+        variant: str,
+        features: FrameFeatures | None = None,
+        maps: torch.Tensor | None = None,
+    ) -> None:
         super().__init__()
-        self.model, self.stage, self.variant, self.maps = model, stage, variant, maps
+        self.model, self.stage, self.variant = model, stage, variant
+        self.features, self.maps = features, maps
 
     def forward(self, batch: dict) -> torch.Tensor:
         """The stage's loss on one batch."""
@@ -187,11 +286,13 @@ class StageLoss(nn.Module):
         if self.stage == "map":
             return map_loss(self.model, batch, device)
         tokens = None
-        if self.variant == "gt-maps":
-            tokens = self.model.bev_tokenizer.encode(batch["bev"].to(device))
-        elif self.variant == "map":
-            tokens = torch.stack([self.maps[k] for k in sample_keys(batch)]).to(device)
-        return policy_loss(self.model, batch, tokens, device)
+        with torch.no_grad():
+            ctx = self.features.context(self.model, batch, device)
+            if self.variant == "gt-maps":
+                tokens = self.model.bev_tokenizer.encode(batch["bev"].to(device))
+            elif self.variant == "map":
+                tokens = self.maps[self.features.sample_rows(batch)].to(device)
+        return policy_loss(self.model, ctx, batch, tokens)
 
 
 def batches(dataset: StepSampleDataset, cfg: SPTConfig, epoch: int, skip: int):
@@ -211,28 +312,33 @@ def batches(dataset: StepSampleDataset, cfg: SPTConfig, epoch: int, skip: int):
 
 
 @torch.no_grad()
-def generated_maps(model: MapDreamModel, cfg: SPTConfig, d: tu.Dist, metrics) -> dict:
-    """Every sample's map, generated once (greedy) and cached on disk: {key: tokens (n,)}."""
+def generated_maps(
+    model: MapDreamModel, cfg: SPTConfig, d: tu.Dist, metrics, features: FrameFeatures
+) -> torch.Tensor:
+    """Every sample's map, generated once (greedy) and cached on disk: (samples, n) codes."""
     cache = Path(cfg.out) / "map_cache"
     mine = cache / f"rank{d.rank}of{d.world}.safetensors"
     counts, t0 = torch.zeros(3, dtype=torch.float64), time.perf_counter()
     if not mine.is_file():
         model.eval()
         ds = StepSampleDataset(
-            cfg.data, model.config.history_frames, shuffle=False, rank=d.rank, world_size=d.world
-        )
-        keys, tokens = [], []
-        loader = DataLoader(ds, cfg.batch_size, num_workers=cfg.num_workers)
-        for batch in tqdm(loader, "map cache", disable=not d.is_main, file=sys.stderr):
-            out = model.map_module.generate(step_context(model, batch, d.device)).tokens
+            cfg.data, model.config.history_frames, shuffle=False, rank=d.rank,
+            world_size=d.world, frames=False,
+        )  # fmt: skip
+        rows, tokens = [], []
+        loader = DataLoader(ds, cfg.map_cache_batch_size, num_workers=cfg.num_workers)
+        bar = tqdm(total=len(ds), desc="map cache", disable=not d.is_main, file=sys.stderr)
+        for batch in loader:
+            out = model.map_module.generate(features.context(model, batch, d.device)).tokens
             counts[0] += (out == model.bev_tokenizer.encode(batch["bev"].to(d.device))).sum().item()
             counts[1:] += torch.tensor([out.numel(), out.shape[0]])
-            keys += sample_keys(batch)
+            rows.append(features.sample_rows(batch))
             tokens.append(out.cpu())
+            bar.update(out.shape[0])
+        bar.close()
         cache.mkdir(parents=True, exist_ok=True)
-        keys_t = torch.frombuffer(bytearray(b"".join(keys)), dtype=torch.uint8)
         tmp = cache / f".{mine.name}.tmp"
-        save_file({"keys": keys_t, "tokens": torch.cat(tokens)}, tmp)
+        save_file({"rows": torch.cat(rows), "tokens": torch.cat(tokens)}, tmp)
         os.replace(tmp, mine)
     stats = tu.all_reduce_sum(counts.to(d.device)).cpu()
     if stats[2]:
@@ -241,11 +347,10 @@ def generated_maps(model: MapDreamModel, cfg: SPTConfig, d: tu.Dist, metrics) ->
             "token_accuracy_vs_gt": float(stats[0] / stats[1]),
         })  # fmt: skip
     tu.barrier()
-    maps = {}
+    maps = torch.full((len(features.current), model.config.bev.n_tokens), -1, dtype=torch.long)
     for path in sorted(cache.glob(f"rank*of{d.world}.safetensors")):
         t = load_file(path)
-        for key, row in zip(t["keys"].reshape(-1, 16).numpy(), t["tokens"], strict=True):
-            maps[key.tobytes()] = row
+        maps[t["rows"]] = t["tokens"]
     return maps
 
 
@@ -267,14 +372,17 @@ def run_stage(
     for name in names:
         getattr(model, name).requires_grad_(True).train()
     params = [p for p in model.parameters() if p.requires_grad]
-    maps = None
-    if stage == "policy" and cfg.variant == "map":
-        maps = generated_maps(model, cfg, d, metrics)
+    features = maps = None
+    if stage == "policy":
+        features = FrameFeatures.load_or_compute(model, cfg, d)
+        if cfg.variant == "map":
+            maps = generated_maps(model, cfg, d, metrics, features)
     for name in names:
         getattr(model, name).train()
     ds = StepSampleDataset(
-        cfg.data, model.config.history_frames, True, cfg.shuffle_buffer, cfg.seed, d.rank, d.world
-    )
+        cfg.data, model.config.history_frames, True, cfg.shuffle_buffer, cfg.seed, d.rank,
+        d.world, frames=stage == "map",
+    )  # fmt: skip
     if not len(ds):
         raise ValueError(f"{cfg.data}: rank {d.rank} of {d.world} gets no shard; use fewer ranks")
     total = getattr(cfg, f"{stage}_steps") or math.ceil(
@@ -282,7 +390,7 @@ def run_stage(
     )
     base_lr, warmup = getattr(cfg, f"{stage}_lr"), min(cfg.warmup_steps, max(1, total // 5))
     opt = torch.optim.AdamW(params, lr=base_lr, weight_decay=cfg.weight_decay)
-    loss_fn: nn.Module = StageLoss(model, stage, cfg.variant, maps)
+    loss_fn: nn.Module = StageLoss(model, stage, cfg.variant, features, maps)
     if d.world > 1:
         # unused: history-token head when a batch has no O_t; map inputs of the no-map policy
         unused = stage == "map" or cfg.variant == "no-map"
@@ -364,6 +472,11 @@ def save_training(
 def text_tokenizer(cfg: SPTConfig, d: tu.Dist) -> TextTokenizer:
     """The instruction tokenizer: loaded from --out (resume) or a directory, or trained once."""
     where = Path(cfg.out) / "text_tokenizer"
+    if cfg.init_from:  # the source run's tokenizer, copied so that this run stands alone
+        if d.is_main and not (where / "tokenizer.json").is_file():
+            TextTokenizer.load(Path(cfg.init_from) / "text_tokenizer").save(where)
+        tu.barrier()
+        return TextTokenizer.load(where)
     if cfg.text_tokenizer not in ("default", "samples"):
         return TextTokenizer.load(cfg.text_tokenizer)
     if d.is_main and not (where / "tokenizer.json").is_file():
@@ -380,6 +493,25 @@ def text_tokenizer(cfg: SPTConfig, d: tu.Dist) -> TextTokenizer:
         tok.save(where)
     tu.barrier()
     return TextTokenizer.load(where)
+
+
+def _init_weights(run: str, config: ModelConfig) -> dict[str, torch.Tensor]:
+    """BEV tokenizer, frame encoder and map module of a run whose map stage is done.
+
+    The policy is left as `build_model` made it, so a variant's policy trains from the same
+    start as the source run's did.
+    """
+    state = tu.load_state(Path(run) / "state")
+    if state is None:
+        raise FileNotFoundError(f"--init-from {run}: no training state in {run}/state")
+    files, scalars = state
+    if not {"tokenizer", "map"} <= set(scalars["done"]):
+        raise ValueError(f"--init-from {run}: its map stage is not done (done: {scalars['done']})")
+    theirs = {**scalars["model_config"], "use_map": config.use_map}
+    if theirs != json.loads(config.to_json()):
+        raise ValueError(f"--init-from {run}: saved with another model config")
+    shared = ("bev_tokenizer.", "frame_encoder.", "map_module.")
+    return {k: v for k, v in files["model.safetensors"].items() if k.startswith(shared)}
 
 
 def run_spt(cfg: SPTConfig) -> MapDreamModel | None:
@@ -414,12 +546,22 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
             raise ValueError(f"{out}/state: saved with another model config or world size")
         model.load_state_dict(files["model.safetensors"])
         done = list(scalars["done"])
-    elif d.is_main:
-        metrics.write({"stage": "config", "spt": dataclasses.asdict(cfg), "world": d.world})
+    else:
+        if cfg.init_from:
+            missing, _ = model.load_state_dict(
+                _init_weights(cfg.init_from, model.config), strict=False
+            )
+            if any(not k.startswith("policy.") for k in missing):
+                raise ValueError(f"--init-from {cfg.init_from}: weights missing: {missing}")
+            done = ["tokenizer", "map"]
+        if d.is_main:
+            metrics.write({"stage": "config", "spt": dataclasses.asdict(cfg), "world": d.world})
     budget = cfg.stop_after_steps or 1 << 62
     for stage in STAGES:
         if stage in done:
             continue
+        if budget <= 0:  # --stop-after-steps ran out at a stage's end
+            return None
         ended, used = run_stage(stage, model, cfg, d, metrics, state, done, budget)
         budget -= used
         if not ended:  # stopped inside the stage: the state is saved, --resume continues

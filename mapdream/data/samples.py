@@ -156,7 +156,7 @@ class Shard:
         """Every state of rollout r, decoded."""
         n, a = self.rollouts[r]["n_states"], int(self.offsets[r])
         return Rollout(
-            frames=np.stack([self.frame(r, t) for t in range(n)]),
+            frames=self.frames(r),
             bev=np.stack([self.bev(r, t) for t in range(n)]),
             labels=self._t["labels"][a : a + n].copy(),
             actions=self._t["actions"][a : a + n].copy(),
@@ -164,20 +164,30 @@ class Shard:
             meta=dict(self.rollouts[r]),
         )
 
-    def sample(self, r: int, t: int, history_frames: int = 8) -> dict:
-        """The training sample (rollout r, state t) as a dict of tensors (plus strings)."""
+    def frames(self, r: int) -> np.ndarray:
+        """Every RGB frame of rollout r, decoded: (n, S, S, 3) uint8."""
+        return np.stack([self.frame(r, t) for t in range(self.rollouts[r]["n_states"])])
+
+    def sample(self, r: int, t: int, history_frames: int = 8, frames: bool = True) -> dict:
+        """The training sample (rollout r, state t) as a dict of tensors (plus strings).
+
+        frames=False leaves out the images of o_t and O_t ("frame", "history"), for readers
+        that look frame features up by (rollout, t) instead of decoding them.
+        """
         i = self._row(r, t)
         slots = history_slots(t, history_frames)
-        current = self.frame(r, t)
-        history = np.zeros((history_frames, *current.shape), np.uint8)
-        for k, j in enumerate(slots):
-            history[k] = self.frame(r, j)
         index = np.full(history_frames, -1, np.int64)
         index[: len(slots)] = slots
         meta = self.rollouts[r]
+        images = {}
+        if frames:
+            current = self.frame(r, t)
+            history = np.zeros((history_frames, *current.shape), np.uint8)
+            for k, j in enumerate(slots):
+                history[k] = self.frame(r, j)
+            images = {"frame": torch.from_numpy(current), "history": torch.from_numpy(history)}
         return {
-            "frame": torch.from_numpy(current),
-            "history": torch.from_numpy(history),
+            **images,
             "history_mask": torch.from_numpy(index >= 0),
             "history_index": torch.from_numpy(index),
             "bev": torch.from_numpy(self.bev(r, t)),
@@ -227,6 +237,13 @@ class SampleShards:
     def n_rollouts(self) -> int:
         return int(self._rollout_starts[-1])
 
+    def rollout_rows(self) -> np.ndarray:
+        """Sample index of state 0 of every global rollout: sample (rollout, t) is row + t."""
+        starts = [
+            self.shard(k).offsets[:-1] + self._sample_starts[k] for k in range(len(self.shards))
+        ]
+        return np.concatenate(starts).astype(np.int64)
+
     def shard(self, k: int) -> Shard:
         """The k-th shard (in manifest order), opened once (memory-mapped, so cheap to keep)."""
         if k not in self._open:
@@ -273,12 +290,14 @@ class StepSampleDataset(IterableDataset):
         seed: int = 0,
         rank: int = 0,
         world_size: int = 1,
+        frames: bool = True,
     ) -> None:
         if not 0 <= rank < world_size:
             raise ValueError(f"rank must be in [0, world_size), got {rank} of {world_size}")
         self.index = SampleShards(directory, history_frames)
         self.shuffle, self.buffer_size, self.seed = shuffle, max(buffer_size, 1), seed
         self.rank, self.world_size = rank, world_size
+        self.frames = frames  # False: no images of o_t, O_t (see Shard.sample)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -311,14 +330,14 @@ class StepSampleDataset(IterableDataset):
             for r, meta in enumerate(shard.rollouts):
                 for t in range(meta["n_states"]):
                     if not self.shuffle:
-                        yield shard.sample(r, t, self.index.history_frames)
+                        yield shard.sample(r, t, self.index.history_frames, self.frames)
                         continue
                     buffer.append((shard, r, t))
                     if len(buffer) >= self.buffer_size:
                         j = int(rng.integers(len(buffer)))
                         buffer[j], buffer[-1] = buffer[-1], buffer[j]
                         s, rr, tt = buffer.pop()
-                        yield s.sample(rr, tt, self.index.history_frames)
+                        yield s.sample(rr, tt, self.index.history_frames, self.frames)
         for j in rng.permutation(len(buffer)).tolist():
             s, rr, tt = buffer[j]
-            yield s.sample(rr, tt, self.index.history_frames)
+            yield s.sample(rr, tt, self.index.history_frames, self.frames)

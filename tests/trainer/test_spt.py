@@ -28,12 +28,14 @@ from mapdream_trainer.cli import main
 from mapdream_trainer.spt import (
     SMOKE,
     STAGES,
+    FrameFeatures,
     SPTConfig,
     map_loss,
     model_config,
     run_spt,
     step_context,
 )
+from mapdream_trainer.train_utils import setup_distributed
 from tests.tiny_models import CORPUS
 
 
@@ -124,12 +126,16 @@ def test_training_context_matches_the_served_step(samples, tokenizer):
     served = [step(model, [session], [[f]])[0] for f in rollout.frames]
     batch = default_collate([shards.sample(1, t) for t in range(len(rollout.frames))])
     assert batch["history_mask"][-1].all()  # the last states sample O_t from more frames
+    features = FrameFeatures.compute(model, smoke(samples, Path("unused")), setup_distributed())
     with torch.no_grad():
         ctx = step_context(model, batch, torch.device("cpu"))
+        cached = features.context(model, batch, torch.device("cpu"))
         gen = model.map_module.generate(ctx)
     assert torch.equal(gen.tokens, torch.from_numpy(np.stack([r.bev_tokens for r in served])))
     lp = torch.from_numpy(np.stack([r.map_logprobs for r in served]))
     torch.testing.assert_close(gen.logprobs, lp, atol=1e-4, rtol=1e-4)
+    for name in ("history", "history_mask", "current", "instr_ids"):  # cached frames: same input
+        torch.testing.assert_close(getattr(cached, name), getattr(ctx, name), atol=1e-5, rtol=0)
 
 
 def test_map_loss_falls_on_a_tiny_batch(samples, tokenizer):
@@ -192,3 +198,33 @@ def test_policy_variants(samples, tmp_path, variant):
     assert model.config.use_map == (variant != "no-map")
     assert model.version == f"spt-{variant}-seed0"
     assert not (tmp_path / "map_cache").exists()  # only the generated-map policy needs it
+
+
+def test_stop_at_a_stage_end_leaves_the_next_stage_untouched(samples, tmp_path):
+    assert run_spt(smoke(samples, tmp_path, stop_after_steps=24)) is None  # 12 + 12
+    state = json.loads((tmp_path / "state" / "state.json").read_text())
+    assert state["done"] == ["tokenizer", "map"]
+    assert not (tmp_path / FrameFeatures.FILE).exists()  # the policy stage did not start
+
+
+def test_init_from_trains_only_a_fresh_policy_on_the_shared_map_module(full_run, samples, tmp_path):
+    model = run_spt(smoke(samples, tmp_path, init_from=str(full_run), variant="no-map"))
+    source = MapDreamModel.load(full_run / "checkpoint").state_dict()
+    fresh = build_model(model.config, model.tokenizer, seed=0).state_dict()
+    for name, value in model.state_dict().items():
+        if name.startswith("policy.map_"):  # never read by the no-map policy: as initialized
+            assert torch.equal(value, fresh[name]) and not torch.equal(value, source[name])
+        elif name.startswith("policy."):
+            assert not torch.equal(value, source[name]) and not torch.equal(value, fresh[name])
+        else:
+            assert torch.equal(value, source[name]), name
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in records} == {"config", "policy"}
+    assert not (tmp_path / FrameFeatures.FILE).exists()  # the source run's features were reused
+    assert not (tmp_path / "map_cache").exists()
+
+
+def test_init_from_refuses_a_run_without_a_map_stage(samples, tmp_path):
+    run_spt(smoke(samples, tmp_path / "src", stop_after_steps=5))
+    with pytest.raises(ValueError, match="map stage is not done"):
+        run_spt(smoke(samples, tmp_path / "dst", init_from=str(tmp_path / "src")))
