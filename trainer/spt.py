@@ -89,6 +89,9 @@ class SPTConfig:
     shuffle_buffer: int = _f(2048, "samples in the streaming shuffle buffer")
     text_tokenizer: str = _f("default", "default (train split text), samples, or a directory")
     text_vocab_size: int = _f(2048, "BPE vocabulary size when the tokenizer is trained here")
+    map_channels: str = _f(
+        "occupancy,distance,landmark", "BEV channels the map carries (the channel ablation)"
+    )
     tiny_model: bool = _f(False, "a tiny model (d32 x 2 layers, 4 history frames, 64 codes)")
     device: str = _f("auto", "cpu, cuda or auto")
     threads: int = _f(0, "torch intra-op threads per rank (0: leave torch's default)")
@@ -121,7 +124,9 @@ def model_config(cfg: SPTConfig, frame_px: int, bev_px: int) -> ModelConfig:
         mc = ModelConfig(frame, bev, tc, tc, history_frames=4, instruction_max_tokens=24)
     frame = dataclasses.replace(mc.frame, frame_size_px=frame_px)
     bev = dataclasses.replace(mc.bev, bev_size_px=bev_px)
-    return dataclasses.replace(mc, frame=frame, bev=bev, use_map=cfg.variant != "no-map")
+    channels = tuple(c.strip() for c in cfg.map_channels.split(",") if c.strip())
+    use_map = cfg.variant != "no-map"
+    return dataclasses.replace(mc, frame=frame, bev=bev, use_map=use_map, bev_channels=channels)
 
 
 def _context(

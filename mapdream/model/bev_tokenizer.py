@@ -28,6 +28,8 @@ from mapdream.model.config import BEV_STRIDE, BEVTokenizerConfig
 OCC_LEVELS = (0, 128, 255)  # occupancy class k <-> grey level OCC_LEVELS[k]
 N_IN = 6  # encoder input planes: occupancy one-hot (3), distance, traversable, landmark
 N_OUT = 6  # decoder output planes: occupancy logits (3), distance, traversable, landmark
+MAP_CHANNELS = ("occupancy", "distance", "landmark")  # the GT BEV's channels, in order
+ABSENT = (128, 0, 0)  # each channel's "nothing here": unobserved, no distance, no landmark
 
 
 def check_bev(bev: torch.Tensor, size_px: int | None = None) -> None:
@@ -217,7 +219,9 @@ def _init_weights(module: nn.Module) -> None:
 class BEVTokenizer(nn.Module):
     """VQ autoencoder over the 3-channel BEV image; `encode`/`decode` are the token interface."""
 
-    def __init__(self, config: BEVTokenizerConfig | None = None) -> None:
+    def __init__(
+        self, config: BEVTokenizerConfig | None = None, map_channels: tuple[str, ...] = MAP_CHANNELS
+    ) -> None:
         super().__init__()
         config = BEVTokenizerConfig() if config is None else config
         if len(config.channels) != 4:
@@ -229,7 +233,9 @@ class BEVTokenizer(nn.Module):
             raise ValueError(
                 f"bev_size_px must be a multiple of {BEV_STRIDE}, got {config.bev_size_px}"
             )
-        self.config = config
+        if not map_channels or set(map_channels) - set(MAP_CHANNELS):
+            raise ValueError(f"map_channels must be a non-empty subset of {MAP_CHANNELS}")
+        self.config, self.map_channels = config, tuple(map_channels)
         self.encoder = Encoder(config)
         self.quantizer = CosineVQ(config)
         self.decoder = Decoder(config)
@@ -249,18 +255,27 @@ class BEVTokenizer(nn.Module):
         if tokens.numel() and (tokens.min() < 0 or tokens.max() >= self.config.codebook_size):
             raise ValueError(f"token ids must be in [0, {self.config.codebook_size})")
 
+    def keep_channels(self, bev: torch.Tensor) -> torch.Tensor:
+        """The map with the channels this tokenizer leaves out set to their absent value."""
+        check_bev(bev, self.config.bev_size_px)
+        dropped = [i for i, c in enumerate(MAP_CHANNELS) if c not in self.map_channels]
+        if not dropped:
+            return bev
+        bev = bev.clone()
+        for i in dropped:
+            bev[..., i] = ABSENT[i]
+        return bev
+
     def forward(self, bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """uint8 (B, S, S, 3) -> output planes (B, 6, S, S), tokens (B, n), commit loss."""
-        check_bev(bev, self.config.bev_size_px)
-        z = self.encoder(bev_to_input(bev))  # (B, D, g, g)
+        z = self.encoder(bev_to_input(self.keep_channels(bev)))  # (B, D, g, g)
         z_q, tokens, commit = self.quantizer(z)
         return self.decoder(z_q), tokens, commit
 
     @torch.no_grad()
     def encode(self, bev: torch.Tensor) -> torch.Tensor:
         """uint8 (B, S, S, 3) -> token ids LongTensor (B, n_tokens)."""
-        check_bev(bev, self.config.bev_size_px)
-        z = self.encoder(bev_to_input(bev))  # (B, D, g, g)
+        z = self.encoder(bev_to_input(self.keep_channels(bev)))  # (B, D, g, g)
         d = z.shape[1]
         flat = F.normalize(z.permute(0, 2, 3, 1).reshape(-1, d), dim=1)  # (B*g*g, D)
         return self.quantizer.nearest(flat).reshape(bev.shape[0], self.n_tokens)
@@ -280,6 +295,7 @@ class BEVTokenizer(nn.Module):
 
     def loss(self, bev: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss on uint8 (B, S, S, 3): total, and its parts as floats."""
+        bev = self.keep_channels(bev)  # a left-out channel is learned as its constant
         out, _, commit = self(bev)
         occ_t = bev_occupancy_class(bev)  # (B, S, S) in {0, 1, 2}
         dist_t = bev[..., 1].float()  # (B, S, S)

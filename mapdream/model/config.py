@@ -78,6 +78,8 @@ class ModelConfig:
     text_vocab_size: int = 2048
     chunk_actions: int = 3  # N, the actions the policy emits per step
     use_map: bool = True  # False: the no-map ablation (policy without M_t)
+    # the BEV channels the map tokens carry (the paper's channel ablation); a left-out
+    # channel is set to its "nothing here" value in every map the BEV tokenizer sees
     bev_channels: tuple[str, ...] = ("occupancy", "distance", "landmark")
 
     def to_dict(self) -> dict[str, Any]:

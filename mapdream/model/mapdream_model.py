@@ -49,7 +49,7 @@ class MapDreamModel(nn.Module):
         self.version = version
         d = config.map_module.d_model
         self.frame_encoder = FrameEncoder(config.frame, d)
-        self.bev_tokenizer = BEVTokenizer(config.bev)
+        self.bev_tokenizer = BEVTokenizer(config.bev, config.bev_channels)
         self.map_module = MapModule(config)
         self.policy = Policy(config, d_frame=d, d_code=config.bev.code_dim)
         self.actions = ActionVocab(

@@ -182,3 +182,23 @@ def test_bad_input_raises_clear_errors():
         reconstruction_metrics(random_bev(1, 16), random_bev(2, 16))
     with pytest.raises(ValueError, match="4 stride-2 stages"):
         BEVTokenizer(BEVTokenizerConfig(channels=(8, 16, 32)))
+
+
+def test_a_left_out_channel_carries_no_information():
+    """Channel ablation: maps that differ only in left-out channels get the same tokens."""
+    bev = random_bev(2, 96)
+    other = random_bev(2, 96, seed=1)
+    other[..., 0] = bev[..., 0]  # same occupancy, other distance and landmarks
+    torch.manual_seed(0)
+    occupancy_only = BEVTokenizer(tiny().config, ("occupancy",))
+    assert torch.equal(occupancy_only.encode(bev), occupancy_only.encode(other))
+    kept = occupancy_only.keep_channels(bev)
+    assert torch.equal(kept[..., 0], bev[..., 0])
+    assert (kept[..., 1] == 0).all() and (kept[..., 2] == 0).all()
+    assert torch.isfinite(occupancy_only.loss(bev)[0])
+    full = tiny()
+    assert not torch.equal(full.encode(bev), full.encode(other))
+    with pytest.raises(ValueError, match="map_channels"):
+        BEVTokenizer(tiny().config, ("occupancy", "colour"))
+    with pytest.raises(ValueError, match="map_channels"):
+        BEVTokenizer(tiny().config, ())
