@@ -64,7 +64,9 @@ def _f(default, help: str):
 class SPTConfig:
     """Settings of one SPT job (each field is a --flag; see `mapdream-trainer spt --help`)."""
 
-    data: str = _f("data/samples", "directory of collected samples (manifest.json + shards)")
+    data: str = _f(
+        "data/samples", "directory of collected samples (manifest.json + shards); several: a,b"
+    )
     out: str = _f("runs/spt", "output: state/, metrics.jsonl, plots/, checkpoint/")
     seed: int = _f(0, "seed of initialization, data order and every RNG")
     variant: str = _f("map", "policy input: map (generated maps), no-map, gt-maps")
@@ -237,7 +239,7 @@ class FrameFeatures:
 
 def _features_key(model: MapDreamModel, cfg: SPTConfig) -> str:
     """Digest of the frame encoder's weights and the samples' manifest."""
-    h = hashlib.sha256((Path(cfg.data) / "manifest.json").read_bytes())
+    h = hashlib.sha256(SampleShards(cfg.data, 1).fingerprint().encode())
     for name, t in sorted(model.frame_encoder.state_dict().items()):
         h.update(name.encode())
         h.update(t.detach().cpu().contiguous().numpy().tobytes())
@@ -491,7 +493,7 @@ def text_tokenizer(cfg: SPTConfig, d: tu.Dist) -> TextTokenizer:
             index = SampleShards(cfg.data, 1)
             texts = []
             for shard in index.shards:  # the rollouts' JSON is in each shard's header
-                with safe_open(str(index.directory / shard["file"]), "numpy") as f:
+                with safe_open(str(shard["path"]), "numpy") as f:
                     texts += [r["instruction"] for r in json.loads(f.metadata()["rollouts"])]
             tok = TextTokenizer.train(texts, cfg.text_vocab_size)
         where.mkdir(parents=True, exist_ok=True)

@@ -13,6 +13,7 @@ needs no GL, so DataLoader workers stay light. See docs/samples-format.md.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -215,14 +216,32 @@ def read_manifest(directory: str | os.PathLike) -> dict:
     return manifest
 
 
-class SampleShards:
-    """Every sample of a collected directory, with random access to (rollout, t)."""
+def sample_dirs(data: str | os.PathLike | list) -> list[Path]:
+    """The collected directories of `data`: a path, a comma-separated list of paths, or a list
+    (e.g. the first collection plus a DAgger round of the learned policy)."""
+    if isinstance(data, (list, tuple)):
+        return [Path(d) for d in data]
+    return [Path(d.strip()) for d in str(data).split(",") if d.strip()]
 
-    def __init__(self, directory: str | os.PathLike, history_frames: int = 8) -> None:
-        self.directory = Path(directory)
+
+class SampleShards:
+    """Every sample of one or more collected directories, with random access to (rollout, t).
+
+    Several directories read as one set: their shards in the order given, each directory's
+    in manifest order.
+    """
+
+    def __init__(self, directory: str | os.PathLike | list, history_frames: int = 8) -> None:
+        self.directories = sample_dirs(directory)
+        if not self.directories:
+            raise ValueError("no sample directory given")
         self.history_frames = history_frames
-        self.manifest = read_manifest(directory)
-        self.shards: list[dict] = sorted(self.manifest["shards"], key=lambda s: s["index"])
+        self.manifests = [read_manifest(d) for d in self.directories]
+        self.shards: list[dict] = [
+            {**entry, "path": d / entry["file"]}
+            for d, m in zip(self.directories, self.manifests, strict=True)
+            for entry in sorted(m["shards"], key=lambda s: s["index"])
+        ]
         self.rollout_counts = np.array([s["rollouts"] for s in self.shards], np.int64)
         self.sample_counts = np.array([s["samples"] for s in self.shards], np.int64)
         self._rollout_starts = np.concatenate([[0], np.cumsum(self.rollout_counts)])
@@ -232,6 +251,13 @@ class SampleShards:
     def __len__(self) -> int:
         """Number of samples."""
         return int(self._sample_starts[-1])
+
+    def fingerprint(self) -> str:
+        """A digest of the manifests: equal for the same collected samples."""
+        h = hashlib.sha256()
+        for d in self.directories:
+            h.update((d / MANIFEST).read_bytes())
+        return h.hexdigest()
 
     @property
     def n_rollouts(self) -> int:
@@ -247,8 +273,7 @@ class SampleShards:
     def shard(self, k: int) -> Shard:
         """The k-th shard (in manifest order), opened once (memory-mapped, so cheap to keep)."""
         if k not in self._open:
-            path = self.directory / self.shards[k]["file"]
-            self._open[k] = Shard(path, int(self._rollout_starts[k]))
+            self._open[k] = Shard(self.shards[k]["path"], int(self._rollout_starts[k]))
         return self._open[k]
 
     def _locate_rollout(self, rollout: int) -> tuple[int, int]:
@@ -283,7 +308,7 @@ class StepSampleDataset(IterableDataset):
 
     def __init__(
         self,
-        directory: str | os.PathLike,
+        directory: str | os.PathLike | list,
         history_frames: int = 8,
         shuffle: bool = True,
         buffer_size: int = 2048,

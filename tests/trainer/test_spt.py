@@ -228,3 +228,20 @@ def test_init_from_refuses_a_run_without_a_map_stage(samples, tmp_path):
     run_spt(smoke(samples, tmp_path / "src", stop_after_steps=5))
     with pytest.raises(ValueError, match="map stage is not done"):
         run_spt(smoke(samples, tmp_path / "dst", init_from=str(tmp_path / "src")))
+
+
+def test_several_sample_directories_read_as_one_set(samples, tmp_path):
+    second = write_samples(tmp_path / "round2", shards=1, rollouts=3, states=4)
+    both = SampleShards(f"{samples},{second}")
+    first, extra = SampleShards(samples), SampleShards(second)
+    assert len(both) == len(first) + len(extra)
+    assert both.n_rollouts == first.n_rollouts + extra.n_rollouts
+    got, want = both.sample(first.n_rollouts + 2, 3), extra.sample(2, 3)
+    assert torch.equal(got["frame"], want["frame"]) and torch.equal(got["bev"], want["bev"])
+    rows = both.rollout_rows()
+    assert rows[first.n_rollouts] == len(first) and np.all(np.diff(rows) > 0)
+    assert both.fingerprint() != first.fingerprint()
+    model = run_spt(smoke(samples, tmp_path / "run", data=f"{samples},{second}", policy_steps=3))
+    assert model is not None
+    with pytest.raises(FileNotFoundError, match="mapdream-trainer collect"):
+        SampleShards(f"{samples},{tmp_path / 'missing'}")
