@@ -40,6 +40,8 @@ class CollectConfig:
     episodes_per_scene: int | None = None
     dagger_fraction: float = 0.15  # of rollouts (25% of samples: DAgger runs ~1.9x longer)
     dagger_policy: str = RolloutConfig.dagger_policy
+    dagger_checkpoint: str | None = None  # the "model" policy's checkpoint directory
+    oracle: bool = True  # False: only DAgger rollouts (a round beside an earlier collection)
     dagger_beta: float = RolloutConfig.dagger_beta  # the expert's action, else a random move
     detour_prob: float = RolloutConfig.detour_prob  # per step: 2-6 wrong turns, 2-6 steps
     seed: int = 0
@@ -57,6 +59,10 @@ class CollectConfig:
             raise ValueError(f"--dagger-beta must be in [0, 1], got {self.dagger_beta}")
         if self.dagger_policy not in DAGGER_POLICIES:
             raise ValueError(f"--dagger-policy must be one of {list(DAGGER_POLICIES)}")
+        if (self.dagger_policy == "model") != (self.dagger_checkpoint is not None):
+            raise ValueError("--dagger-checkpoint goes with --dagger-policy model, and only there")
+        if not self.oracle and self.dagger_fraction == 0:
+            raise ValueError("--no-oracle needs --dagger-fraction > 0 (nothing to collect)")
         sizes = (self.n_scenes or 1, self.episodes_per_scene or 1, self.shard_size, self.max_steps)
         if min(sizes) < 1 or self.chunk_actions < 1:
             raise ValueError("--scenes, --episodes-per-scene, --shard-size, --max-steps: >= 1")
@@ -83,7 +89,8 @@ def plan_shards(
     jobs: list[Job] = []
     index = 0
     for i, (episode, gt) in enumerate(pairs):
-        jobs.append(Job(episode, gt, "oracle", [cfg.seed, episode.episode_id, 0]))
+        if cfg.oracle:
+            jobs.append(Job(episode, gt, "oracle", [cfg.seed, episode.episode_id, 0]))
         n_dagger = int((i + 1) * ratio) - int(i * ratio)
         jobs += [
             Job(episode, gt, "dagger", [cfg.seed, episode.episode_id, k + 1])
@@ -152,6 +159,21 @@ def _episodes(out: Path, cfg: CollectConfig) -> Iterator[tuple[Episode, EpisodeG
     os.replace(tmp, cache)
 
 
+def check_policy_checkpoint(cfg: CollectConfig) -> None:
+    """Load the DAgger policy here (a bad checkpoint fails now, not in a worker)."""
+    from mapdream_trainer.collect_rollouts import load_policy_model
+
+    try:
+        model = load_policy_model(cfg.dagger_checkpoint)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"error: --dagger-checkpoint: {err}") from None
+    size = model.config.frame.frame_size_px
+    if size != cfg.frame_size_px:
+        raise SystemExit(
+            f"error: the checkpoint's frames are {size} px; collect with --frame-size {size}"
+        )
+
+
 def collect(cfg: CollectConfig, out: Path, workers: int = 2, progress: bool = True) -> dict:
     """Collect (or resume) the samples of `cfg` into `out`; returns the manifest."""
     from tqdm import tqdm
@@ -159,6 +181,8 @@ def collect(cfg: CollectConfig, out: Path, workers: int = 2, progress: bool = Tr
     from mapdream.data.samples import MANIFEST
 
     out, config = Path(out), cfg.resolved()
+    if cfg.dagger_policy == "model":
+        check_policy_checkpoint(cfg)
     manifest = open_manifest(out, config)
     done = {s["index"] for s in manifest["shards"] if (out / s["file"]).is_file()}
     if manifest["complete"] and len(done) == len(manifest["shards"]):
@@ -168,7 +192,7 @@ def collect(cfg: CollectConfig, out: Path, workers: int = 2, progress: bool = Tr
         shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
     manifest["shards"] = [s for s in manifest["shards"] if s["index"] in done]
     f = Fraction(cfg.dagger_fraction).limit_denominator(10**6)
-    total = int(config["n_scenes"] * config["episodes_per_scene"] / (1 - f))
+    total = int(config["n_scenes"] * config["episodes_per_scene"] * (cfg.oracle or f) / (1 - f))
     bar = tqdm(total=total, unit="rollout", desc="collect", file=sys.stderr, disable=not progress)
     finished = False
     pool, t0, samples, n_shards = Workers(cfg.rollout(), out, workers), time.perf_counter(), 0, 0
@@ -224,8 +248,28 @@ _FLAGS = (
         "--dagger-policy",
         "dagger_policy",
         str,
-        "DAgger's rollout policy (default %(default)s): only 'noisy-expert' (the expert, "
-        "random moves and detours) exists yet; the learned policy will plug in later",
+        "DAgger's rollout policy (default %(default)s): 'noisy-expert' (the expert, random "
+        "moves and detours) or 'model' (a trained checkpoint, greedy, executing its action "
+        "chunks as the evaluator does; needs --dagger-checkpoint)",
+    ),
+    (
+        "--dagger-checkpoint",
+        "dagger_checkpoint",
+        str,
+        "checkpoint directory of the 'model' DAgger policy",
+    ),
+    (
+        "--frame-size",
+        "frame_size_px",
+        int,
+        "RGB frame size in pixels, the model's (default %(default)s)",
+    ),
+    (
+        "--bev-size",
+        "bev_size_px",
+        int,
+        "GT BEV size in pixels: 96 / 192 / 384 give 36 / 144 / 576 map tokens "
+        "(default %(default)s)",
     ),
     (
         "--dagger-beta",
@@ -254,6 +298,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument(
             flag, dest=name, type=kind, default=getattr(d, name), choices=choices, help=text
         )
+    p.add_argument(
+        "--no-oracle",
+        dest="oracle",
+        action="store_false",
+        help="only DAgger rollouts: a round of the learned policy beside an earlier "
+        "collection (train on both with `spt --data A,B`)",
+    )
     workers = min(2, os.cpu_count() or 1)
     p.add_argument(
         "--workers",
@@ -278,7 +329,7 @@ def run_cli(args: argparse.Namespace) -> int:
         d = asdict(CollectConfig())
         values |= {k: v for k, v in SMOKE.items() if values[k] == d[k]}
     try:
-        cfg = CollectConfig(split=args.split, **values)
+        cfg = CollectConfig(split=args.split, oracle=args.oracle, **values)
         cfg.resolved()
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None

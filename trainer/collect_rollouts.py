@@ -11,6 +11,7 @@ spawned processes, each with its own GL context.
 
 from __future__ import annotations
 
+import functools
 import multiprocessing as mp
 import queue
 import time
@@ -112,6 +113,33 @@ class NoisyExpert:
         return int(self.rng.choice([FORWARD, LEFT, RIGHT]))
 
 
+@dataclass
+class ChunkAgentPolicy:
+    """An evaluator agent (one decision -> a chunk of actions) as a per-step policy.
+
+    The chunk runs action by action, then the agent decides again on every observation since
+    its last decision: the evaluator's execution policy (`evaluate.run_episode`), so DAgger
+    visits the states the evaluated policy visits.
+    """
+
+    agent: object  # evaluate.Agent: reset(episode, obs), act(observations) -> chunk
+    episode: Episode
+    pending: list[int] = field(default_factory=list)
+    seen: list[Observations] = field(default_factory=list)
+    started: bool = False
+
+    def __call__(self, pose: Pose, obs: Observations) -> int:
+        """The next action of the current chunk (a new decision once it is used up)."""
+        if not self.started:
+            self.agent.reset(self.episode, obs)
+            self.started = True
+        self.seen.append(obs)
+        if not self.pending:
+            self.pending = list(self.agent.act(self.seen)) or [STOP]
+            self.seen = []
+        return int(self.pending.pop(0))
+
+
 @dataclass(frozen=True)
 class RolloutConfig:
     """How a worker runs, labels and stores rollouts (a part of `CollectConfig`)."""
@@ -121,6 +149,7 @@ class RolloutConfig:
     dagger_policy: str = "noisy-expert"  # a key of DAGGER_POLICIES
     dagger_beta: float = 0.85  # noisy expert: chance of the expert's action
     detour_prob: float = 0.03  # noisy expert: per-step chance of a detour
+    dagger_checkpoint: str | None = None  # the learned policy ("model"): a checkpoint dir
     frame_size_px: int = 96
     bev_size_px: int = 96
     png_level: int = 1
@@ -132,10 +161,32 @@ def _noisy_expert(job: Job, labeler: ExpertLabeler, cfg: RolloutConfig) -> Polic
     return NoisyExpert(labeler.action, rng, cfg.dagger_beta, cfg.detour_prob)
 
 
+@functools.cache
+def load_policy_model(checkpoint: str):
+    """A checkpoint's model, loaded once per process (collection workers reuse it)."""
+    import torch
+
+    from mapdream.model.mapdream_model import MapDreamModel
+
+    torch.set_num_threads(1)  # one per worker process, as the evaluator's workers
+    return MapDreamModel.load(checkpoint).eval()
+
+
+def _learned_policy(job: Job, labeler: ExpertLabeler, cfg: RolloutConfig) -> Policy:
+    """The learned policy, greedy, through `pipeline.step` (the evaluator's model agent)."""
+    from mapdream_trainer.evaluate import ModelAgent
+
+    if cfg.dagger_checkpoint is None:
+        raise ValueError("the 'model' DAgger policy needs a checkpoint (--dagger-checkpoint)")
+    agent = ModelAgent(load_policy_model(cfg.dagger_checkpoint), None, False, job.seed[0])
+    return ChunkAgentPolicy(agent, job.episode)
+
+
 # DAgger's rollout policies by name: (job, expert labeler, config) -> a fresh policy for one
-# rollout. The learned policy (a checkpoint driven through `pipeline.step`) goes here.
+# rollout.
 DAGGER_POLICIES: dict[str, Callable[[Job, ExpertLabeler, RolloutConfig], Policy]] = {
     "noisy-expert": _noisy_expert,
+    "model": _learned_policy,
 }
 
 

@@ -231,3 +231,40 @@ def test_sample_format_imports_no_gl():
     code = "import sys, mapdream.data; print(sorted(m for m in sys.modules if 'pyglet' in m or 'miniworld' in m or m == 'mapdream.sim.render'))"  # noqa: E501
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_a_dagger_round_of_the_learned_policy_drives_as_the_evaluator(tiny_model, tmp_path):
+    from mapdream_trainer.evaluate import EvalConfig, Runner
+
+    checkpoint = tmp_path / "checkpoint"
+    tiny_model.save(checkpoint, "tiny-test", "test")
+    out = tmp_path / "round"
+    args = ["collect", "--smoke", "--episodes-per-scene", "1", "--dagger-fraction", "0.5",
+            "--no-oracle", "--dagger-policy", "model", "--dagger-checkpoint", str(checkpoint),
+            "--frame-size", "32", "--max-steps", "15", "--workers", "1", "--no-progress",
+            "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    shards = SampleShards(out)
+    assert shards.n_rollouts == 2  # 2 houses x 1 episode, one DAgger rollout each, no oracle
+    episodes, gt, _ = read_split(out / "episodes", "train")
+    runner = Runner(EvalConfig(checkpoint=checkpoint, max_steps=15), tiny_model)
+    try:
+        for i, episode in enumerate(episodes):
+            assert _meta(shards, i)["kind"] == "dagger"
+            rollout = shards.rollout(i)
+            record = runner.run(i, episode, gt[episode.episode_id]).record
+            driven = [Action(a).name for a in rollout.actions]
+            n = min(len(driven), len(record["actions"]))
+            assert n >= 1 and driven[:n] == record["actions"][:n]
+    finally:
+        runner.close()
+
+
+def test_a_dagger_round_refuses_a_checkpoint_of_another_frame_size(tiny_model, tmp_path):
+    tiny_model.save(tmp_path / "checkpoint", "tiny-test", "test")
+    args = ["collect", "--smoke", "--no-oracle", "--dagger-policy", "model"]
+    args += ["--out", str(tmp_path / "round"), "--dagger-checkpoint", str(tmp_path / "checkpoint")]
+    with pytest.raises(SystemExit, match="--frame-size 32"):
+        main(args)
+    with pytest.raises(SystemExit, match="--dagger-checkpoint"):
+        main(["collect", "--smoke", "--dagger-policy", "model", "--out", str(tmp_path / "x")])
