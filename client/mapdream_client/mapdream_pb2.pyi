@@ -103,7 +103,7 @@ class StepResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., actions: _Optional[_Iterable[_Union[Action, str]]] = ..., valid: _Optional[bool] = ..., bev_png: _Optional[bytes] = ..., model_version: _Optional[str] = ..., step_index: _Optional[int] = ..., last_sequence: _Optional[int] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("model_version", "model_config_json", "action_space", "chunk_actions", "frame_size_px", "bev_size_px", "bev_tokens", "history_frames", "max_frames_per_request", "max_instruction_chars", "max_sessions", "session_ttl_s", "server_version")
+    __slots__ = ("model_version", "model_config_json", "action_space", "chunk_actions", "frame_size_px", "bev_size_px", "bev_tokens", "history_frames", "max_frames_per_request", "max_instruction_chars", "max_sessions", "session_ttl_s", "server_version", "previous_model_version", "bev_channels", "max_body_bytes", "max_image_side_px", "batch_window_ms", "max_batch", "queue_limit", "ready")
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
     ACTION_SPACE_FIELD_NUMBER: _ClassVar[int]
@@ -117,6 +117,14 @@ class ServerInfo(_message.Message):
     MAX_SESSIONS_FIELD_NUMBER: _ClassVar[int]
     SESSION_TTL_S_FIELD_NUMBER: _ClassVar[int]
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
+    PREVIOUS_MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    BEV_CHANNELS_FIELD_NUMBER: _ClassVar[int]
+    MAX_BODY_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_IMAGE_SIDE_PX_FIELD_NUMBER: _ClassVar[int]
+    BATCH_WINDOW_MS_FIELD_NUMBER: _ClassVar[int]
+    MAX_BATCH_FIELD_NUMBER: _ClassVar[int]
+    QUEUE_LIMIT_FIELD_NUMBER: _ClassVar[int]
+    READY_FIELD_NUMBER: _ClassVar[int]
     model_version: str
     model_config_json: str
     action_space: _containers.RepeatedScalarFieldContainer[str]
@@ -130,7 +138,37 @@ class ServerInfo(_message.Message):
     max_sessions: int
     session_ttl_s: float
     server_version: str
-    def __init__(self, model_version: _Optional[str] = ..., model_config_json: _Optional[str] = ..., action_space: _Optional[_Iterable[str]] = ..., chunk_actions: _Optional[int] = ..., frame_size_px: _Optional[int] = ..., bev_size_px: _Optional[int] = ..., bev_tokens: _Optional[int] = ..., history_frames: _Optional[int] = ..., max_frames_per_request: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., max_sessions: _Optional[int] = ..., session_ttl_s: _Optional[float] = ..., server_version: _Optional[str] = ...) -> None: ...
+    previous_model_version: str
+    bev_channels: _containers.RepeatedScalarFieldContainer[str]
+    max_body_bytes: int
+    max_image_side_px: int
+    batch_window_ms: float
+    max_batch: int
+    queue_limit: int
+    ready: bool
+    def __init__(self, model_version: _Optional[str] = ..., model_config_json: _Optional[str] = ..., action_space: _Optional[_Iterable[str]] = ..., chunk_actions: _Optional[int] = ..., frame_size_px: _Optional[int] = ..., bev_size_px: _Optional[int] = ..., bev_tokens: _Optional[int] = ..., history_frames: _Optional[int] = ..., max_frames_per_request: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., max_sessions: _Optional[int] = ..., session_ttl_s: _Optional[float] = ..., server_version: _Optional[str] = ..., previous_model_version: _Optional[str] = ..., bev_channels: _Optional[_Iterable[str]] = ..., max_body_bytes: _Optional[int] = ..., max_image_side_px: _Optional[int] = ..., batch_window_ms: _Optional[float] = ..., max_batch: _Optional[int] = ..., queue_limit: _Optional[int] = ..., ready: _Optional[bool] = ...) -> None: ...
+
+class SessionInfo(_message.Message):
+    __slots__ = ("session_id", "robot_id", "instruction", "step_count", "last_sequence", "frames_seen", "model_version", "idle_s", "ttl_s")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    INSTRUCTION_FIELD_NUMBER: _ClassVar[int]
+    STEP_COUNT_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_SEEN_FIELD_NUMBER: _ClassVar[int]
+    MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    IDLE_S_FIELD_NUMBER: _ClassVar[int]
+    TTL_S_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    robot_id: str
+    instruction: str
+    step_count: int
+    last_sequence: int
+    frames_seen: int
+    model_version: str
+    idle_s: float
+    ttl_s: float
+    def __init__(self, session_id: _Optional[str] = ..., robot_id: _Optional[str] = ..., instruction: _Optional[str] = ..., step_count: _Optional[int] = ..., last_sequence: _Optional[int] = ..., frames_seen: _Optional[int] = ..., model_version: _Optional[str] = ..., idle_s: _Optional[float] = ..., ttl_s: _Optional[float] = ...) -> None: ...
 
 class Error(_message.Message):
     __slots__ = ("status", "code", "message", "retry_after_s", "session_id")

@@ -1,0 +1,144 @@
+"""The FastAPI app: assembles the routers, the error handlers, request metrics and lifespan.
+
+`create_app` builds nothing at import time. Without a registry it makes one and loads
+`settings.checkpoint_dir` in the background once the app starts, so /healthz answers at
+once and /readyz turns 200 when the model is verified and warmed up.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+import mapdream
+from mapdream_server import errors, schemas
+from mapdream_server.errors import StepError
+from mapdream_server.registry import ModelRegistry
+from mapdream_server.routes import admin, ops, sessions, step
+from mapdream_server.routes.common import error_reply
+from mapdream_server.service import StepService
+from mapdream_server.settings import ServerSettings, get_settings
+
+log = logging.getLogger(__name__)
+DESCRIPTION = """MapDream's inference service: a robot sends its newest camera frame(s) and
+the instruction, the server keeps the episode's history and answers the next 3 actions (and,
+if asked, the generated BEV map). Bodies are `mapdream.v1` protos (protos/mapdream/v1) as
+`application/x-protobuf`, or the same fields as JSON with images in base64."""
+
+
+def _load_in_background(service: StepService, path: str) -> None:
+    def run() -> None:
+        try:
+            service.registry.load(path)
+            service.metrics.model_loads.labels(result="ok").inc()
+        except StepError as err:
+            service.metrics.model_loads.labels(result="refused").inc()
+            log.error("the start-up checkpoint was refused; not ready: %s", err.message)
+
+    threading.Thread(target=run, name="mapdream-load", daemon=True).start()
+
+
+def _openapi(app: FastAPI) -> Callable[[], dict]:
+    """The generated schema plus the StepRequest models (the /step body is read by hand)."""
+
+    def build() -> dict:
+        if app.openapi_schema is None:
+            spec = get_openapi(
+                title=app.title,
+                version=app.version,
+                description=app.description,
+                routes=app.routes,
+            )
+            components = spec.setdefault("components", {}).setdefault("schemas", {})
+            body = schemas.StepRequest.model_json_schema(
+                ref_template="#/components/schemas/{model}"
+            )
+            components.update(body.pop("$defs", {}))
+            components["StepRequest"] = body
+            app.openapi_schema = spec
+        return app.openapi_schema
+
+    return build
+
+
+def create_app(
+    settings: ServerSettings | None = None,
+    registry: ModelRegistry | None = None,
+    service: StepService | None = None,
+) -> FastAPI:
+    """The HTTP app over one `StepService`.
+
+    Args:
+        settings: the configuration (default: `get_settings()`, from the environment).
+        registry: the models; None: a new one that loads `settings.checkpoint_dir` at start.
+        service: a prepared service (tests pass one with a wrapped pipeline or fake clock);
+            it overrides `settings` and `registry`.
+    """
+    if service is not None:
+        settings, registry = service.settings, service.registry
+    settings = settings or get_settings()
+    load_at_start = registry is None
+    registry = registry or ModelRegistry(settings.device)
+    service = service or StepService(settings, registry)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        service.start()
+        if load_at_start:
+            _load_in_background(service, str(settings.checkpoint_dir))
+        yield
+        service.close()
+
+    app = FastAPI(
+        title="MapDream server",
+        version=mapdream.__version__,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.service = service
+    for router in (step.router, sessions.router, ops.router):
+        app.include_router(router)
+    if settings.admin_enabled():
+        app.include_router(admin.router)
+    _add_handlers(app, service)
+    app.openapi = _openapi(app)
+    return app
+
+
+def _add_handlers(app: FastAPI, service: StepService) -> None:
+    @app.exception_handler(StepError)
+    async def on_step_error(request: Request, err: StepError) -> Response:
+        return error_reply(request, err)
+
+    @app.exception_handler(RequestValidationError)
+    async def on_invalid(request: Request, err: RequestValidationError) -> Response:
+        parts = [f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors()[:5]]
+        return error_reply(request, StepError(422, errors.INVALID_REQUEST, "; ".join(parts)))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def on_http(request: Request, err: StarletteHTTPException) -> Response:
+        code = {404: "not_found", 405: "method_not_allowed"}.get(err.status_code, "http_error")
+        return error_reply(request, StepError(err.status_code, code, str(err.detail)))
+
+    @app.exception_handler(Exception)
+    async def on_bug(request: Request, err: Exception) -> Response:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return error_reply(request, StepError(500, errors.INTERNAL, "internal error (logged)"))
+
+    @app.middleware("http")
+    async def count(request: Request, call_next: Callable[[Request], Awaitable[Response]]):
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        label = getattr(route, "path", "unmatched")
+        service.metrics.requests.labels(route=label, status=str(response.status_code)).inc()
+        service.metrics.request_latency.labels(route=label).observe(time.perf_counter() - t0)
+        return response

@@ -1,0 +1,1 @@
+"""HTTP routes: one `APIRouter` per concern; `http_app.create_app` assembles them."""

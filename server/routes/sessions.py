@@ -1,0 +1,42 @@
+"""GET and DELETE /v1/sessions/{session_id}: inspect or forget a server-side session."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+
+from mapdream_server import schemas
+from mapdream_server.routes.common import (
+    BINARY_SCHEMA,
+    PROTOBUF,
+    ServiceDep,
+    error_responses,
+    reply,
+)
+
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
+
+
+@router.get(
+    "/{session_id}",
+    summary="Inspect a session: instruction, step count, newest frame, model",
+    response_model=schemas.SessionInfo,
+    responses={
+        200: {"description": "the session", "content": {PROTOBUF: BINARY_SCHEMA}},
+        **error_responses(404),
+    },
+)
+def get_session(session_id: str, request: Request, service: ServiceDep) -> Response:
+    """The session's `SessionInfo`."""
+    return reply(request, service.session_info(session_id))
+
+
+@router.delete(
+    "/{session_id}",
+    summary="Forget a session (its next step must start a new episode)",
+    status_code=204,
+    responses={204: {"description": "the session is gone"}, **error_responses(404)},
+)
+def delete_session(session_id: str, service: ServiceDep) -> Response:
+    """Drop the session; a step of it in flight still finishes."""
+    service.delete_session(session_id)
+    return Response(status_code=204)

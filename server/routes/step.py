@@ -1,0 +1,63 @@
+"""POST /step: one step of one session, as JSON or as `application/x-protobuf`."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from starlette.concurrency import run_in_threadpool
+
+from mapdream_server import codec, errors, schemas
+from mapdream_server.errors import StepError
+from mapdream_server.routes.common import (
+    BINARY_SCHEMA,
+    JSON,
+    PROTOBUF,
+    PROTOBUF_TYPES,
+    ServiceDep,
+    error_responses,
+    media_type,
+    read_body,
+    reply,
+)
+
+router = APIRouter(tags=["step"])
+
+_REQUEST_BODY = {
+    "required": True,
+    "description": "a `mapdream.v1.StepRequest`: JSON (images base64) or serialized protobuf",
+    "content": {
+        JSON: {"schema": {"$ref": "#/components/schemas/StepRequest"}},
+        PROTOBUF: BINARY_SCHEMA,
+    },
+}
+
+
+@router.post(
+    "/step",
+    summary="Serve one step: new frame(s) in, the next action chunk out",
+    description=(
+        "Send the session's newest frame(s) (usually one) and, to start or reset an "
+        "episode, the instruction. The answer (JSON or protobuf, as the request) carries up "
+        "to 3 actions, the model version, the step index and per-stage timings, plus the BEV "
+        "PNG if `options.return_bev`. A refused request leaves the session unchanged."
+    ),
+    response_model=schemas.StepResponse,
+    responses={
+        200: {"description": "the action chunk", "content": {PROTOBUF: BINARY_SCHEMA}},
+        **error_responses(400, 404, 409, 413, 415, 422, 429, 503),
+    },
+    openapi_extra={"requestBody": _REQUEST_BODY},
+)
+async def step(request: Request, service: ServiceDep) -> Response:
+    """Decode the body, run the transport-agnostic step off the event loop, encode."""
+    kind = media_type(request.headers.get("content-type"))
+    if kind not in (JSON, *PROTOBUF_TYPES):
+        raise StepError(
+            415,
+            errors.UNSUPPORTED_MEDIA_TYPE,
+            f"Content-Type {kind or '(none)'!r}: expected {JSON} or {PROTOBUF}",
+        )
+    body = await read_body(request, service.settings.max_body_bytes)
+    parse = codec.parse_json_request if kind == JSON else codec.parse_protobuf_request
+    message = parse(body)
+    response = await run_in_threadpool(service.step, message)
+    return reply(request, response)

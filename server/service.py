@@ -1,0 +1,329 @@
+"""The transport-agnostic step service: `StepService.step(pb.StepRequest) -> pb.StepResponse`.
+
+Every transport (the HTTP routes here, the Zenoh bridge) decodes its payload into the proto
+message and calls this one door; a refusal is a `StepError` the transport encodes. The order
+of work keeps a refused request from touching any session: (1) validate everything that can
+be checked alone (sizes, ids, instruction, frame numbers within the request, sampling) and
+decode the images; (2) check out the session (busy -> 429); (3) check the session rules
+(unknown session, sequence continuity, instruction, model pinning); (4) hand the step to the
+model worker, whose commit is the only writer of session state.
+
+Session rules (docs/server.md): a new episode starts with an instruction (an unknown session
+without one is 404 `unknown_session`: it may have expired or been evicted) and frame 0;
+each later step's first frame is the last one seen plus 1 (409 otherwise); an episode stays
+on the model that started it until reset (see registry.py).
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import TimeoutError as FutureTimeout
+
+import mapdream
+from mapdream import pipeline
+from mapdream.pipeline import SessionState, StepResult
+from mapdream_client import mapdream_pb2 as pb
+from mapdream_server import codec, errors
+from mapdream_server.batcher import Batcher, StepJob
+from mapdream_server.errors import StepError
+from mapdream_server.metrics import ServerMetrics
+from mapdream_server.registry import LoadedModel, ModelRegistry, StepFn
+from mapdream_server.sessions import Session, SessionStore
+from mapdream_server.settings import ServerSettings
+from mapdream_server.validation import validate_request
+
+log = logging.getLogger(__name__)
+BEV_PNG_CHANNELS = ("occupancy", "distance", "landmark")  # R, G, B of `bev_png`
+NOT_READY_RETRY_AFTER_S = 2.0
+
+
+class StepService:
+    """Sessions, the model worker and the registry behind one `step` door.
+
+    Args:
+        settings: limits and batching parameters.
+        registry: the models (it may still be empty: steps get 503 until a load).
+        metrics: where to count (a fresh `ServerMetrics` if None).
+        step_fn: the pipeline step (tests wrap it to count batches).
+        clock: monotonic seconds for session TTLs (tests pass a fake one).
+    """
+
+    def __init__(
+        self,
+        settings: ServerSettings,
+        registry: ModelRegistry,
+        metrics: ServerMetrics | None = None,
+        step_fn: StepFn = pipeline.step,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.settings = settings
+        self.registry = registry
+        self.metrics = metrics or ServerMetrics()
+        self.sessions = SessionStore(
+            settings.max_sessions,
+            settings.session_ttl_s,
+            clock,
+            on_evict=lambda reason: self.metrics.evictions.labels(reason=reason).inc(),
+        )
+        self.batcher = Batcher(
+            step_fn,
+            settings.batch_window_ms,
+            settings.max_batch,
+            settings.queue_limit,
+            on_batch=self.metrics.batch_size.observe,
+        )
+        self.metrics.bind_gauges(self.sessions.count, self.batcher.depth)
+        registry.listeners.append(self._models_changed)
+        self._models_changed(registry)
+
+    def start(self) -> None:
+        """Start the model worker."""
+        self.batcher.start()
+
+    def close(self) -> None:
+        """Stop the model worker (steps still waiting get 503)."""
+        self.batcher.close()
+
+    def ready(self) -> bool:
+        """A model is loaded and warmed up, and the worker runs."""
+        return self.registry.live is not None and self.batcher.running()
+
+    def _models_changed(self, registry: ModelRegistry) -> None:
+        live, previous = registry.live, registry.previous
+        self.metrics.set_models(live and live.version, previous and previous.version)
+
+    # --- the step --------------------------------------------------------------------------
+
+    def step(self, request: pb.StepRequest) -> pb.StepResponse:
+        """Serve one step of one session.
+
+        Raises:
+            StepError: the request is refused (docs/server.md lists the codes); the
+                session is then exactly as it was before.
+        """
+        t0 = time.perf_counter()
+        try:
+            return self._step(request, t0)
+        except StepError as err:
+            err.session_id = err.session_id or request.session_id
+            self.metrics.step_errors.labels(code=err.code).inc()
+            raise
+
+    def _step(self, request: pb.StepRequest, t0: float) -> pb.StepResponse:
+        frames, sampling, seed = validate_request(request, self.settings)
+        t_decode = time.perf_counter()
+        live = self.registry.live
+        if live is None:
+            raise StepError(
+                503, errors.NOT_READY, "no model is loaded yet", NOT_READY_RETRY_AFTER_S
+            )
+        session = self.sessions.checkout(request.session_id)
+        release_now = True
+        try:
+            loaded, state, new_episode = self._plan(session, request, live)
+            self._check_sequence(session, request, new_episode)
+            job = StepJob(
+                loaded,
+                state,
+                frames,
+                sampling,
+                seed,
+                request.options.return_bev,
+                commit=lambda result: self._commit(session, request, loaded, state, new_episode),
+            )
+            future = self.batcher.submit(job)
+            try:
+                result = future.result(timeout=self.settings.request_timeout_s)
+            except FutureTimeout:
+                release_now = False  # the worker still owns the state: release when it is done
+                future.add_done_callback(lambda _: self.sessions.release(session))
+                raise StepError(
+                    503,
+                    errors.TIMEOUT,
+                    f"the model did not answer within {self.settings.request_timeout_s} s",
+                    retry_after_s=1.0,
+                ) from None
+        finally:
+            if release_now:
+                self.sessions.release(session)
+        return self._response(request, loaded, state, job.queue_ms, result, t0, t_decode)
+
+    def _plan(
+        self, session: Session, request: pb.StepRequest, live: LoadedModel
+    ) -> tuple[LoadedModel, SessionState, bool]:
+        """(model, state, new episode?) of this step, or the refusal."""
+        instruction = request.instruction
+        if request.reset or session.state is None:
+            if not instruction.strip():
+                if session.state is None:
+                    raise StepError(
+                        404,
+                        errors.UNKNOWN_SESSION,
+                        f"session {request.session_id!r} is unknown (never started, expired or "
+                        "evicted); send the instruction to start it",
+                    )
+                raise StepError(
+                    422, errors.EMPTY_INSTRUCTION, "a reset starts an episode: send its instruction"
+                )
+            return live, pipeline.new_session(live.model, instruction), True
+        loaded = self.registry.get(session.generation)
+        if loaded is None:
+            now = live.version
+            raise StepError(
+                409,
+                errors.MODEL_CHANGED,
+                f"this episode ran on model {session.model_version!r}, which is no longer "
+                f"loaded (now {now!r}); send reset=true with the instruction",
+            )
+        if instruction and instruction != session.state.instruction:
+            raise StepError(
+                409,
+                errors.INSTRUCTION_MISMATCH,
+                "the instruction differs from the episode's; send reset=true to start a new "
+                "episode with it",
+            )
+        return loaded, session.state, False
+
+    @staticmethod
+    def _check_sequence(session: Session, request: pb.StepRequest, new_episode: bool) -> None:
+        expected = 0 if new_episode else session.last_sequence + 1
+        first = request.frames[0].sequence
+        if first == expected:
+            return
+        what = "a new episode starts at" if new_episode else "the next frame is"
+        code = errors.SEQUENCE_GAP if first > expected else errors.SEQUENCE_OUT_OF_ORDER
+        raise StepError(409, code, f"{what} sequence {expected}, got {first}")
+
+    @staticmethod
+    def _commit(
+        session: Session,
+        request: pb.StepRequest,
+        loaded: LoadedModel,
+        state: SessionState,
+        new_episode: bool,
+    ) -> None:
+        """Session bookkeeping after a successful step (runs on the model worker)."""
+        if new_episode:
+            session.state = state
+            session.generation = loaded.generation
+            session.model_version = loaded.version
+            session.robot_id = request.robot_id
+        session.last_sequence = request.frames[-1].sequence
+
+    def _response(
+        self,
+        request: pb.StepRequest,
+        loaded: LoadedModel,
+        state: SessionState,
+        queue_ms: float,
+        result: StepResult,
+        t0: float,
+        t_decode: float,
+    ) -> pb.StepResponse:
+        bev_png = b""
+        if request.options.return_bev and result.bev is not None:
+            bev_png = codec.encode_png(result.bev)
+        timings = dict(result.timings_ms)
+        timings["decode_ms"] = (t_decode - t0) * 1e3
+        timings["queue_ms"] = queue_ms
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        self.metrics.observe_stages(timings)
+        self.metrics.steps.labels(model_version=loaded.version).inc()
+        return pb.StepResponse(
+            session_id=request.session_id,
+            actions=list(result.actions),
+            valid=result.valid,
+            bev_png=bev_png,
+            model_version=loaded.version,
+            step_index=state.steps - 1,
+            last_sequence=request.frames[-1].sequence,
+            timings=pb.StageTimings(**{k: v for k, v in timings.items() if k.endswith("_ms")}),
+        )
+
+    # --- sessions, info, admin ---------------------------------------------------------------
+
+    def session_info(self, session_id: str) -> pb.SessionInfo:
+        """The state of one session (404 `unknown_session` if there is none)."""
+        info = self.sessions.info(session_id)
+        if info is None:
+            raise StepError(
+                404, errors.UNKNOWN_SESSION, f"no session {session_id!r}", session_id=session_id
+            )
+        return info
+
+    def delete_session(self, session_id: str) -> None:
+        """Forget a session (404 `unknown_session` if there is none)."""
+        if not self.sessions.delete(session_id):
+            raise StepError(
+                404, errors.UNKNOWN_SESSION, f"no session {session_id!r}", session_id=session_id
+            )
+
+    def info(self) -> pb.ServerInfo:
+        """What the server runs and the limits it enforces."""
+        s, live, previous = self.settings, self.registry.live, self.registry.previous
+        info = pb.ServerInfo(
+            action_space=[pb.Action.Name(i) for i in range(len(pb.Action.keys()))],
+            max_frames_per_request=s.max_frames_per_request,
+            max_instruction_chars=s.max_instruction_chars,
+            max_sessions=s.max_sessions,
+            session_ttl_s=s.session_ttl_s,
+            server_version=mapdream.__version__,
+            previous_model_version=previous.version if previous else "",
+            bev_channels=list(BEV_PNG_CHANNELS),
+            max_body_bytes=s.max_body_bytes,
+            max_image_side_px=s.max_image_side_px,
+            batch_window_ms=s.batch_window_ms,
+            max_batch=s.max_batch,
+            queue_limit=s.queue_limit,
+            ready=self.ready(),
+        )
+        if live is not None:
+            cfg = live.model.config
+            info.model_version = live.version
+            info.model_config_json = live.config_json
+            info.chunk_actions = cfg.chunk_actions
+            info.frame_size_px = cfg.frame.frame_size_px
+            info.bev_size_px = cfg.bev.bev_size_px
+            info.bev_tokens = cfg.bev.n_tokens
+            info.history_frames = cfg.history_frames
+        return info
+
+    def authorize(self, token: str | None) -> None:
+        """Check an admin bearer token.
+
+        Raises:
+            StepError: 403 when admin is off or the token is wrong, 401 when none was given.
+        """
+        if not self.settings.admin_enabled():
+            raise StepError(403, errors.FORBIDDEN, "admin operations are off (no admin_token)")
+        if not token:
+            raise StepError(401, errors.UNAUTHORIZED, "an admin bearer token is required")
+        expected = self.settings.admin_token.get_secret_value()
+        if not hmac.compare_digest(token.encode(), expected.encode()):
+            raise StepError(403, errors.FORBIDDEN, "the admin token is wrong")
+
+    def announce(self, announcement: pb.CheckpointAnnouncement) -> pb.ServerInfo:
+        """Load (or roll back to) a checkpoint as announced; authorized by its token.
+
+        Raises:
+            StepError: 401/403 (token), 409 (`no_previous_model`, `load_in_progress`) or
+                422 (`bad_checkpoint`, `version_mismatch`); the live model is unchanged then.
+        """
+        self.authorize(announcement.token)
+        try:
+            if announcement.rollback:
+                self.registry.rollback()
+                self.metrics.model_loads.labels(result="rollback").inc()
+            else:
+                if not announcement.path:
+                    raise StepError(422, errors.BAD_CHECKPOINT, "the announcement has no path")
+                self.registry.load(announcement.path, announcement.version)
+                self.metrics.model_loads.labels(result="ok").inc()
+        except StepError as err:
+            log.warning("checkpoint announcement refused: %s", err.message)
+            self.metrics.model_loads.labels(result="refused").inc()
+            raise
+        return self.info()

@@ -1,0 +1,99 @@
+"""Checks of a step request that need no session: sizes, ids, instruction, frames, sampling.
+
+They all run before the service touches any session, so a request refused here changes
+nothing. Images are decoded here (codec.decode_frame), after the cheap checks.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import re
+
+import numpy as np
+
+from mapdream.model.decoding import GREEDY, SamplingConfig
+from mapdream_client import mapdream_pb2 as pb
+from mapdream_server import codec, errors
+from mapdream_server.errors import StepError
+from mapdream_server.settings import ServerSettings
+
+ID_PATTERN = re.compile(r"^[A-Za-z0-9._:@-]{1,128}$")
+
+
+def validate_request(
+    request: pb.StepRequest, settings: ServerSettings
+) -> tuple[list[np.ndarray], SamplingConfig, int]:
+    """Check a step on its own and decode its frames: (frames, sampling, seed).
+
+    Raises:
+        StepError: 413, 409 (`sequence_gap` within the request) or 422; see docs/server.md.
+    """
+    s = settings
+    size = request.ByteSize()
+    if size > s.max_body_bytes:
+        raise StepError(
+            413,
+            errors.BODY_TOO_LARGE,
+            f"the request is {size} bytes; at most {s.max_body_bytes}",
+        )
+    if not ID_PATTERN.match(request.session_id):
+        raise StepError(
+            422,
+            errors.INVALID_REQUEST,
+            f"session_id {request.session_id[:40]!r} must be 1-128 characters of "
+            "letters, digits and . _ : @ -",
+        )
+    if request.robot_id and not ID_PATTERN.match(request.robot_id):
+        raise StepError(
+            422,
+            errors.INVALID_REQUEST,
+            f"robot_id {request.robot_id[:40]!r} must be 1-128 characters of "
+            "letters, digits and . _ : @ - (or empty)",
+        )
+    if len(request.instruction) > s.max_instruction_chars:
+        raise StepError(
+            422,
+            errors.INSTRUCTION_TOO_LONG,
+            f"the instruction has {len(request.instruction)} characters; at most "
+            f"{s.max_instruction_chars}",
+        )
+    n = len(request.frames)
+    if n == 0:
+        raise StepError(422, errors.NO_FRAMES, "a step needs at least one new frame")
+    if n > s.max_frames_per_request:
+        raise StepError(
+            422,
+            errors.TOO_MANY_FRAMES,
+            f"{n} frames in one request; at most {s.max_frames_per_request}",
+        )
+    sequences = [f.sequence for f in request.frames]
+    for a, b in itertools.pairwise(sequences):
+        if b != a + 1:
+            raise StepError(
+                409,
+                errors.SEQUENCE_GAP,
+                f"the request's frames must be numbered consecutively, got {sequences}",
+            )
+    sampling, seed = sampling_of(request.options)
+    frames = []
+    for i, f in enumerate(request.frames):
+        try:
+            frames.append(codec.decode_frame(f.image, s.max_image_side_px))
+        except StepError as err:
+            err.message = f"frame {i} (sequence {f.sequence}): {err.message}"
+            raise
+    return frames, sampling, seed
+
+
+def sampling_of(options: pb.StepOptions) -> tuple[SamplingConfig, int]:
+    """The sampling settings of a request: greedy unless `sample`; (config, seed or 0)."""
+    if not options.HasField("sampling") or not options.sampling.sample:
+        return GREEDY, 0
+    s = options.sampling
+    if not math.isfinite(s.temperature) or s.temperature < 0:
+        raise StepError(
+            422, errors.BAD_SAMPLING, f"temperature must be >= 0 (0: 1.0), got {s.temperature}"
+        )
+    temperature = s.temperature or 1.0
+    return SamplingConfig(greedy=False, temperature=temperature, top_k=s.top_k), s.seed

@@ -1,0 +1,142 @@
+"""Server test fixtures: tiny checkpoints on disk, and apps over them through TestClient."""
+
+from __future__ import annotations
+
+import base64
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+from mapdream import pipeline
+from mapdream.model.mapdream_model import MapDreamModel, build_model
+from mapdream_server import codec
+from mapdream_server.http_app import create_app
+from mapdream_server.registry import ModelRegistry
+from mapdream_server.service import StepService
+from mapdream_server.settings import ServerSettings
+from tests.tiny_models import tiny_config
+
+INSTRUCTION = "walk past the blue sofa and stop next to the fridge"
+TOKEN = "s3cret-token"
+
+
+def frames(n: int, seed: int, size: int = 48) -> list[np.ndarray]:
+    """n random uint8 RGB frames (seeded)."""
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def png_b64(frame: np.ndarray) -> str:
+    """A frame as a base64 PNG (lossless, so the server sees exactly `frame`)."""
+    return base64.b64encode(codec.encode_png(frame)).decode()
+
+
+def json_step(
+    client: TestClient,
+    session_id: str,
+    images: list[np.ndarray],
+    first_sequence: int,
+    instruction: str = "",
+    reset: bool = False,
+    return_bev: bool = False,
+):
+    """POST a JSON step with PNG frames numbered from `first_sequence`."""
+    body = {
+        "session_id": session_id,
+        "robot_id": "robot-1",
+        "instruction": instruction,
+        "reset": reset,
+        "frames": [
+            {"image": png_b64(f), "sequence": first_sequence + i} for i, f in enumerate(images)
+        ],
+        "options": {"return_bev": return_bev},
+    }
+    return client.post("/step", json=body)
+
+
+class CountingStep:
+    """Wraps `pipeline.step`: counts calls and batch sizes; can hold the first call."""
+
+    def __init__(self) -> None:
+        self.batch_sizes: list[int] = []
+        self.hold = None  # a threading.Event the next call waits on, if set
+
+    def __call__(self, model, sessions, new_frames, **options):
+        if self.hold is not None:
+            event, self.hold = self.hold, None
+            assert event.wait(30), "the test never released the held step"
+        self.batch_sizes.append(len(sessions))
+        return pipeline.step(model, sessions, new_frames, **options)
+
+
+def decisive(model: MapDreamModel) -> MapDreamModel:
+    """Make an untrained model emit actions: grow the action tokens' rows of the tied head.
+
+    An untrained tiny policy ends its chunk at once (no actions); with the four action rows
+    scaled up and the rest scaled down it answers three actions, so tests compare real names.
+    """
+    ids = list(model.tokenizer.action_token_ids)
+    with torch.no_grad():
+        weight = model.policy.text.weight  # (V, C), also the output head
+        scale = torch.full((weight.shape[0], 1), 0.05)
+        scale[ids] = 10.0
+        weight.mul_(scale)
+    return model
+
+
+@pytest.fixture()
+def checkpoints(tmp_path: Path, tokenizer) -> dict[str, Path]:
+    """Two tiny checkpoints with different weights (and actions): v1 and v2."""
+    out = {}
+    for seed, version in enumerate(("v1", "v2")):
+        model = build_model(tiny_config(tokenizer.vocab_size), tokenizer, seed=seed).eval()
+        out[version] = decisive(model).save(tmp_path / version, version, "test")
+    return out
+
+
+def make_settings(checkpoint_dir: Path, **overrides) -> ServerSettings:
+    """Test settings: admin on, no batching window unless asked."""
+    values = {
+        "checkpoint_dir": checkpoint_dir,
+        "admin_token": TOKEN,
+        "batch_window_ms": 0.0,
+        "request_timeout_s": 30.0,
+    }
+    values.update(overrides)
+    return ServerSettings(**values)
+
+
+@pytest.fixture()
+def serve(checkpoints) -> Iterator[Callable[..., tuple[TestClient, StepService]]]:
+    """A factory: (client, service) over a registry with v1 live; closed after the test."""
+    opened: list[TestClient] = []
+
+    def start(load: bool = True, step_fn=pipeline.step, clock=None, **overrides):
+        settings = make_settings(checkpoints["v1"], **overrides)
+        registry = ModelRegistry(settings.device)
+        if load:
+            registry.load(checkpoints["v1"])
+        extra = {"clock": clock} if clock is not None else {}
+        service = StepService(settings, registry, step_fn=step_fn, **extra)
+        client = TestClient(create_app(service=service))
+        client.__enter__()
+        opened.append(client)
+        return client, service
+
+    yield start
+    for client in opened:
+        client.__exit__(None, None, None)
+
+
+def wait_until(condition: Callable[[], bool], what: str, polls: int = 3000) -> None:
+    """Poll `condition` (bounded: `polls` x 10 ms); fail naming `what` if it never holds."""
+    for _ in range(polls):
+        if condition():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"never happened: {what}")
