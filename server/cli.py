@@ -1,4 +1,4 @@
-"""`mapdream-server`: serve the MapDream step over HTTP (uvicorn).
+"""`mapdream-server`: serve the MapDream step over HTTP (uvicorn) and Zenoh.
 
 Every option is a `ServerSettings` field (its description is the help text); an option
 given on the command line overrides the `MAPDREAM_*` environment variable, which overrides
@@ -26,8 +26,10 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Serve the MapDream step over HTTP: POST /step (JSON or protobuf), /healthz, "
             "/readyz, /v1/info, /metrics, /v1/sessions/{id}, and the admin routes when a "
-            "token is set. Each option can also be set as an environment variable (shown in "
-            "brackets); the command line wins. See docs/server.md."
+            "token is set; and over Zenoh (mapdream/<robot_id>/step, .../frames -> .../actions "
+            "and .../bev, mapdream/server/info, mapdream/admin/checkpoint) unless "
+            "--zenoh-enabled false. Each option can also be set as an environment variable "
+            "(shown in brackets); the command line wins. See docs/server.md."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         argument_default=argparse.SUPPRESS,

@@ -2,7 +2,9 @@
 
 `create_app` builds nothing at import time. Without a registry it makes one and loads
 `settings.checkpoint_dir` in the background once the app starts, so /healthz answers at
-once and /readyz turns 200 when the model is verified and warmed up.
+once and /readyz turns 200 when the model is verified and warmed up. The lifespan also
+starts the Zenoh bridge (zenoh_bridge.py) over the same service unless `zenoh_enabled` is
+false, so one process serves HTTP and Zenoh.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from mapdream_server.routes import admin, ops, sessions, step
 from mapdream_server.routes.common import error_reply
 from mapdream_server.service import StepService
 from mapdream_server.settings import ServerSettings, get_settings
+from mapdream_server.zenoh_bridge import ZenohBridge
 
 log = logging.getLogger(__name__)
 DESCRIPTION = """MapDream's inference service: a robot sends its newest camera frame(s) and
@@ -92,10 +95,18 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         service.start()
-        if load_at_start:
-            _load_in_background(service, str(settings.checkpoint_dir))
-        yield
-        service.close()
+        bridge = ZenohBridge(service) if settings.zenoh_enabled else None
+        try:
+            if bridge is not None:
+                bridge.start()  # a taken endpoint fails the start-up, loudly
+            app.state.zenoh = bridge
+            if load_at_start:
+                _load_in_background(service, str(settings.checkpoint_dir))
+            yield
+        finally:
+            if bridge is not None:
+                bridge.close()
+            service.close()
 
     app = FastAPI(
         title="MapDream server",

@@ -123,6 +123,7 @@ class ServerInfo(_Wire):
     max_batch: int = Field(0, description="sessions per forward pass, at most")
     queue_limit: int = Field(0, description="steps waiting for the model, at most")
     ready: bool = Field(False, description="a model is loaded and warmed up")
+    server_id: str = Field("", description="this server's id (its Zenoh liveliness token)")
 
 
 class SessionInfo(_Wire):

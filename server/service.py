@@ -279,6 +279,7 @@ class StepService:
             max_batch=s.max_batch,
             queue_limit=s.queue_limit,
             ready=self.ready(),
+            server_id=s.server_id,
         )
         if live is not None:
             cfg = live.model.config

@@ -8,10 +8,14 @@ field's description is also its `--help` text and its row in docs/server.md.
 from __future__ import annotations
 
 import functools
+import json
+import os
+import socket
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field, SecretStr, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 import mapdream
 
@@ -21,6 +25,25 @@ ENV_PREFIX = "MAPDREAM_"
 def default_checkpoint_dir() -> Path:
     """The shipped model: `<mapdream package>/checkpoints/default` (the trainer's default)."""
     return Path(mapdream.__file__).resolve().parent / "checkpoints" / "default"
+
+
+def default_server_id() -> str:
+    """`<hostname>-<pid>`: unique per process on a network of named hosts."""
+    host = "".join(c if c.isalnum() or c in "._-" else "-" for c in socket.gethostname())
+    return f"{host or 'server'}-{os.getpid()}"
+
+
+def _endpoint_list(value: object) -> object:
+    """A list of Zenoh endpoints from a JSON array or a comma-separated string (env, CLI)."""
+    if not isinstance(value, str):
+        return value
+    text = value.strip()
+    if text.startswith("["):
+        return json.loads(text)
+    return [part.strip() for part in text.split(",") if part.strip()]
+
+
+Endpoints = Annotated[list[str], NoDecode]  # parsed by _endpoint_list, not as JSON only
 
 
 class ServerSettings(BaseSettings):
@@ -73,6 +96,63 @@ class ServerSettings(BaseSettings):
     request_timeout_s: float = Field(
         60.0, gt=0, description="longest wait for the model before a step gets 503"
     )
+
+    zenoh_enabled: bool = Field(
+        True, description="serve the step over Zenoh too (false: HTTP only)"
+    )
+    zenoh_listen: Endpoints = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="Zenoh endpoints to listen on, comma-separated (robots connect here)",
+    )
+    zenoh_connect: Endpoints = Field(
+        default_factory=list,
+        description="Zenoh endpoints to connect to, comma-separated (a router, other peers)",
+    )
+    zenoh_multicast_scouting: bool = Field(
+        False, description="let Zenoh discover peers by UDP multicast (off: explicit endpoints)"
+    )
+    zenoh_config_file: Path | None = Field(
+        None,
+        description="a Zenoh JSON5 config file read first (TLS, access control); the zenoh_* "
+        "settings above are applied on top",
+    )
+    zenoh_workers: int = Field(
+        16, ge=1, description="threads serving Zenoh steps (each waits on the model worker)"
+    )
+    zenoh_max_pending_per_session: int = Field(
+        32, ge=1, description="frames messages of one session waiting in order; more get 429"
+    )
+    server_id: str = Field(
+        default_factory=default_server_id,
+        description="this server's id: its Zenoh liveliness token is mapdream/server/<id>",
+    )
+
+    @field_validator("zenoh_listen", "zenoh_connect", mode="before")
+    @classmethod
+    def _endpoints(cls, value: object) -> object:
+        return _endpoint_list(value)
+
+    @field_validator("zenoh_listen", "zenoh_connect")
+    @classmethod
+    def _endpoint_form(cls, value: list[str]) -> list[str]:
+        for endpoint in value:
+            protocol, sep, address = endpoint.partition("/")
+            if not sep or not protocol or not address:
+                raise ValueError(
+                    f"Zenoh endpoint {endpoint!r}: expected <protocol>/<address>, "
+                    "e.g. tcp/127.0.0.1:7447 or tcp/[::]:7447"
+                )
+        return value
+
+    @field_validator("server_id")
+    @classmethod
+    def _key_chunk(cls, value: str) -> str:
+        if not value or any(c in value for c in "/*$#?@ ") or len(value) > 128:
+            raise ValueError(
+                f"server_id {value[:40]!r} must be 1-128 characters without / * $ # ? @ or "
+                "spaces (it is one Zenoh key chunk)"
+            )
+        return value
 
     @field_validator("log_level")
     @classmethod

@@ -103,7 +103,7 @@ class StepResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., actions: _Optional[_Iterable[_Union[Action, str]]] = ..., valid: _Optional[bool] = ..., bev_png: _Optional[bytes] = ..., model_version: _Optional[str] = ..., step_index: _Optional[int] = ..., last_sequence: _Optional[int] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("model_version", "model_config_json", "action_space", "chunk_actions", "frame_size_px", "bev_size_px", "bev_tokens", "history_frames", "max_frames_per_request", "max_instruction_chars", "max_sessions", "session_ttl_s", "server_version", "previous_model_version", "bev_channels", "max_body_bytes", "max_image_side_px", "batch_window_ms", "max_batch", "queue_limit", "ready")
+    __slots__ = ("model_version", "model_config_json", "action_space", "chunk_actions", "frame_size_px", "bev_size_px", "bev_tokens", "history_frames", "max_frames_per_request", "max_instruction_chars", "max_sessions", "session_ttl_s", "server_version", "previous_model_version", "bev_channels", "max_body_bytes", "max_image_side_px", "batch_window_ms", "max_batch", "queue_limit", "ready", "server_id")
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
     ACTION_SPACE_FIELD_NUMBER: _ClassVar[int]
@@ -125,6 +125,7 @@ class ServerInfo(_message.Message):
     MAX_BATCH_FIELD_NUMBER: _ClassVar[int]
     QUEUE_LIMIT_FIELD_NUMBER: _ClassVar[int]
     READY_FIELD_NUMBER: _ClassVar[int]
+    SERVER_ID_FIELD_NUMBER: _ClassVar[int]
     model_version: str
     model_config_json: str
     action_space: _containers.RepeatedScalarFieldContainer[str]
@@ -146,7 +147,8 @@ class ServerInfo(_message.Message):
     max_batch: int
     queue_limit: int
     ready: bool
-    def __init__(self, model_version: _Optional[str] = ..., model_config_json: _Optional[str] = ..., action_space: _Optional[_Iterable[str]] = ..., chunk_actions: _Optional[int] = ..., frame_size_px: _Optional[int] = ..., bev_size_px: _Optional[int] = ..., bev_tokens: _Optional[int] = ..., history_frames: _Optional[int] = ..., max_frames_per_request: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., max_sessions: _Optional[int] = ..., session_ttl_s: _Optional[float] = ..., server_version: _Optional[str] = ..., previous_model_version: _Optional[str] = ..., bev_channels: _Optional[_Iterable[str]] = ..., max_body_bytes: _Optional[int] = ..., max_image_side_px: _Optional[int] = ..., batch_window_ms: _Optional[float] = ..., max_batch: _Optional[int] = ..., queue_limit: _Optional[int] = ..., ready: _Optional[bool] = ...) -> None: ...
+    server_id: str
+    def __init__(self, model_version: _Optional[str] = ..., model_config_json: _Optional[str] = ..., action_space: _Optional[_Iterable[str]] = ..., chunk_actions: _Optional[int] = ..., frame_size_px: _Optional[int] = ..., bev_size_px: _Optional[int] = ..., bev_tokens: _Optional[int] = ..., history_frames: _Optional[int] = ..., max_frames_per_request: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., max_sessions: _Optional[int] = ..., session_ttl_s: _Optional[float] = ..., server_version: _Optional[str] = ..., previous_model_version: _Optional[str] = ..., bev_channels: _Optional[_Iterable[str]] = ..., max_body_bytes: _Optional[int] = ..., max_image_side_px: _Optional[int] = ..., batch_window_ms: _Optional[float] = ..., max_batch: _Optional[int] = ..., queue_limit: _Optional[int] = ..., ready: _Optional[bool] = ..., server_id: _Optional[str] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
     __slots__ = ("session_id", "robot_id", "instruction", "step_count", "last_sequence", "frames_seen", "model_version", "idle_s", "ttl_s")
@@ -203,3 +205,13 @@ class CheckpointAnnouncement(_message.Message):
     token: str
     rollback: bool
     def __init__(self, path: _Optional[str] = ..., version: _Optional[str] = ..., token: _Optional[str] = ..., rollback: _Optional[bool] = ...) -> None: ...
+
+class CheckpointResult(_message.Message):
+    __slots__ = ("server_id", "info", "error")
+    SERVER_ID_FIELD_NUMBER: _ClassVar[int]
+    INFO_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    server_id: str
+    info: ServerInfo
+    error: Error
+    def __init__(self, server_id: _Optional[str] = ..., info: _Optional[_Union[ServerInfo, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...

@@ -100,8 +100,9 @@ def checkpoints(tmp_path: Path, tokenizer) -> dict[str, Path]:
 
 
 def make_settings(checkpoint_dir: Path, **overrides) -> ServerSettings:
-    """Test settings: admin on, no batching window unless asked."""
+    """Test settings: admin on, no batching window, Zenoh off unless asked."""
     values = {
+        "zenoh_enabled": False,
         "checkpoint_dir": checkpoint_dir,
         "admin_token": TOKEN,
         "batch_window_ms": 0.0,

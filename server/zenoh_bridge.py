@@ -1,0 +1,386 @@
+"""The Zenoh transport: the same `StepService.step` over the key expressions of zenoh_keys.py.
+
+Zenoh runs Python callbacks on its own runtime threads, and a callback that waits stalls
+every other message of the session. So each callback here only copies the payload and hands
+the work on: steps and info to a pool of `zenoh_workers` threads (each waits on the model
+batcher through `StepService.step`), checkpoint announcements to one admin thread.
+
+Order: the frames a robot publishes are served one at a time in arrival order through one
+FIFO lane per robot (drained by at most one pool task at a time), so frames published back
+to back are never refused `session_busy`; lanes of different robots run in parallel and
+their steps batch together in the model worker. Step queries are request/response and go to
+the pool directly (a second query of a busy session gets 429, as over HTTP).
+
+QoS: the actions, BEV and admin-result publishers are RELIABLE with CongestionControl.BLOCK:
+on a slow link the publishing worker waits (never a Zenoh thread) and nothing is dropped.
+Endpoints are explicit (`zenoh_listen`, `zenoh_connect`), mode peer, multicast scouting off
+unless `zenoh_multicast_scouting`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import zenoh
+from google.protobuf.message import DecodeError
+
+from mapdream_client import mapdream_pb2 as pb
+from mapdream_server import errors
+from mapdream_server import zenoh_keys as keys
+from mapdream_server.errors import StepError
+from mapdream_server.service import StepService
+from mapdream_server.settings import ServerSettings
+
+log = logging.getLogger(__name__)
+_QOS = {
+    "congestion_control": zenoh.CongestionControl.BLOCK,
+    "reliability": zenoh.Reliability.RELIABLE,
+}
+
+
+def zenoh_config(settings: ServerSettings) -> zenoh.Config:
+    """The session's config: the optional file, then peer mode, endpoints and scouting."""
+    if settings.zenoh_config_file is not None:
+        config = zenoh.Config.from_file(settings.zenoh_config_file)
+    else:
+        config = zenoh.Config()
+    config.insert_json5("mode", json.dumps("peer"))
+    config.insert_json5("listen/endpoints", json.dumps(list(settings.zenoh_listen)))
+    config.insert_json5("connect/endpoints", json.dumps(list(settings.zenoh_connect)))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast_scouting))
+    return config
+
+
+class _Lanes:
+    """One FIFO of pending work per lane (robot); at most one task drains a lane at a time.
+
+    The item being served stays at the head of its deque, so "the lane exists" means "a
+    drain task is scheduled or running"; the last item served removes the lane.
+    """
+
+    def __init__(
+        self,
+        submit: Callable[..., bool],
+        serve: Callable[[str, bytes], None],
+        max_pending: int,
+    ) -> None:
+        self._submit = submit
+        self._serve = serve
+        self._max_pending = max_pending
+        self._lock = threading.Lock()
+        self._queues: dict[str, deque[bytes]] = {}
+
+    def push(self, lane: str, item: bytes) -> bool:
+        """Queue `item` on `lane` (never blocks); False when the lane is full."""
+        with self._lock:
+            queue = self._queues.get(lane)
+            if queue is not None:
+                if len(queue) >= self._max_pending:
+                    return False
+                queue.append(item)
+                return True
+            self._queues[lane] = deque([item])
+        if not self._submit(self._drain, lane):
+            self._drop(lane)
+        return True
+
+    def _drain(self, lane: str) -> None:
+        with self._lock:
+            item = self._queues[lane][0]
+        try:
+            self._serve(lane, item)
+        finally:
+            with self._lock:
+                queue = self._queues[lane]
+                queue.popleft()
+                more = bool(queue)
+                if not more:
+                    del self._queues[lane]
+            # back of the pool's queue: a busy robot does not starve the others
+            if more and not self._submit(self._drain, lane):
+                self._drop(lane)
+
+    def _drop(self, lane: str) -> None:
+        with self._lock:
+            dropped = self._queues.pop(lane, ())
+        log.warning("zenoh: closing; %d frames messages of %r not served", len(dropped), lane)
+
+
+class ZenohBridge:
+    """Serves one `StepService` over Zenoh (keys in zenoh_keys.py, docs/server.md "Zenoh").
+
+    Args:
+        service: the step service (its settings give the endpoints and limits).
+        settings: overrides `service.settings` (tests pass other endpoints).
+    """
+
+    def __init__(self, service: StepService, settings: ServerSettings | None = None) -> None:
+        self.service = service
+        self.settings = settings or service.settings
+        self.session: zenoh.Session | None = None
+        self._pool = ThreadPoolExecutor(self.settings.zenoh_workers, "mapdream-zenoh")
+        self._admin_pool = ThreadPoolExecutor(1, "mapdream-zenoh-admin")
+        self._lanes = _Lanes(
+            self._submit, self._serve_frames, self.settings.zenoh_max_pending_per_session
+        )
+        self._entities: list[zenoh.Queryable | zenoh.Subscriber | zenoh.LivelinessToken] = []
+        self._publishers: OrderedDict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = OrderedDict()
+        self._publishers_lock = threading.Lock()
+        self._result_publisher: zenoh.Publisher | None = None
+        self._closing = False
+        self._active = 0
+        self._idle = threading.Condition()
+
+    # --- life --------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Open the session, declare the queryables, subscribers and the liveliness token.
+
+        Raises:
+            RuntimeError: the session cannot open (e.g. a listen endpoint is taken).
+        """
+        s = self.settings
+        try:
+            session = zenoh.open(zenoh_config(s))
+        except zenoh.ZError as err:
+            raise RuntimeError(
+                f"cannot open the Zenoh session (listen {s.zenoh_listen}, connect "
+                f"{s.zenoh_connect}): {err}"
+            ) from err
+        self.session = session
+        self._result_publisher = session.declare_publisher(
+            keys.ADMIN_CHECKPOINT_RESULT, encoding=keys.PROTOBUF_ENCODING, **_QOS
+        )
+        step = session.declare_queryable(keys.STEP_ALL, self._on_step_query)
+        info = session.declare_queryable(keys.INFO, self._on_info_query)
+        frames = session.declare_subscriber(keys.FRAMES_ALL, self._on_frames)
+        admin = session.declare_subscriber(keys.ADMIN_CHECKPOINT, self._on_announcement)
+        token = session.liveliness().declare_token(keys.server_token_key(s.server_id))
+        self._entities = [token, step, frames, info, admin]  # the undeclaring order
+        log.info(
+            "zenoh: peer %s listening on %s, connecting to %s, multicast scouting %s, token %s",
+            session.zid(),
+            s.zenoh_listen,
+            s.zenoh_connect,
+            "on" if s.zenoh_multicast_scouting else "off",
+            keys.server_token_key(s.server_id),
+        )
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Stop taking work, let running steps finish (up to `timeout_s`), close the session.
+
+        Safe to call twice, and after a failed `start`.
+        """
+        self._closing = True
+        for entity in self._entities:
+            entity.undeclare()  # the token goes first; no new queries or frames from here on
+        self._entities = []
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._admin_pool.shutdown(wait=False, cancel_futures=True)
+        with self._idle:
+            if not self._idle.wait_for(lambda: self._active == 0, timeout_s):
+                log.warning("zenoh: %d tasks still running at close", self._active)
+        with self._publishers_lock:
+            for actions, bev in self._publishers.values():
+                actions.undeclare()
+                bev.undeclare()
+            self._publishers.clear()
+        if self.session is not None:
+            self.session.close()  # also undeclares the admin-result publisher
+            self.session = None
+
+    def __enter__(self) -> ZenohBridge:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _submit(
+        self, fn: Callable[..., None], *args: object, pool: ThreadPoolExecutor | None = None
+    ) -> bool:
+        """Run `fn(*args)` on a pool thread; False when closing (the work is dropped)."""
+        if self._closing:
+            return False
+        with self._idle:
+            self._active += 1
+        try:
+            future = (pool or self._pool).submit(self._guarded, fn, *args)
+        except RuntimeError:  # the pool shut down between the check and the submit
+            self._done(None)
+            return False
+        future.add_done_callback(self._done)
+        return True
+
+    def _done(self, _future: Future | None) -> None:
+        with self._idle:
+            self._active -= 1
+            self._idle.notify_all()
+
+    @staticmethod
+    def _guarded(fn: Callable[..., None], *args: object) -> None:
+        try:
+            fn(*args)
+        except Exception:
+            log.exception("zenoh: %s failed", getattr(fn, "__name__", fn))
+
+    # --- callbacks (Zenoh threads: copy and hand over, never wait) ----------------------------
+
+    def _on_step_query(self, query: zenoh.Query) -> None:
+        self._submit(self._serve_query, query)
+
+    def _on_info_query(self, query: zenoh.Query) -> None:
+        self._submit(self._serve_info, query)
+
+    def _on_frames(self, sample: zenoh.Sample) -> None:
+        robot = keys.robot_chunk(str(sample.key_expr))
+        if not self._lanes.push(robot, sample.payload.to_bytes()):
+            busy = StepError(
+                429,
+                errors.SESSION_BUSY,
+                f"{self.settings.zenoh_max_pending_per_session} frames messages of robot "
+                f"{robot!r} already wait; publish the next step after an answer",
+                retry_after_s=0.5,
+            )
+            self._submit(self._publish_reply, robot, pb.StepReply(error=busy.to_proto()))
+
+    def _on_announcement(self, sample: zenoh.Sample) -> None:
+        self._submit(self._serve_announcement, sample.payload.to_bytes(), pool=self._admin_pool)
+
+    # --- work (pool threads) -------------------------------------------------------------------
+
+    def _serve_query(self, query: zenoh.Query) -> None:
+        with query:  # leaving it sends the query's final message
+            key = str(query.key_expr)
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            if any(c in key for c in "*$"):
+                error = StepError(
+                    422,
+                    errors.INVALID_REQUEST,
+                    f"query key {key!r} has wildcards; ask mapdream/<robot_id>/step",
+                )
+                query.reply_err(pb.StepReply(error=error.to_proto()).SerializeToString())
+                return
+            reply = self._step(keys.robot_chunk(key), payload, "zenoh/step")
+            query.reply(key, reply.SerializeToString(), encoding=keys.PROTOBUF_ENCODING)
+
+    def _serve_info(self, query: zenoh.Query) -> None:
+        with query:
+            info = self.service.info()
+            query.reply(keys.INFO, info.SerializeToString(), encoding=keys.PROTOBUF_ENCODING)
+
+    def _serve_frames(self, robot: str, payload: bytes) -> None:
+        self._publish_reply(robot, self._step(robot, payload, "zenoh/frames"))
+
+    def _publish_reply(self, robot: str, reply: pb.StepReply) -> None:
+        actions, bev = self._publishers_of(robot)
+        actions.put(reply.SerializeToString(), encoding=keys.PROTOBUF_ENCODING)
+        if reply.WhichOneof("result") == "response" and reply.response.bev_png:
+            bev.put(reply.response.bev_png, encoding=keys.PNG_ENCODING)
+
+    def _serve_announcement(self, payload: bytes) -> None:
+        try:
+            announcement = pb.CheckpointAnnouncement.FromString(payload)
+        except DecodeError:
+            log.warning("zenoh: ignored a payload on %s: not a CheckpointAnnouncement",
+                        keys.ADMIN_CHECKPOINT)  # fmt: skip
+            return
+        try:
+            self.service.authorize(announcement.token or None)
+        except StepError as err:
+            log.warning("zenoh: ignored a checkpoint announcement: %s", err.message)
+            return
+        result = pb.CheckpointResult(server_id=self.settings.server_id)
+        try:
+            result.info.CopyFrom(self.service.announce(announcement))
+        except StepError as err:
+            result.error.CopyFrom(err.to_proto())
+        except Exception:
+            log.exception("zenoh: checkpoint announcement failed")
+            result.error.CopyFrom(_internal().to_proto())
+        assert self._result_publisher is not None  # declared in start()
+        self._result_publisher.put(result.SerializeToString(), encoding=keys.PROTOBUF_ENCODING)
+
+    def _step(self, robot: str, payload: bytes, route: str) -> pb.StepReply:
+        """Decode, step and encode; every failure becomes the reply's `error`."""
+        t0 = time.perf_counter()
+        try:
+            reply = pb.StepReply(response=self.service.step(self._decode(robot, payload)))
+        except StepError as err:
+            reply = pb.StepReply(error=err.to_proto())
+        except Exception:
+            log.exception("zenoh: unhandled error serving %s of robot %r", route, robot)
+            reply = pb.StepReply(error=_internal().to_proto())
+        status = reply.error.status if reply.WhichOneof("result") == "error" else 200
+        metrics = self.service.metrics
+        metrics.requests.labels(route=route, status=str(status)).inc()
+        metrics.request_latency.labels(route=route).observe(time.perf_counter() - t0)
+        return reply
+
+    def _decode(self, robot: str, payload: bytes) -> pb.StepRequest:
+        """The `StepRequest` of a payload, its robot id checked against the key's."""
+        limit = self.settings.max_body_bytes
+        if not payload:
+            raise StepError(
+                400, errors.MALFORMED_BODY, "empty payload: expected a mapdream.v1.StepRequest"
+            )
+        if len(payload) > limit:
+            raise StepError(
+                413, errors.BODY_TOO_LARGE, f"the payload is {len(payload)} bytes; at most {limit}"
+            )
+        if not keys.valid_robot_id(robot):
+            raise StepError(
+                422,
+                errors.INVALID_REQUEST,
+                f"robot {robot[:40]!r} in the key: expected 1-128 letters, digits and . _ : - "
+                f"(not {' or '.join(keys.RESERVED_CHUNKS)})",
+            )
+        try:
+            request = pb.StepRequest.FromString(payload)
+        except DecodeError as err:
+            raise StepError(
+                400, errors.MALFORMED_BODY, f"the payload is not a mapdream.v1.StepRequest: {err}"
+            ) from None
+        if not request.robot_id:
+            request.robot_id = robot
+        elif request.robot_id != robot:
+            raise StepError(
+                422,
+                errors.INVALID_REQUEST,
+                f"robot_id {request.robot_id[:40]!r} differs from the key's robot {robot!r}",
+                session_id=request.session_id,
+            )
+        return request
+
+    def _publishers_of(self, robot: str) -> tuple[zenoh.Publisher, zenoh.Publisher]:
+        """The (actions, BEV) publishers of a robot, declared once (LRU, max_sessions kept)."""
+        assert self.session is not None  # started
+        with self._publishers_lock:
+            pair = self._publishers.get(robot)
+            if pair is not None:
+                self._publishers.move_to_end(robot)
+                return pair
+            pair = (
+                self.session.declare_publisher(
+                    keys.actions_key(robot), encoding=keys.PROTOBUF_ENCODING, **_QOS
+                ),
+                self.session.declare_publisher(
+                    keys.bev_key(robot), encoding=keys.PNG_ENCODING, **_QOS
+                ),
+            )
+            self._publishers[robot] = pair
+            while len(self._publishers) > self.settings.max_sessions:
+                _, (actions, bev) = self._publishers.popitem(last=False)
+                actions.undeclare()
+                bev.undeclare()
+            return pair
+
+
+def _internal() -> StepError:
+    return StepError(500, errors.INTERNAL, "internal error (logged)")
