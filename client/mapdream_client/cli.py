@@ -1,21 +1,164 @@
-"""`mapdream-client` (issue 5): not built yet; says so and exits non-zero."""
+"""`mapdream-client`: stream frames to a MapDream server and execute its action chunks.
+
+One source (`--camera`, `--video`, `--folder` or `--sim`), one server (`--server URL` over
+HTTP or `--zenoh ENDPOINT`), one actuator (`--actuator print|sim|MODULE:FUNCTION`). Errors
+(server unreachable, a refused step, a missing file) are one line on stderr and exit 1.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+
+from mapdream_client.actuators import Actuator, PrintActuator, load_actuator
+from mapdream_client.client import ClientConfig, MapDreamClient
+from mapdream_client.loop import run_loop
+from mapdream_client.results import MapDreamClientError
+from mapdream_client.sources import FrameSource, open_source
+from mapdream_client.video import RunVideo
+
+DEFAULT_SERVER = "http://127.0.0.1:8000"
+EPILOG = """examples:
+  mapdream-client --camera 0 --instruction "go to the kitchen and stop by the fridge"
+  mapdream-client --folder frames/ --instruction "..." --save-video run.mp4
+  mapdream-client --video walk.mp4 --zenoh tcp/192.168.1.10:7447 --robot-id robot7 ...
+  mapdream-client --sim --split val_unseen --episodes 3     # needs mapdream[sim]
+  mapdream-client --camera rtsp://cam/stream --actuator my_robot.drive:execute ...
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Every option, documented (the text of --help)."""
+    p = argparse.ArgumentParser(
+        prog="mapdream-client",
+        description="Stream camera frames (or simulator episodes) to a MapDream server and "
+        "execute each answered action chunk (up to 3 of STOP, MOVE_FORWARD, TURN_LEFT, "
+        "TURN_RIGHT) before asking again. STOP ends the run (the episode, in the simulator).",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    src = p.add_argument_group("source (exactly one)").add_mutually_exclusive_group(required=True)
+    src.add_argument("--camera", metavar="INDEX|URL", help="OpenCV camera index (0) or stream URL")
+    src.add_argument("--video", metavar="FILE", help="a video file, one frame per step")
+    src.add_argument("--folder", metavar="DIR", help="a folder of images, in name order")
+    src.add_argument("--sim", action="store_true", help="episodes of our simulator (mapdream[sim])")
+    srv = p.add_argument_group("server").add_mutually_exclusive_group()
+    srv.add_argument("--server", metavar="URL", help=f"HTTP server (default {DEFAULT_SERVER})")
+    srv.add_argument(
+        "--zenoh",
+        metavar="ENDPOINT",
+        action="append",
+        help="use Zenoh, connecting to ENDPOINT (e.g. tcp/127.0.0.1:7447); repeatable",
+    )
+    run = p.add_argument_group("run")
+    run.add_argument("--instruction", help="the navigation instruction (camera/video/folder)")
+    run.add_argument("--robot-id", default="robot", help="this robot's id (default robot)")
+    run.add_argument("--session-id", help="the session id (default ROBOT_ID-random)")
+    run.add_argument(
+        "--actuator",
+        default=None,
+        help="print (default; sim with --sim), sim, or MODULE:FUNCTION: user code called "
+        "with each chunk's action names",
+    )
+    run.add_argument("--max-steps", type=int, help="stop after N server steps (default: no limit)")
+    run.add_argument("--save-video", metavar="FILE", help="write the run (camera | BEV) to FILE")
+    run.add_argument("--video-fps", type=float, default=5.0, help="run video fps (default 5)")
+    enc = p.add_argument_group("encoding and network")
+    enc.add_argument("--max-side", type=int, default=640, help="shrink frames to this side (640)")
+    enc.add_argument("--image-format", choices=("jpeg", "png"), help="default jpeg (sim: png)")
+    enc.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality 1..100 (90)")
+    enc.add_argument("--no-bev", action="store_true", help="do not ask for the BEV map")
+    enc.add_argument("--timeout", type=float, default=10.0, help="seconds per answer (10)")
+    enc.add_argument("--retries", type=int, default=5, help="retries on 503/429/unreachable (5)")
+    sim = p.add_argument_group("simulator (--sim)")
+    sim.add_argument("--split", default="val_unseen", help="split of the episodes (val_unseen)")
+    sim.add_argument("--episodes", type=int, default=1, help="the split's first N episodes (1)")
+    sim.add_argument("--episode-steps", type=int, default=500, help="actions per episode (500)")
+    sim.add_argument("--data-dir", help="read SPLIT.json.gz from here when present")
+    return p
+
+
+def _config(args: argparse.Namespace) -> ClientConfig:
+    return ClientConfig(
+        robot_id=args.robot_id,
+        session_id=args.session_id,
+        max_side_px=args.max_side,
+        image_format=args.image_format or ("png" if args.sim else "jpeg"),
+        jpeg_quality=args.jpeg_quality,
+        return_bev=not args.no_bev,
+        timeout_s=args.timeout,
+        max_retries=args.retries,
+    )
+
+
+def _client(args: argparse.Namespace) -> MapDreamClient:
+    config = _config(args)
+    if args.zenoh:
+        return MapDreamClient.over_zenoh(args.zenoh, config)
+    return MapDreamClient.over_http(args.server or DEFAULT_SERVER, config)
+
+
+def _source_and_actuator(
+    args: argparse.Namespace, client: MapDreamClient
+) -> tuple[FrameSource, Actuator]:
+    if args.sim:
+        from mapdream_client.sim import SimulatorSource
+
+        if args.actuator not in (None, "sim"):
+            raise ValueError("--sim drives the simulator: its actuator is sim (leave --actuator)")
+        size = client.info().frame_size_px or 128  # frames at the model's size, as eval
+        sim = SimulatorSource(args.split, args.episodes, size, args.episode_steps, args.data_dir)
+        return sim, sim.actuator()
+    if args.actuator == "sim":
+        raise ValueError("--actuator sim needs --sim (the simulator is the source)")
+    kind = "camera" if args.camera else "video" if args.video else "folder"
+    source = open_source(kind, args.camera or args.video or args.folder)
+    if args.actuator in (None, "print"):
+        return source, PrintActuator()
+    try:
+        return source, load_actuator(args.actuator)
+    except ValueError:
+        source.close()
+        raise
+
+
+def _run(args: argparse.Namespace) -> int:
+    if not args.sim and not args.instruction:
+        raise ValueError("--instruction is needed with --camera, --video or --folder")
+    with _client(args) as client:
+        info = client.info()
+        print(f"server model {info.model_version}, session {client.session_id}", file=sys.stderr)
+        source, actuator = _source_and_actuator(args, client)
+        video = RunVideo(args.save_video, args.video_fps) if args.save_video else None
+        try:
+            summary = run_loop(client, source, actuator, args.instruction, args.max_steps, video)
+        finally:
+            source.close()
+            if video is not None:
+                video.close()
+        print(
+            f"{summary.steps} steps, {summary.actions} actions, {summary.episodes} episode(s)"
+            f"{', ended with STOP' if summary.stopped else ''}; {client.stats}",
+            file=sys.stderr,
+        )
+        for record in getattr(source, "records", []):
+            keys = ("episode_id", "sr", "spl", "ne", "steps")
+            print(json.dumps({k: record[k] for k in keys}))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of `mapdream-client`."""
-    parser = argparse.ArgumentParser(
-        prog="mapdream-client",
-        description="Stream camera frames to a MapDream server and execute its action chunks. "
-        "Not built yet: see issue 5.",
-    )
-    parser.parse_args(argv)
-    print("mapdream-client: not built yet (issue 5: the robot client)", file=sys.stderr)
-    return 2
+    """Entry point of `mapdream-client`; 0 on success, 1 on an error (one line, stderr)."""
+    args = build_parser().parse_args(argv)
+    try:
+        return _run(args)
+    except (MapDreamClientError, ValueError, OSError, ImportError) as err:
+        print(f"mapdream-client: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("mapdream-client: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

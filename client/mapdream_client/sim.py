@@ -1,0 +1,144 @@
+"""Our simulator as a frame source and an actuator: closed-loop episodes through a server.
+
+Needs the core package with its simulator extra (`pip install 'mapdream[sim]'`); nothing of
+`mapdream` is imported until a `SimulatorSource` is built, so the client installs and
+imports without it. The loop is the evaluator's (`mapdream_trainer.evaluate.run_episode`,
+docs/evaluation-format.md): each chunk's actions run in order until the episode ends (STOP
+or the step budget), then the server gets every frame since its last decision. With the
+same checkpoint, greedy decoding and lossless frames (`image_format="png"`, frames at the
+model's size) the actions equal `mapdream-trainer eval`'s, and so do the records.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapdream_client.results import ACTION_NAMES
+from mapdream_client.sources import Capture
+
+
+def _missing_sim(err: ImportError) -> ImportError:
+    return ImportError(
+        f"the simulator source needs the core package with its sim extra "
+        f"(pip install 'mapdream[sim]'): {err}"
+    )
+
+
+class SimulatorSource:
+    """The first `episodes` episodes of a split, rendered at `frame_size_px`.
+
+    Args:
+        split: `train`, `val_seen`, `val_unseen` or `rxr_val_unseen`.
+        episodes: how many of the split's first episodes to run.
+        frame_size_px: rendered frame side (use the server's `ServerInfo.frame_size_px`).
+        max_steps: each episode's action budget (as `mapdream-trainer eval`'s, 500).
+        data_dir: read `SPLIT.json.gz` from here when it is there; else generate.
+    """
+
+    episodic = True
+
+    def __init__(
+        self,
+        split: str = "val_unseen",
+        episodes: int = 1,
+        frame_size_px: int = 128,
+        max_steps: int = 500,
+        data_dir: str | Path | None = None,
+    ) -> None:
+        try:
+            from mapdream.sim.env import MiniWorldSimulator
+            from mapdream.sim.simulator import SimConfig
+        except ImportError as err:
+            raise _missing_sim(err) from None
+        self.pairs = _first_episodes(split, data_dir, episodes)
+        self.sim = MiniWorldSimulator(SimConfig(rgb_size_px=frame_size_px, max_steps=max_steps))
+        self.records: list[dict[str, Any]] = []  # one per finished episode (metrics included)
+        self._index = -1
+        self._pending: list[np.ndarray] = []
+        self._path: dict[str, list] = {}
+
+    def read(self) -> Capture | None:
+        """The frames since the last decision; a finished episode moves on to the next."""
+        if self._index < 0 or self.sim.episode_over:
+            if self._index >= 0:
+                self._finish()
+            self._index += 1
+            if self._index >= len(self.pairs):
+                return None
+            episode, _ = self.pairs[self._index]
+            obs = self.sim.reset(episode)
+            self._path = {"positions": [self.sim.pose.position3()], "actions": []}
+            self._path["distances"] = [self.sim.distance_to_goal()]
+            self._pending = []
+            return Capture([obs.rgb], episode.instruction_text)
+        frames, self._pending = self._pending, []
+        return Capture(frames)
+
+    def actuator(self) -> SimulatorActuator:
+        """The actuator that steps this source's simulator."""
+        return SimulatorActuator(self)
+
+    def _act(self, names: Sequence[str]) -> None:
+        for name in names:
+            if self.sim.episode_over:
+                break
+            action = ACTION_NAMES.index(name)
+            obs = self.sim.step(action)
+            self._pending.append(obs.rgb)
+            self._path["actions"].append(action)
+            self._path["positions"].append(self.sim.pose.position3())
+            self._path["distances"].append(self.sim.distance_to_goal())
+
+    def _finish(self) -> None:
+        """The finished episode's record (as `mapdream-trainer eval` writes it)."""
+        from mapdream.sim.metrics import build_record
+
+        episode, gt = self.pairs[self._index]
+        p = self._path
+        record = build_record(
+            episode.episode_id,
+            p["positions"],
+            p["distances"],
+            p["actions"],
+            gt.locations,
+            episode.geodesic_distance_m,
+        )
+        self.records.append(record | {"scene_id": episode.scene_id})
+
+    def close(self) -> None:
+        """Record an episode cut short by the loop, release the GL context."""
+        if 0 <= self._index < len(self.pairs) and len(self.records) <= self._index:
+            self._finish()
+        self.sim.close()
+
+
+class SimulatorActuator:
+    """Steps the simulator of a `SimulatorSource` with each chunk's actions, in order."""
+
+    def __init__(self, source: SimulatorSource) -> None:
+        self.source = source
+
+    def execute(self, actions: Sequence[str]) -> None:
+        """Apply the actions until the episode ends; their frames go to the next read."""
+        self.source._act(actions)
+
+
+def _first_episodes(split: str, data_dir: str | Path | None, n: int) -> list[tuple[Any, Any]]:
+    """The split's first `n` episodes with their ground truth (read or generated)."""
+    try:
+        from mapdream.sim.r2r_format import read_split, split_paths
+        from mapdream.sim.splits import get_split, iter_split
+    except ImportError as err:
+        raise _missing_sim(err) from None
+    if n < 1:
+        raise ValueError(f"episodes must be >= 1, got {n}")
+    spec = get_split(split)
+    if data_dir is not None and split_paths(Path(data_dir), spec.name)[0].exists():
+        episodes, gt, _ = read_split(Path(data_dir), spec.name)
+        return [(e, gt[e.episode_id]) for e in episodes[:n]]
+    return list(itertools.islice(iter_split(spec), n))
