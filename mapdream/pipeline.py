@@ -88,13 +88,13 @@ def pack_history(
 def _context(
     model: MapDreamModel, sessions: list[SessionState], currents: list, histories: list
 ) -> StepContext:
-    cfg = model.config
+    cfg, device = model.config, currents[0].device
     history, history_mask = pack_history(
-        histories, cfg.history_frames, cfg.frame.history_grid**2, cfg.map_module.d_model
+        histories, cfg.history_frames, cfg.frame.history_grid**2, cfg.map_module.d_model, device
     )
     return StepContext(
-        torch.stack([s.instr_ids for s in sessions]),
-        torch.stack([s.instr_mask for s in sessions]),
+        torch.stack([s.instr_ids for s in sessions]).to(device),
+        torch.stack([s.instr_mask for s in sessions]).to(device),
         history,
         history_mask,
         torch.stack(currents),
@@ -134,7 +134,10 @@ def step(
     flat = np.concatenate(
         [resize_frames(np.stack(f) if len(f) > 1 else f[0], size) for f in new_frames]
     )
-    current, hist = model.frame_encoder(torch.from_numpy(flat))  # (F, Gc^2, C), (F, Gh^2, C)
+    device = next(model.parameters()).device  # inputs follow the model (CPU or GPU)
+    current, hist = model.frame_encoder(
+        torch.from_numpy(flat).to(device)
+    )  # (F, Gc^2, C), (F, Gh^2, C)
     t_enc = time.perf_counter()
     currents, histories, offset = [], [], 0
     for s, n in zip(sessions, counts, strict=True):
@@ -145,7 +148,7 @@ def step(
     ctx = _context(model, sessions, currents, histories)
     map_lp = None
     if map_tokens_override is not None:
-        map_tokens = map_tokens_override
+        map_tokens = map_tokens_override.to(device)
     elif model.config.use_map or return_bev:
         generated = model.map_module.generate(ctx, sampling, generator)
         map_tokens, map_lp = generated.tokens, generated.logprobs
@@ -156,7 +159,7 @@ def step(
     out = model.policy.generate(ctx, codes, sampling, generator)
     t_policy = time.perf_counter()
     bev = (
-        model.bev_tokenizer.decode(map_tokens).numpy()
+        model.bev_tokenizer.decode(map_tokens).cpu().numpy()
         if return_bev and map_tokens is not None
         else None
     )
@@ -175,12 +178,12 @@ def step(
         results.append(
             StepResult(
                 bev=None if bev is None else bev[i],
-                bev_tokens=None if map_tokens is None else map_tokens[i].numpy().copy(),
+                bev_tokens=None if map_tokens is None else map_tokens[i].cpu().numpy().copy(),
                 actions=parsed.actions,
                 valid=parsed.valid,
                 action_tokens=tokens,
-                map_logprobs=None if map_lp is None else map_lp[i].numpy().copy(),
-                action_logprobs=out.logprobs[i].numpy().copy(),
+                map_logprobs=None if map_lp is None else map_lp[i].cpu().numpy().copy(),
+                action_logprobs=out.logprobs[i].cpu().numpy().copy(),
                 timings_ms=dict(timings),
             )
         )

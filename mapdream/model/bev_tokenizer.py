@@ -312,7 +312,9 @@ class BEVTokenizer(nn.Module):
         # Dice (IoU-like, blind to the imbalance); both are 0-safe when no landmark is in view
         lm_logit = out[:, 5]
         lm_bce = F.binary_cross_entropy_with_logits(
-            lm_logit, lm_t, pos_weight=torch.tensor(self.config.landmark_pos_weight)
+            lm_logit,
+            lm_t,
+            pos_weight=torch.tensor(self.config.landmark_pos_weight, device=lm_logit.device),
         )
         p = torch.sigmoid(lm_logit)
         dice = 1 - (2 * (p * lm_t).sum() + 1) / (p.sum() + lm_t.sum() + 1)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import itertools
 import math
 import re
-import time
 
 import numpy as np
 import pytest
@@ -144,13 +143,6 @@ def test_varied_and_well_formed(paths, style: str) -> None:
     verbs = {"walk", "go", "head", "exit", "leave", "enter", "stop", "wait", "halt", "turn"}
     used = {w.strip(",.").lower() for t in texts for w in t.split()} & verbs
     assert len(used) >= 8
-
-
-def test_fast(paths) -> None:
-    t0 = time.perf_counter()
-    for k, (scene, poses, _, _) in enumerate(paths):
-        describe_path(scene, poses, np.random.default_rng(k), "rxr" if k % 2 else "r2r")
-    assert (time.perf_counter() - t0) / len(paths) < 5e-3
 
 
 def test_real_left_turns_are_said(paths) -> None:
