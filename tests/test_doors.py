@@ -1,17 +1,32 @@
-"""The architecture's doors: the model and the step pipeline never pull in the simulator."""
+"""The architecture's doors: what each room may import (ARCHITECTURE.md, "Doors")."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
 
+import pytest
 
-def test_model_and_pipeline_import_no_simulator():
+SIMULATOR = ("mapdream.sim", "miniworld", "pyglet")
+DOORS = {  # the modules imported -> what they must not pull in
+    "model and pipeline": (
+        "mapdream.pipeline, mapdream.model.mapdream_model, mapdream.model.interfaces",
+        SIMULATOR,
+    ),
+    "server": (
+        "mapdream_server.http_app, mapdream_server.cli, mapdream_server.service",
+        (*SIMULATOR, "mapdream_trainer", "mapdream_bench"),
+    ),
+}
+
+
+@pytest.mark.parametrize("room", sorted(DOORS))
+def test_a_room_imports_only_through_its_doors(room):
+    modules, forbidden = DOORS[room]
     code = (
-        "import sys, mapdream.pipeline, mapdream.model.mapdream_model, mapdream.model.interfaces;"
-        "sim = ('mapdream.sim', 'miniworld', 'pyglet');"
-        "bad = sorted(m for m in sys.modules if m.startswith(sim));"
-        "print(bad); sys.exit(1 if bad else 0)"
+        f"import sys, {modules};"
+        f"found = sorted(m for m in sys.modules if m.startswith({forbidden!r}));"
+        "print(found); sys.exit(1 if found else 0)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, f"the model imports simulator modules: {out.stdout}{out.stderr}"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, f"{room} imports forbidden modules: {out.stdout}{out.stderr}"

@@ -13,9 +13,11 @@ def _in_thread(results: dict, key: str, call) -> threading.Thread:
     return thread
 
 
-def test_concurrent_sessions_are_served_in_one_pipeline_call(serve):
+def _burst(serve, max_batch: int, waiting: str):
+    """Hold the first session's step in the model, queue one step per name in `waiting`,
+    then release: returns the responses, the counting step and the client."""
     counter = CountingStep()
-    client, service = serve(step_fn=counter, max_batch=8)
+    client, service = serve(step_fn=counter, max_batch=max_batch)
     release = threading.Event()
     counter.hold = release
     results: dict = {}
@@ -23,45 +25,28 @@ def test_concurrent_sessions_are_served_in_one_pipeline_call(serve):
         _in_thread(results, "a", lambda: json_step(client, "a", frames(1, 0), 0, INSTRUCTION))
     ]
     wait_until(lambda: counter.hold is None, "the first step reached the model")
-    for name in "bcde":
-        threads.append(
-            _in_thread(
-                results, name, lambda n=name: json_step(client, n, frames(1, 1), 0, INSTRUCTION)
-            )
-        )
-    wait_until(lambda: service.batcher.depth() == 4, "four steps waiting for the model")
+    for name in waiting:
+        step = lambda n=name: json_step(client, n, frames(1, 1), 0, INSTRUCTION)  # noqa: E731
+        threads.append(_in_thread(results, name, step))
+    wait_until(lambda: service.batcher.depth() == len(waiting), "the steps waiting")
     release.set()
     for thread in threads:
         thread.join(60)
     assert all(r.status_code == 200 for r in results.values()), {
         k: r.text for k, r in results.items()
     }
+    return results, counter, client
+
+
+def test_concurrent_sessions_are_served_in_one_pipeline_call(serve):
+    _, counter, client = _burst(serve, max_batch=8, waiting="bcde")
     assert counter.batch_sizes == [1, 4]  # five steps, two forward passes
     metrics = client.get("/metrics").text
     assert "mapdream_batch_size_count 2.0" in metrics and "mapdream_batch_size_sum 5.0" in metrics
 
 
 def test_max_batch_splits_a_burst(serve):
-    counter = CountingStep()
-    client, service = serve(step_fn=counter, max_batch=2)
-    release = threading.Event()
-    counter.hold = release
-    results: dict = {}
-    threads = [
-        _in_thread(results, "a", lambda: json_step(client, "a", frames(1, 0), 0, INSTRUCTION))
-    ]
-    wait_until(lambda: counter.hold is None, "the first step reached the model")
-    for name in "bcd":
-        threads.append(
-            _in_thread(
-                results, name, lambda n=name: json_step(client, n, frames(1, 1), 0, INSTRUCTION)
-            )
-        )
-    wait_until(lambda: service.batcher.depth() == 3, "three steps waiting")
-    release.set()
-    for thread in threads:
-        thread.join(60)
-    assert all(r.status_code == 200 for r in results.values())
+    _, counter, _ = _burst(serve, max_batch=2, waiting="bcd")
     assert counter.batch_sizes == [1, 2, 1]
 
 
