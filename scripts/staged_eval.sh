@@ -10,7 +10,6 @@ E="--split val_unseen --episodes $N --data-dir data/episodes --workers 2"
 $T eval --agent random $E --out runs/eval/random
 $T eval --agent expert $E --out runs/eval/expert
 $T eval --checkpoint runs/spt-no-map/checkpoint $E --out runs/eval/no-map
-$T eval --checkpoint runs/spt/checkpoint $E --out runs/eval/spt --pictures 4
+$T eval $E --out runs/eval/spt --pictures 4     # the shipped default (= runs/spt/checkpoint)
 $T eval --checkpoint runs/spt-gt-maps/checkpoint --gt-maps $E --out runs/eval/gt-maps
-$T eval --checkpoint mapdream/checkpoints/default $E --out runs/eval/default
-.venv/bin/python scripts/results_table.py runs/eval/{random,no-map,spt,gt-maps,expert,default}
+.venv/bin/python scripts/results_table.py runs/eval/{random,no-map,spt,gt-maps,expert}
