@@ -13,11 +13,12 @@ def _in_thread(results: dict, key: str, call) -> threading.Thread:
     return thread
 
 
-def _burst(serve, max_batch: int, waiting: str):
-    """Hold the first session's step in the model, queue one step per name in `waiting`,
-    then release: returns the responses, the counting step and the client."""
+def _burst(serve, waiting: str, while_held=None, **settings):
+    """Hold session "a"'s step in the model, queue one step per name in `waiting`, run
+    `while_held(client)`, then release; every queued step must succeed. Returns the
+    counting step and the client."""
     counter = CountingStep()
-    client, service = serve(step_fn=counter, max_batch=max_batch)
+    client, service = serve(step_fn=counter, **settings)
     release = threading.Event()
     counter.hold = release
     results: dict = {}
@@ -29,54 +30,39 @@ def _burst(serve, max_batch: int, waiting: str):
         step = lambda n=name: json_step(client, n, frames(1, 1), 0, INSTRUCTION)  # noqa: E731
         threads.append(_in_thread(results, name, step))
     wait_until(lambda: service.batcher.depth() == len(waiting), "the steps waiting")
+    if while_held is not None:
+        while_held(client)
     release.set()
     for thread in threads:
         thread.join(60)
     assert all(r.status_code == 200 for r in results.values()), {
         k: r.text for k, r in results.items()
     }
-    return results, counter, client
+    return counter, client
 
 
 def test_concurrent_sessions_are_served_in_one_pipeline_call(serve):
-    _, counter, client = _burst(serve, max_batch=8, waiting="bcde")
+    counter, client = _burst(serve, "bcde", max_batch=8)
     assert counter.batch_sizes == [1, 4]  # five steps, two forward passes
     metrics = client.get("/metrics").text
     assert "mapdream_batch_size_count 2.0" in metrics and "mapdream_batch_size_sum 5.0" in metrics
 
 
 def test_max_batch_splits_a_burst(serve):
-    _, counter, _ = _burst(serve, max_batch=2, waiting="bcd")
+    counter, _ = _burst(serve, "bcd", max_batch=2)
     assert counter.batch_sizes == [1, 2, 1]
 
 
 def test_a_full_queue_answers_503_with_retry_after(serve):
-    counter = CountingStep()
-    client, service = serve(step_fn=counter, queue_limit=2)
-    release = threading.Event()
-    counter.hold = release
-    results: dict = {}
-    threads = [
-        _in_thread(results, "a", lambda: json_step(client, "a", frames(1, 0), 0, INSTRUCTION))
-    ]
-    wait_until(lambda: counter.hold is None, "the first step reached the model")
-    for name in "bc":
-        threads.append(
-            _in_thread(
-                results, name, lambda n=name: json_step(client, n, frames(1, 1), 0, INSTRUCTION)
-            )
-        )
-    wait_until(lambda: service.batcher.depth() == 2, "the queue is full")
-    refused = json_step(client, "d", frames(1, 2), 0, INSTRUCTION)
-    assert refused.status_code == 503 and refused.json()["code"] == "overloaded"
-    assert int(refused.headers["retry-after"]) >= 1
-    busy = json_step(client, "a", frames(1, 3), 1)  # "a" is still in the model
-    assert busy.status_code == 429 and busy.json()["code"] == "session_busy"
-    assert "retry-after" in busy.headers
-    release.set()
-    for thread in threads:
-        thread.join(60)
-    assert all(r.status_code == 200 for r in results.values())
+    def refused_while_full(client) -> None:
+        refused = json_step(client, "d", frames(1, 2), 0, INSTRUCTION)
+        assert refused.status_code == 503 and refused.json()["code"] == "overloaded"
+        assert int(refused.headers["retry-after"]) >= 1
+        busy = json_step(client, "a", frames(1, 3), 1)  # "a" is still in the model
+        assert busy.status_code == 429 and busy.json()["code"] == "session_busy"
+        assert "retry-after" in busy.headers
+
+    _, client = _burst(serve, "bc", refused_while_full, queue_limit=2)
     assert client.get("/v1/sessions/d").status_code == 404  # the refused step created nothing
     info = client.get("/v1/sessions/a").json()
     assert info["step_count"] == 1 and info["last_sequence"] == 0
