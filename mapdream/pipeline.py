@@ -10,6 +10,7 @@ so a failing request never leaves it half-updated.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -33,6 +34,10 @@ class SessionState:
     current: torch.Tensor | None = None  # (Gc^2, C) tokens of the newest frame
     frames_seen: int = 0
     steps: int = 0
+
+    def fork(self) -> SessionState:
+        """An independent copy (GRPO's G rollouts from one state); embeddings are shared."""
+        return dataclasses.replace(self, history=list(self.history))
 
 
 @dataclass
@@ -101,6 +106,55 @@ def _context(
     )
 
 
+def _encode(
+    model: MapDreamModel, new_frames: list[list[np.ndarray]]
+) -> tuple[list[int], torch.Tensor, torch.Tensor]:
+    """Every new frame through the frame encoder once: counts, (F, Gc^2, C), (F, Gh^2, C)."""
+    size = model.config.frame.frame_size_px
+    counts = [len(f) for f in new_frames]
+    if min(counts) < 1:
+        raise ValueError("every session needs at least one new frame per step")
+    flat = np.concatenate(
+        [resize_frames(np.stack(f) if len(f) > 1 else f[0], size) for f in new_frames]
+    )
+    device = next(model.parameters()).device  # inputs follow the model (CPU or GPU)
+    current, hist = model.frame_encoder(torch.from_numpy(flat).to(device))
+    return counts, current, hist
+
+
+@torch.inference_mode()
+def observe(
+    model: MapDreamModel, sessions: list[SessionState], new_frames: list[list[np.ndarray]]
+) -> None:
+    """Add frames to the sessions' histories without a decision (e.g. an RFT roll-in).
+
+    The next `step` then sees them exactly as if they had arrived with it.
+    """
+    if len(sessions) != len(new_frames):
+        raise ValueError(f"{len(sessions)} sessions but {len(new_frames)} frame lists")
+    if not sessions:
+        return
+    counts, current, hist = _encode(model, new_frames)
+    offset = 0
+    for s, n in zip(sessions, counts, strict=True):
+        s.history = s.history + list(hist[offset : offset + n])
+        s.current = current[offset + n - 1]
+        s.frames_seen += n
+        offset += n
+
+
+def step_context(model: MapDreamModel, sessions: list[SessionState]) -> StepContext:
+    """The context each session's last `step` conditioned on (for RFT's teacher forcing).
+
+    Call it right after that step: a step leaves the history ending with its newest frame,
+    and `current` holding that frame's tokens; the step saw the history without it.
+    """
+    if any(s.steps == 0 or s.current is None for s in sessions):
+        raise ValueError("step_context needs sessions that have taken a step")
+    currents = [s.current for s in sessions]
+    return _context(model, sessions, currents, [s.history[:-1] for s in sessions])
+
+
 @torch.inference_mode()
 def step(
     model: MapDreamModel,
@@ -110,6 +164,7 @@ def step(
     generator: torch.Generator | None = None,
     return_bev: bool = True,
     map_tokens_override: torch.Tensor | None = None,
+    map_sampling: SamplingConfig | None = None,
 ) -> list[StepResult]:
     """Advance every session by one decision step, batched.
 
@@ -118,6 +173,8 @@ def step(
             uint8 RGB (H, W, 3) of any size (resized to the model's frame size).
         map_tokens_override: (B, n) BEV tokens to feed the policy instead of generated ones
             (the GT-map upper bound); the map module is then skipped.
+        map_sampling: how the map module chooses its tokens, when not as `sampling` (RFT
+            samples maps and actions at their own temperatures).
     Raises:
         ValueError: mismatched lengths, a session with no new frame, or a malformed frame;
             nothing in any session has changed then.
@@ -127,17 +184,8 @@ def step(
     if not sessions:
         return []
     t0 = time.perf_counter()
-    size = model.config.frame.frame_size_px
-    counts = [len(f) for f in new_frames]
-    if min(counts) < 1:
-        raise ValueError("every session needs at least one new frame per step")
-    flat = np.concatenate(
-        [resize_frames(np.stack(f) if len(f) > 1 else f[0], size) for f in new_frames]
-    )
-    device = next(model.parameters()).device  # inputs follow the model (CPU or GPU)
-    current, hist = model.frame_encoder(
-        torch.from_numpy(flat).to(device)
-    )  # (F, Gc^2, C), (F, Gh^2, C)
+    counts, current, hist = _encode(model, new_frames)
+    device = current.device
     t_enc = time.perf_counter()
     currents, histories, offset = [], [], 0
     for s, n in zip(sessions, counts, strict=True):
@@ -150,7 +198,7 @@ def step(
     if map_tokens_override is not None:
         map_tokens = map_tokens_override.to(device)
     elif model.config.use_map or return_bev:
-        generated = model.map_module.generate(ctx, sampling, generator)
+        generated = model.map_module.generate(ctx, map_sampling or sampling, generator)
         map_tokens, map_lp = generated.tokens, generated.logprobs
     else:
         map_tokens = None

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from mapdream.pipeline import history_slots, new_session, step
+from mapdream.pipeline import history_slots, new_session, observe, step, step_context
 
 
 def _frames(n: int, seed: int, size: int = 48) -> list[np.ndarray]:
@@ -84,3 +84,52 @@ def test_history_slots_are_uniform_and_keep_first_and_last():
 def test_empty_instruction_is_refused(tiny_model):
     with pytest.raises(ValueError, match="instruction is empty"):
         new_session(tiny_model, "   ")
+
+
+def test_observed_frames_count_as_if_they_came_with_the_next_step(tiny_model):
+    frames = _frames(4, 20)
+    text = "go down the hallway"
+    at_once = step(tiny_model, [new_session(tiny_model, text)], [frames])[0]
+    s = new_session(tiny_model, text)
+    observe(tiny_model, [s], [frames[:3]])
+    assert s.steps == 0 and s.frames_seen == 3 and len(s.history) == 3
+    later = step(tiny_model, [s], [frames[3:]])[0]
+    assert later.action_tokens == at_once.action_tokens
+    np.testing.assert_array_equal(later.bev_tokens, at_once.bev_tokens)
+    np.testing.assert_allclose(later.action_logprobs, at_once.action_logprobs, atol=1e-6)
+    assert s.frames_seen == 4 and len(s.history) == 4
+
+
+def test_step_context_replays_the_steps_log_probs(tiny_model):
+    """Teacher forcing on `step_context` gives the log-probs the step sampled with (RFT's
+    old log-probs), for sampled maps and actions at their own temperatures."""
+    from mapdream.model.decoding import SamplingConfig
+
+    sessions = [new_session(tiny_model, t) for t in ("walk past the sofa", "exit the bedroom")]
+    step(tiny_model, sessions, [_frames(2, 30), _frames(1, 31)])
+    pol, mp = SamplingConfig(False, 1.0), SamplingConfig(False, 0.7)
+    gen = torch.Generator().manual_seed(0)
+    results = step(tiny_model, sessions, [_frames(3, 32), _frames(1, 33)], pol, gen, False,
+                   map_sampling=mp)  # fmt: skip
+    ctx = step_context(tiny_model, sessions)
+    maps = torch.as_tensor(np.stack([r.bev_tokens for r in results]))
+    actions = torch.tensor([r.action_tokens for r in results])
+    with torch.no_grad():
+        map_lp = tiny_model.map_module.logprobs(ctx, maps, 0.7)
+        codes = tiny_model.bev_tokenizer.embed_codes(maps)
+        policy_lp = tiny_model.policy.logprobs(ctx, codes, actions, 1.0)
+    expected_map = np.stack([r.map_logprobs for r in results])
+    np.testing.assert_allclose(map_lp.numpy(), expected_map, atol=1e-4)
+    expected_policy = np.stack([r.action_logprobs for r in results])
+    np.testing.assert_allclose(policy_lp.numpy(), expected_policy, atol=1e-4)
+    with pytest.raises(ValueError, match="taken a step"):
+        step_context(tiny_model, [new_session(tiny_model, "go")])
+
+
+def test_forked_sessions_go_their_own_way(tiny_model):
+    s = new_session(tiny_model, "walk past the blue sofa")
+    step(tiny_model, [s], [_frames(2, 40)])
+    a, b = s.fork(), s.fork()
+    step(tiny_model, [a], [_frames(3, 41)])
+    assert len(a.history) == 5 and len(b.history) == 2 and len(s.history) == 2
+    assert a.steps == 2 and b.steps == 1

@@ -7,12 +7,7 @@ import sys
 from pathlib import Path
 
 from mapdream.sim.splits import SPLITS
-from mapdream_trainer import collect, evaluate, spt
-
-_NOT_YET = {
-    "rft": "stage 2: GRPO joint fine-tuning (issue 6)",
-    "push": "announce a checkpoint to running servers (issue 6)",
-}
+from mapdream_trainer import collect, evaluate, push, rft, spt
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,20 +82,36 @@ def build_parser() -> argparse.ArgumentParser:
             "--out/episodes.jsonl and --out/summary.json (docs/evaluation-format.md).",
         )
     )
-    for name, text in _NOT_YET.items():
-        sub.add_parser(name, help=f"{text} [not built yet]")
+    rft.add_arguments(
+        sub.add_parser(
+            "rft",
+            help="stage 2: GRPO joint fine-tuning of map module and policy, with hot-push",
+            description="Fine-tune an SPT checkpoint online in the simulator: groups of G "
+            "sampled rollouts per start state, the expert's chunk as the verifiable reward, "
+            "one clipped GRPO loss over the policy's and the map module's tokens "
+            "(docs/rft.md). Writes --out/checkpoint, --out/metrics.jsonl, --out/plots; "
+            "checkpoints are announced to --push servers as they are written.",
+        )
+    )
+    push.add_arguments(
+        sub.add_parser(
+            "push",
+            help="announce a checkpoint to running servers (HTTP admin route or Zenoh)",
+            description="Ask servers to verify, warm up and swap to a checkpoint directory "
+            "(the path as the server sees it). Retries with backoff; exit 1 if a server did "
+            "not take it.",
+        )
+    )
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `mapdream-trainer`."""
     args = build_parser().parse_args(argv)
-    if args.command in _NOT_YET:
-        print(
-            f"mapdream-trainer {args.command}: not built yet: {_NOT_YET[args.command]}",
-            file=sys.stderr,
-        )
-        return 2
+    if args.command == "rft":
+        return rft.run_cli(args)
+    if args.command == "push":
+        return push.run_cli(args)
     if args.command == "collect":
         return collect.run_cli(args)
     if args.command == "spt":

@@ -25,7 +25,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -51,13 +51,9 @@ from mapdream.model.text_tokenizer import TextTokenizer, train_default_tokenizer
 from mapdream.pipeline import pack_history
 from mapdream_trainer import train_utils as tu
 
+_f = tu.flag  # a config field with its --help text
 STAGES = ("tokenizer", "map", "policy")
 VARIANTS = ("map", "no-map", "gt-maps")
-
-
-def _f(default, help: str):
-    """A config field with its --help text."""
-    return field(default=default, metadata={"help": help})
 
 
 @dataclass(frozen=True)
@@ -585,14 +581,7 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The `spt` flags: one per SPTConfig field, plus --smoke, --no-map and --gt-maps."""
-    for f in dataclasses.fields(SPTConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type == "bool":
-            p.add_argument(flag, action="store_true", default=None, help=f.metadata["help"])
-        else:
-            kind = {"int": int, "float": float}.get(f.type, str)
-            help_ = f"{f.metadata['help']} (default {f.default})"
-            p.add_argument(flag, type=kind, default=None, help=help_)
+    tu.add_config_arguments(p, SPTConfig)
     p.add_argument("--smoke", action="store_true", help=f"tiny model and steps: {SMOKE}")
     p.add_argument("--no-map", action="store_true", help="= --variant no-map (ablation)")
     p.add_argument("--gt-maps", action="store_true", help="= --variant gt-maps (upper bound)")
@@ -600,10 +589,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> SPTConfig:
     """SPTConfig from parsed flags: defaults, then the smoke settings, then explicit flags."""
-    values = dict(SMOKE) if args.smoke else {}
-    for f in dataclasses.fields(SPTConfig):
-        if getattr(args, f.name) is not None:
-            values[f.name] = getattr(args, f.name)
+    values = tu.config_values(args, SPTConfig, SMOKE if args.smoke else None)
     if args.no_map or args.gt_maps:
         values["variant"] = "no-map" if args.no_map else "gt-maps"
     return SPTConfig(**values)

@@ -7,19 +7,51 @@ leaves the previous state intact.
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import json
 import math
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.distributed as dist
 from safetensors.torch import load_file, save_file
 
 STATE_JSON = "state.json"
+
+
+def flag(default: Any, help: str) -> Any:
+    """A config dataclass field with its --help text (see `add_config_arguments`)."""
+    return field(default=default, metadata={"help": help})
+
+
+def add_config_arguments(p: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    """One --flag per field of a config dataclass made with `flag` (default None: unset)."""
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        name = "--" + f.name.replace("_", "-")
+        if f.type == "bool":
+            p.add_argument(name, action="store_true", default=None, help=f.metadata["help"])
+        else:
+            kind = {"int": int, "float": float}.get(f.type, str)
+            p.add_argument(
+                name, type=kind, default=None, help=f"{f.metadata['help']} (default {f.default})"
+            )
+
+
+def config_values(args: argparse.Namespace, cls: type, base: dict | None = None) -> dict:
+    """Field values: `base` (e.g. a --smoke preset), then every flag that was given."""
+    values = dict(base or {})
+    for f in dataclasses.fields(cls):
+        if getattr(args, f.name, None) is not None:
+            values[f.name] = getattr(args, f.name)
+    return values
 
 
 @dataclass(frozen=True)
@@ -201,3 +233,31 @@ def plot_losses(records: list[dict], out_dir: Path) -> list[Path]:
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def plot_curves(rows: list[dict], keys: tuple[str, ...], path: Path, title: str) -> Path:
+    """One PNG with a curve per key present in `rows` (x: their 'step'), matplotlib Agg."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for key in keys:
+        points = [(r["step"], r[key]) for r in rows if r.get(key) is not None]
+        if points:
+            ax.plot(
+                *zip(*points, strict=True),
+                lw=1.2,
+                label=key,
+                marker="o" if len(points) < 20 else None,
+            )
+    ax.set(xlabel="step", title=title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

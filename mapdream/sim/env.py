@@ -7,6 +7,10 @@ Collisions and sliding are `motion.apply_action`'s: the agent slides along walls
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
+
 from mapdream.sim.bev import BEVBuilder, BEVSpec
 from mapdream.sim.episode import Action, Episode
 from mapdream.sim.house import load_scene
@@ -14,6 +18,17 @@ from mapdream.sim.motion import MotionConfig, Pose, apply_action
 from mapdream.sim.navgrid import DistanceField, NavGrid
 from mapdream.sim.scene import Scene, quaternion_to_heading
 from mapdream.sim.simulator import Observations, SimConfig
+
+
+@dataclass(frozen=True)
+class SimSnapshot:
+    """What `MiniWorldSimulator.restore` needs to continue an episode from a state."""
+
+    episode_id: int
+    pose: Pose
+    steps: int
+    stopped: bool
+    seen: np.ndarray | None  # the BEV builder's seen cells, when it runs
 
 
 class MiniWorldSimulator:
@@ -107,6 +122,24 @@ class MiniWorldSimulator:
         return Observations(
             view.rgb, view.depth_m, self._pose, self._steps, collided, self.episode_over
         )
+
+    def snapshot(self) -> SimSnapshot:
+        """The episode's state (pose, step count, what the BEV builder has seen)."""
+        if self.episode is None:
+            raise RuntimeError("call reset(episode) before snapshot()")
+        seen = None if self.bev is None else self.bev.seen.copy()
+        return SimSnapshot(self.episode.episode_id, self._pose, self._steps, self._stopped, seen)
+
+    def restore(self, snap: SimSnapshot) -> None:
+        """Go back to a snapshot of the current episode (GRPO: G rollouts from one state).
+
+        Nothing is rendered: the next `step` observes.
+        """
+        if self.episode is None or snap.episode_id != self.episode.episode_id:
+            raise ValueError("restore() takes a snapshot of the episode the simulator is in")
+        self._pose, self._steps, self._stopped = snap.pose, snap.steps, snap.stopped
+        if self.bev is not None and snap.seen is not None:
+            self.bev.seen = snap.seen.copy()
 
     @property
     def pose(self) -> Pose:

@@ -69,11 +69,14 @@ def free_port() -> int:
 
 
 @contextmanager
-def serving(checkpoint: Path, step_fn: StepFn = pipeline.step) -> Iterator[LiveServer]:
+def serving(
+    checkpoint: Path, step_fn: StepFn = pipeline.step, **overrides
+) -> Iterator[LiveServer]:
     """The real app over `checkpoint`, under uvicorn on 127.0.0.1:<free port>.
 
     Its lifespan also starts the server's Zenoh bridge, listening on another free loopback
-    port (peer mode, no multicast scouting): one server for both transports.
+    port (peer mode, no multicast scouting): one server for both transports. `overrides`
+    are more `ServerSettings` (e.g. an admin token).
     """
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = ServerSettings(
@@ -82,6 +85,7 @@ def serving(checkpoint: Path, step_fn: StepFn = pipeline.step) -> Iterator[LiveS
         zenoh_enabled=True,
         zenoh_listen=[endpoint],
         server_id="client-test",
+        **overrides,
     )
     registry = ModelRegistry(settings.device)
     registry.load(checkpoint)

@@ -108,3 +108,31 @@ def test_real_r2r_episodes_cannot_run_here():
 def test_config_is_validated():
     with pytest.raises(ValueError, match="rgb_size_px"):
         SimConfig(rgb_size_px=4)
+
+
+def test_restore_continues_from_a_snapshot_exactly(sim, episode_and_gt):
+    episode, gt = episode_and_gt
+    sim.reset(episode)
+    for a in gt.actions[:3]:
+        sim.step(a)
+    snap = sim.snapshot()
+    bev_then = sim.ground_truth_bev()
+    first = [sim.step(a).rgb for a in gt.actions[3:7]]
+    pose_after, bev_after = sim.pose, sim.ground_truth_bev()
+    sim.restore(snap)
+    assert sim.pose == snap.pose and np.array_equal(sim.ground_truth_bev(), bev_then)
+    again = [sim.step(a).rgb for a in gt.actions[3:7]]
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    assert sim.pose == pose_after and np.array_equal(sim.ground_truth_bev(), bev_after)
+    assert sim.snapshot().steps == 7
+
+
+def test_a_snapshot_of_another_episode_is_refused(sim, episode_and_gt):
+    episode, _ = episode_and_gt
+    sim.reset(episode)
+    other = sim.snapshot()
+    other = type(other)(episode.episode_id + 1, other.pose, 0, False, None)
+    with pytest.raises(ValueError, match="snapshot of the episode"):
+        sim.restore(other)
+    with pytest.raises(RuntimeError, match="reset"):
+        MiniWorldSimulator(SimConfig(rgb=False)).snapshot()

@@ -1,0 +1,201 @@
+"""Stage 2's rollouts: G sampled rollouts from one start state, labelled by the expert.
+
+Why (paper, "Reinforcement Fine-tuning"): from a start state the agent samples a group of
+rollouts; at every decision the map module samples BEV tokens, the policy samples a chunk
+from that map, the chunk runs in the simulator, and the shortest-path expert's chunk a* at
+that state scores it. The rollouts go through `mapdream.pipeline.step` (the server's and
+the evaluator's step) and execute chunks as the evaluator does (`evaluate.run_episode`).
+
+Start states: an episode of the training split, rolled in for a random number of steps by
+the noisy expert of DAgger collection (on and near the reference path, as SPT saw them);
+the roll-in frames enter the history without decisions (`pipeline.observe`). The G
+rollouts then run in lock-step, one batched `step` per decision, each in its own copy of
+the session and of the simulator state.
+
+Groups: the G samples of decision k of the G rollouts of one start form a group (their
+advantages are normalized together). A rollout that has ended (STOP, or the step budget)
+leaves a masked-out hole in its later groups.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mapdream.model.context import StepContext
+from mapdream.model.decoding import SamplingConfig
+from mapdream.model.mapdream_model import MapDreamModel
+from mapdream.pipeline import new_session, observe, step, step_context
+from mapdream.sim.episode import Action, Episode, EpisodeGT
+from mapdream.sim.expert import ShortestPathExpert
+from mapdream.sim.metrics import SUCCESS_DISTANCE_M
+from mapdream_trainer.collect_rollouts import ExpertLabeler, NoisyExpert
+from mapdream_trainer.grpo import chunk_reward
+
+STOP = int(Action.STOP)
+
+
+@dataclass(frozen=True)
+class RolloutSettings:
+    """How groups are sampled (a part of `RFTConfig`)."""
+
+    group_size: int = 8
+    rollout_steps: int = 4  # K: decisions per rollout
+    policy_temperature: float = 1.0
+    map_temperature: float = 1.0
+    roll_in_beta: float = 0.85  # noisy expert: chance of the expert's action
+    roll_in_detour: float = 0.03  # noisy expert: per-step chance of a detour
+
+
+@dataclass
+class RolloutBatch:
+    """Samples of one or more groups, `group_size` consecutive rows per group."""
+
+    ctx: StepContext
+    map_tokens: torch.Tensor | None  # (B, n) long; None for the no-map policy
+    map_logp_old: torch.Tensor | None  # (B, n)
+    action_tokens: torch.Tensor  # (B, N + 1) long
+    action_logp_old: torch.Tensor  # (B, N + 1)
+    action_reward: torch.Tensor  # (B,)
+    format_reward: torch.Tensor  # (B,)
+    sample_mask: torch.Tensor  # (B,) bool: the sample exists
+    group_size: int
+    rollouts_ended: int = 0  # rollouts that ended (STOP or budget) within their K steps
+    stops_at_goal: int = 0  # of those, STOPs within 3 m of the goal
+
+    @property
+    def rewards(self) -> torch.Tensor:
+        return self.action_reward + self.format_reward
+
+    def __len__(self) -> int:
+        return self.action_reward.shape[0]
+
+    @staticmethod
+    def concat(batches: list[RolloutBatch]) -> RolloutBatch:
+        """Several groups' samples as one batch."""
+        if len({b.group_size for b in batches}) != 1:
+            raise ValueError("batches of different group sizes")
+
+        def cat(name: str) -> torch.Tensor | None:
+            parts = [getattr(b, name) for b in batches]
+            return None if parts[0] is None else torch.cat(parts)
+
+        ctxs = [b.ctx for b in batches]
+        ctx = StepContext(*(torch.cat([getattr(c, f) for c in ctxs]) for f in _CTX_FIELDS))
+        tensors = (
+            "map_tokens", "map_logp_old", "action_tokens", "action_logp_old", "action_reward",
+            "format_reward", "sample_mask",
+        )  # fmt: skip
+        return RolloutBatch(
+            ctx,
+            *(cat(n) for n in tensors),
+            batches[0].group_size,
+            sum(b.rollouts_ended for b in batches),
+            sum(b.stops_at_goal for b in batches),
+        )
+
+
+_CTX_FIELDS = ("instr_ids", "instr_mask", "history", "history_mask", "current")
+
+
+def _roll_in(sim, obs, gt: EpisodeGT, labeler: ExpertLabeler, cfg, rng) -> list:
+    """Drive the noisy expert from the start for a random part of the path: its frames."""
+    policy = NoisyExpert(labeler.action, rng, cfg.roll_in_beta, cfg.roll_in_detour)
+    frames = [obs.rgb]
+    for _ in range(int(rng.integers(0, max(1, len(gt.actions) - 1)))):
+        action = policy(sim.pose, obs)
+        if action == STOP:
+            break
+        obs = sim.step(action)
+        frames.append(obs.rgb)
+        if sim.episode_over:
+            break
+    return frames
+
+
+def sample_group(
+    model: MapDreamModel,
+    sim,
+    episode: Episode,
+    gt: EpisodeGT,
+    cfg: RolloutSettings,
+    rng: np.random.Generator,
+    generator: torch.Generator,
+) -> RolloutBatch:
+    """One start state of `episode`, G rollouts of K decisions from it, every chunk scored.
+
+    Returns K' groups of G rows (K' <= K: decisions after every rollout ended are dropped).
+    """
+    obs = sim.reset(episode)
+    gx, _, gz = episode.goal_position
+    expert = ShortestPathExpert.toward(sim.grid, gx, gz, motion=sim.motion)
+    labeler = ExpertLabeler(expert, sim.grid, sim.motion)
+    frames = _roll_in(sim, obs, gt, labeler, cfg, rng)
+    g_size, n_act = cfg.group_size, model.config.chunk_actions
+    session = new_session(model, episode.instruction_text)
+    if len(frames) > 1:
+        observe(model, [session], [frames[:-1]])
+    sessions = [session.fork() for _ in range(g_size)]
+    snaps = [sim.snapshot()] * g_size
+    pending = [[frames[-1]] for _ in range(g_size)]
+    alive = [not sim.episode_over] * g_size
+    policy_sampling = SamplingConfig(greedy=False, temperature=cfg.policy_temperature)
+    map_sampling = SamplingConfig(greedy=False, temperature=cfg.map_temperature)
+    groups: list[dict] = []
+    ended = at_goal = 0
+    for _ in range(cfg.rollout_steps):
+        idx = [g for g in range(g_size) if alive[g]]
+        if not idx:
+            break
+        live = [sessions[g] for g in idx]
+        results = step(
+            model, live, [pending[g] for g in idx], policy_sampling, generator,
+            return_bev=False, map_sampling=map_sampling,
+        )  # fmt: skip
+        ctx = step_context(model, live)
+        rewards = []
+        for g, result in zip(idx, results, strict=True):
+            sim.restore(snaps[g])
+            reward = chunk_reward(result.actions, labeler.chunk(sim.pose, n_act), result.valid)
+            rewards.append(reward)
+            pending[g] = []
+            for action in list(result.actions) or [STOP]:
+                pending[g].append(sim.step(action).rgb)
+                if sim.episode_over:
+                    break
+            if sim.episode_over:
+                alive[g] = False
+                ended += 1
+                at_goal += int(action == STOP and sim.distance_to_goal() <= SUCCESS_DISTANCE_M)
+            snaps[g] = sim.snapshot()
+        groups.append(_group_rows(idx, g_size, ctx, results, rewards))
+    batch = RolloutBatch.concat([_as_batch(rows, g_size) for rows in groups])
+    batch.rollouts_ended, batch.stops_at_goal = ended, at_goal
+    return batch
+
+
+def _group_rows(idx: list[int], g_size: int, ctx: StepContext, results, rewards) -> dict:
+    """One decision's samples laid out as G rows: rollouts that ended reuse row 0, masked."""
+    rows = [idx.index(g) if g in idx else 0 for g in range(g_size)]
+    pick = torch.tensor(rows)
+
+    def stack(values) -> torch.Tensor:
+        return torch.as_tensor(np.stack(values))[pick]
+
+    has_map = results[0].bev_tokens is not None
+    return {
+        "ctx": StepContext(*(getattr(ctx, f)[pick].clone() for f in _CTX_FIELDS)),
+        "map_tokens": stack([r.bev_tokens for r in results]).long() if has_map else None,
+        "map_logp_old": stack([r.map_logprobs for r in results]).float() if has_map else None,
+        "action_tokens": stack([r.action_tokens for r in results]).long(),
+        "action_logp_old": stack([r.action_logprobs for r in results]).float(),
+        "action_reward": torch.tensor([r.action for r in rewards])[pick],
+        "format_reward": torch.tensor([r.format for r in rewards])[pick],
+        "sample_mask": torch.tensor([g in idx for g in range(g_size)]),
+    }
+
+
+def _as_batch(rows: dict, g_size: int) -> RolloutBatch:
+    return RolloutBatch(**rows, group_size=g_size)
