@@ -50,6 +50,7 @@ class EvalConfig:
     gt_maps: bool = False
     seed: int = 0
     max_steps: int = 500
+    batch: int = 1  # model agent: episodes each process runs in lock-step (batched steps)
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -58,8 +59,10 @@ class EvalConfig:
             raise ValueError(f"unknown agent {self.agent!r}; expected one of {list(AGENTS)}")
         if self.episodes is not None and self.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.workers < 1 or self.pictures < 0 or self.max_steps < 1:
-            raise ValueError("--workers and max_steps must be >= 1, --pictures >= 0")
+        if self.workers < 1 or self.pictures < 0 or self.max_steps < 1 or self.batch < 1:
+            raise ValueError("--workers, --batch and max_steps must be >= 1, --pictures >= 0")
+        if self.batch > 1 and self.agent != "model":
+            raise ValueError("--batch batches the model's steps: it needs the model agent")
         if self.gt_maps and self.agent != "model":
             raise ValueError("--gt-maps needs the model agent")
 
@@ -138,24 +141,50 @@ class ModelAgent:
         self.generator = torch.Generator().manual_seed(self.seed * 1_000_003 + episode.episode_id)
         self.valid, self.latency_ms, self.maps = [], [], []
 
-    def act(self, observations: list[Observations]) -> list[int]:
-        """One step of the model on the frames since the last step; its parsed actions."""
-        from mapdream.pipeline import step
-
+    def inputs(self, observations: list[Observations]) -> tuple[list, torch.Tensor | None, object]:
+        """The step's inputs for this episode: frames, GT-map tokens (or None), the GT BEV."""
         override, gt = None, None
         if self.gt_maps or self.keep_maps:
             gt = self.sim.ground_truth_bev()
         if self.gt_maps:
             override = self.model.bev_tokenizer.encode(torch.from_numpy(gt)[None])
-        frames = [o.rgb for o in observations]
-        (result,) = step(  # sampling, generator, return_bev, map_tokens_override
-            self.model, [self.session], [frames], GREEDY, self.generator, self.keep_maps, override
-        )
+        return [o.rgb for o in observations], override, gt
+
+    def take(self, result, observations: list[Observations], gt) -> list[int]:
+        """Record a step's result for this episode; its parsed actions."""
         self.valid.append(result.valid)
         self.latency_ms.append(result.timings_ms["total_ms"])
         if self.keep_maps and result.bev is not None:
             self.maps.append((observations[-1].step_index, result.bev, gt))
         return list(result.actions)
+
+    def act(self, observations: list[Observations]) -> list[int]:
+        """One step of the model on the frames since the last step; its parsed actions."""
+        from mapdream.pipeline import step
+
+        frames, override, gt = self.inputs(observations)
+        (result,) = step(  # sampling, generator, return_bev, map_tokens_override
+            self.model, [self.session], [frames], GREEDY, self.generator, self.keep_maps, override
+        )
+        return self.take(result, observations, gt)
+
+
+def act_batch(agents: list[ModelAgent], observations: list[list[Observations]]) -> list[list[int]]:
+    """Several episodes' decisions in one batched `pipeline.step` (agents share one model).
+
+    Greedy decoding, so each episode's chunk is the one `ModelAgent.act` would choose, up to
+    float rounding in batched matrix products.
+    """
+    from mapdream.pipeline import step
+
+    inputs = [a.inputs(o) for a, o in zip(agents, observations, strict=True)]
+    override = torch.cat([i[1] for i in inputs]) if agents[0].gt_maps else None
+    keep = any(a.keep_maps for a in agents)
+    sessions = [a.session for a in agents]
+    results = step(agents[0].model, sessions, [i[0] for i in inputs], GREEDY, None, keep, override)
+    return [
+        a.take(r, o, i[2]) for a, r, o, i in zip(agents, results, observations, inputs, strict=True)
+    ]
 
 
 @dataclass
@@ -168,38 +197,64 @@ class EpisodeResult:
     latency_ms: list[float] = field(default_factory=list)
 
 
-def run_episode(sim, agent: Agent, episode: Episode, gt: EpisodeGT) -> tuple[dict, int]:
-    """Roll one episode out under the execution policy; its record and number of decisions.
+class EpisodeRun:
+    """One episode under the execution policy, one decision at a time.
 
     Each chunk's actions run in order until the episode ends (STOP or the step budget); an
-    empty chunk is STOP. The agent then gets every observation since its last decision.
+    empty chunk is STOP. The agent then gets every observation since its last decision
+    (`pending`).
     """
-    obs = sim.reset(episode)
-    agent.reset(episode, obs)
-    positions, distances = [sim.pose.position3()], [sim.distance_to_goal()]
-    actions: list[int] = []
-    pending, decisions = [obs], 0
-    while not sim.episode_over:
-        chunk = list(agent.act(pending)) or [int(Action.STOP)]
-        decisions += 1
-        pending = []
-        for action in chunk:
-            obs = sim.step(action)
-            pending.append(obs)
-            actions.append(int(action))
-            positions.append(sim.pose.position3())
-            distances.append(sim.distance_to_goal())
+
+    def __init__(self, sim, episode: Episode, gt: EpisodeGT) -> None:
+        self.sim, self.episode, self.gt = sim, episode, gt
+        obs = sim.reset(episode)
+        self.positions, self.distances = [sim.pose.position3()], [sim.distance_to_goal()]
+        self.actions: list[int] = []
+        self.pending, self.decisions = [obs], 0
+
+    @property
+    def done(self) -> bool:
+        return self.sim.episode_over
+
+    def execute(self, chunk: list[int]) -> None:
+        """Run one decision's chunk in the simulator."""
+        sim = self.sim
+        self.decisions += 1
+        self.pending = []
+        for action in list(chunk) or [int(Action.STOP)]:
+            self.pending.append(sim.step(action))
+            self.actions.append(int(action))
+            self.positions.append(sim.pose.position3())
+            self.distances.append(sim.distance_to_goal())
             if sim.episode_over:
                 break
-    record = build_record(
-        episode.episode_id, positions, distances, actions, gt.locations, episode.geodesic_distance_m
-    )
-    record["scene_id"] = episode.scene_id
-    return record, decisions
+
+    def record(self) -> dict:
+        """The episode's record (docs/evaluation-format.md)."""
+        ep = self.episode
+        record = build_record(
+            ep.episode_id, self.positions, self.distances, self.actions, self.gt.locations,
+            ep.geodesic_distance_m,
+        )  # fmt: skip
+        record["scene_id"] = ep.scene_id
+        return record
+
+
+def run_episode(sim, agent: Agent, episode: Episode, gt: EpisodeGT) -> tuple[dict, int]:
+    """Roll one episode out under the execution policy; its record and number of decisions."""
+    run = EpisodeRun(sim, episode, gt)
+    agent.reset(episode, run.pending[0])
+    while not run.done:
+        run.execute(agent.act(run.pending))
+    return run.record(), run.decisions
 
 
 class Runner:
-    """A simulator and an agent (in the main process or in one worker) that run episodes."""
+    """Simulators and agents (in the main process or in one worker) that run episodes.
+
+    The model agent runs `batch` episodes in lock-step, one batched step per decision, each
+    in its own simulator; a finished episode's slot takes the next one.
+    """
 
     def __init__(self, cfg: EvalConfig, model=None) -> None:
         from mapdream.sim.bev import BEVSpec
@@ -211,38 +266,71 @@ class Runner:
             self.model = model if model is not None else load_model(cfg)
             size, bev = self.model.config.frame.frame_size_px, self.model.config.bev.bev_size_px
             sim_cfg = SimConfig(rgb_size_px=size, max_steps=cfg.max_steps)
-            self.sim = MiniWorldSimulator(sim_cfg, bev_spec=BEVSpec(size_px=bev))
-            self.agent: Agent = ModelAgent(self.model, self.sim, cfg.gt_maps, cfg.seed)
+            self.sims = [
+                MiniWorldSimulator(sim_cfg, bev_spec=BEVSpec(size_px=bev)) for _ in range(cfg.batch)
+            ]
+            self.agents: list[Agent] = [
+                ModelAgent(self.model, sim, cfg.gt_maps, cfg.seed) for sim in self.sims
+            ]
         else:
-            self.sim = MiniWorldSimulator(SimConfig(rgb=False, max_steps=cfg.max_steps))
-            self.agent = ExpertAgent(self.sim) if cfg.agent == "expert" else RandomAgent(cfg.seed)
+            sim = MiniWorldSimulator(SimConfig(rgb=False, max_steps=cfg.max_steps))
+            agent = ExpertAgent(sim) if cfg.agent == "expert" else RandomAgent(cfg.seed)
+            self.sims, self.agents = [sim], [agent]
 
     def run(self, index: int, episode: Episode, gt: EpisodeGT) -> EpisodeResult:
         """Run one episode; the first `pictures` episodes also write their PNGs."""
-        picture = index < self.cfg.pictures
-        if isinstance(self.agent, ModelAgent):
-            self.agent.keep_maps = picture
-        record, decisions = run_episode(self.sim, self.agent, episode, gt)
-        result = EpisodeResult(record, decisions)
-        if isinstance(self.agent, ModelAgent):
-            result.valid, result.latency_ms = self.agent.valid, self.agent.latency_ms
+        return self.run_many([(index, episode, gt)])[0]
+
+    def run_many(self, jobs: list[tuple[int, Episode, EpisodeGT]]) -> list[EpisodeResult]:
+        """Run episodes, up to one per simulator at a time; results in the order of `jobs`."""
+        queue, active, done = list(jobs), {}, {}
+        while queue or active:
+            for slot, (sim, agent) in enumerate(zip(self.sims, self.agents, strict=True)):
+                if slot not in active and queue:
+                    index, episode, gt = queue.pop(0)
+                    picture = index < self.cfg.pictures
+                    if isinstance(agent, ModelAgent):
+                        agent.keep_maps = picture
+                    run = EpisodeRun(sim, episode, gt)
+                    agent.reset(episode, run.pending[0])
+                    active[slot] = (index, run, picture)
+            slots = sorted(active)
+            runs = [active[k][1] for k in slots]
+            agents = [self.agents[k] for k in slots]
+            if len(slots) > 1:
+                chunks = act_batch(agents, [r.pending for r in runs])
+            else:
+                chunks = [agents[0].act(runs[0].pending)]
+            for slot, run, agent, chunk in zip(slots, runs, agents, chunks, strict=True):
+                run.execute(chunk)
+                if run.done:
+                    index, _, picture = active.pop(slot)
+                    done[index] = self._result(run, agent, self.sims[slot], picture)
+        return [done[index] for index, _, _ in jobs]
+
+    def _result(self, run: EpisodeRun, agent: Agent, sim, picture: bool) -> EpisodeResult:
+        record = run.record()
+        result = EpisodeResult(record, run.decisions)
+        if isinstance(agent, ModelAgent):
+            result.valid, result.latency_ms = agent.valid, agent.latency_ms
         if picture:
-            self._pictures(episode, gt, record)
+            self._pictures(sim, agent, run.episode, run.gt, record)
         return result
 
-    def _pictures(self, episode: Episode, gt: EpisodeGT, record: dict) -> None:
+    def _pictures(self, sim, agent: Agent, episode: Episode, gt: EpisodeGT, record: dict) -> None:
         from mapdream.sim.visualize import save_rgb, top_down_map
 
         out = self.cfg.out / "pictures"
         out.mkdir(parents=True, exist_ok=True)
         stem = f"episode_{episode.episode_id}"
-        top_down_map(out / f"{stem}_topdown.png", self.sim.scene, episode, gt, record["positions"])
-        if isinstance(self.agent, ModelAgent) and self.agent.maps:
-            save_rgb(out / f"{stem}_bev.png", bev_comparison(self.agent.maps))
+        top_down_map(out / f"{stem}_topdown.png", sim.scene, episode, gt, record["positions"])
+        if isinstance(agent, ModelAgent) and agent.maps:
+            save_rgb(out / f"{stem}_bev.png", bev_comparison(agent.maps))
 
     def close(self) -> None:
-        """Release the simulator's GL context."""
-        self.sim.close()
+        """Release the simulators' GL contexts."""
+        for sim in self.sims:
+            sim.close()
 
 
 def bev_comparison(maps: list[tuple[int, np.ndarray, np.ndarray]]) -> np.ndarray:
@@ -285,9 +373,9 @@ def _init_worker(cfg: EvalConfig) -> None:
     _WORKER = Runner(cfg)
 
 
-def _run_in_worker(job: tuple[int, Episode, EpisodeGT]) -> EpisodeResult:
+def _run_in_worker(jobs: list[tuple[int, Episode, EpisodeGT]]) -> list[EpisodeResult]:
     assert _WORKER is not None
-    return _WORKER.run(*job)
+    return _WORKER.run_many(jobs)
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
@@ -299,25 +387,28 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     if not pairs:
         raise ValueError(f"split {cfg.split!r} has no episodes")
     jobs = [(i, e, g) for i, (e, g) in enumerate(pairs)]
+    # a unit of work: one episode, or (batched) a few batches' worth so that slots refill
+    size = 1 if cfg.batch == 1 else 3 * cfg.batch
+    units = [jobs[i : i + size] for i in range(0, len(jobs), size)]
     desc = f"eval {cfg.agent} {cfg.split}"
     bar = tqdm(total=len(jobs), desc=desc, unit="ep", file=sys.stderr, disable=not progress)
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
-    if cfg.workers <= 1 or len(jobs) == 1:
+    if cfg.workers <= 1 or len(units) == 1:
         runner = Runner(cfg, model)
         try:
-            for job in jobs:
-                results.append(runner.run(*job))
-                bar.update()
+            for unit in units:
+                results += runner.run_many(unit)
+                bar.update(len(unit))
         finally:
             runner.close()
     else:
         ctx = mp.get_context("spawn")  # GL contexts and torch threads do not survive fork
-        n = min(cfg.workers, len(jobs))
+        n = min(cfg.workers, len(units))
         with ctx.Pool(n, initializer=_init_worker, initargs=(cfg,)) as pool:
-            for result in pool.imap(_run_in_worker, jobs):  # in episode order
-                results.append(result)
-                bar.update()
+            for done in pool.imap(_run_in_worker, units):  # in episode order
+                results += done
+                bar.update(len(done))
     bar.close()
     wall = time.perf_counter() - t0
     records = [r.record for r in results]
@@ -362,6 +453,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", type=Path, help="read the split's json.gz from here if written")
     p.add_argument("--out", type=Path, default=d.out, help=f"output dir (default {d.out})")
     p.add_argument("--workers", type=int, default=d.workers, help="worker processes (default 1)")
+    p.add_argument(
+        "--batch", type=int, default=d.batch,
+        help="model agent: episodes each process runs in lock-step, one batched step per "
+        "decision (default 1; 8 is ~2x faster on CPU, same greedy decisions up to float "
+        "rounding)",
+    )  # fmt: skip
     p.add_argument("--pictures", type=int, default=0, help="PNGs for the first N episodes")
     p.add_argument("--gt-maps", action="store_true", help="feed the policy GT map tokens")
     p.add_argument("--seed", type=int, default=d.seed, help="seed (random agent, sampling)")

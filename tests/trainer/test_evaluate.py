@@ -191,3 +191,24 @@ def test_cli_table_and_errors(data_dir, tmp_path, monkeypatch, capsys):
         main(["eval", "--agent", "random", "--episodes", "0"])
     with pytest.raises(ValueError, match="--gt-maps needs the model agent"):
         EvalConfig(agent="expert", gt_maps=True)
+
+
+def test_batched_lock_step_episodes_equal_one_at_a_time(data_dir, tmp_path):
+    """The shipped model (the tiny one stops at once) on short episodes: same records."""
+    records = {}
+    for batch in (1, 2):
+        cfg = cfg_for(data_dir, tmp_path / f"b{batch}", checkpoint=ev.DEFAULT_CHECKPOINT,
+                      max_steps=24, batch=batch, pictures=1)  # fmt: skip
+        summary = evaluate(cfg, progress=False)
+        assert summary["episodes"] == 2 and summary["format_valid_rate"] is not None
+        records[batch] = read_records(tmp_path / f"b{batch}" / "episodes.jsonl")
+        assert (tmp_path / f"b{batch}" / "pictures" / "episode_1_topdown.png").is_file()
+    assert [r["actions"] for r in records[1]] == [r["actions"] for r in records[2]]
+    assert all(len(r["actions"]) > 3 for r in records[1])  # the episodes did move
+
+
+def test_batch_needs_the_model_agent(tmp_path):
+    with pytest.raises(ValueError, match="batch"):
+        EvalConfig(agent="expert", batch=4)
+    with pytest.raises(ValueError, match="batch"):
+        EvalConfig(batch=0)
