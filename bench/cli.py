@@ -1,7 +1,8 @@
 """`mapdream-bench`: benchmark scripts that print their figures (JSON with --json).
 
 sim: simulator steps/s and BEV maps/s on one core; model: the step's latency, throughput,
-FLOPs and token budgets; serve (issue 7): latency over HTTP and Zenoh.
+FLOPs and token budgets; serve: step latency and throughput of the server over HTTP and
+Zenoh with 1..N simulated robots, against the in-process floor (docs/bench.md).
 """
 
 from __future__ import annotations
@@ -39,11 +40,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     mdl.add_argument("--steps", type=int, default=30, help="timed steps at batch 1 (default 30)")
     mdl.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
-    sub.add_parser("serve", help="serving latency over HTTP and Zenoh [not built yet: issue 7]")
+    from mapdream_bench.serve_cli import add_serve_parser, run_serve
+
+    add_serve_parser(sub)
     args = parser.parse_args(argv)
     if args.command == "serve":
-        print("mapdream-bench serve: not built yet (issue 7)", file=sys.stderr)
-        return 2
+        return run_serve(args, parser)
     if args.command == "model":
         if args.steps < 5 or args.threads < 1:
             parser.error("--steps must be >= 5 and --threads >= 1")

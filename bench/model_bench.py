@@ -47,23 +47,48 @@ def _frames(rng: np.random.Generator, n: int, size: int = 128) -> list[np.ndarra
     return [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(n)]
 
 
-def time_steps(model: MapDreamModel, batch: int, steps: int, warmup: int = 9) -> dict:
-    """Latency of `steps` steps of `batch` sessions, after `warmup` steps fill the history."""
+def time_steps(
+    model: MapDreamModel,
+    batch: int,
+    steps: int,
+    warmup: int = 9,
+    frames: list[list[np.ndarray]] | None = None,
+    return_bev: bool = True,
+    max_seconds: float | None = None,
+) -> dict:
+    """Latency of `steps` steps of `batch` sessions, after `warmup` steps fill the history.
+
+    Args:
+        frames: per session, the frames it sends in turn (cycled); None: random 128 px ones.
+        return_bev: decode the BEV image too (as a server does when a robot asks for it).
+        max_seconds: stop the timed steps early once this much time has passed (at least one).
+    """
     rng = np.random.default_rng(0)
     sessions = [new_session(model, INSTRUCTION) for _ in range(batch)]
-    for _ in range(warmup):
-        step(model, sessions, [_frames(rng, 1) for _ in sessions])
+
+    def next_frames(i: int) -> list[list[np.ndarray]]:
+        if frames is None:
+            return [_frames(rng, 1) for _ in sessions]
+        return [[pool[i % len(pool)]] for pool in frames[:batch]]
+
+    for i in range(warmup):
+        step(model, sessions, next_frames(i), return_bev=return_bev)
     totals, stages = [], {}
-    for _ in range(steps):
-        frames = [_frames(rng, 1) for _ in sessions]
+    t_start = time.perf_counter()
+    for i in range(warmup, warmup + steps):
+        batch_frames = next_frames(i)
         t0 = time.perf_counter()
-        result = step(model, sessions, frames)[0]
+        result = step(model, sessions, batch_frames, return_bev=return_bev)[0]
         totals.append((time.perf_counter() - t0) * 1e3)
         for key, ms in result.timings_ms.items():
             stages.setdefault(key, []).append(ms)
+        if max_seconds is not None and time.perf_counter() - t_start >= max_seconds:
+            break
     return {
         "p50_ms": round(float(np.percentile(totals, 50)), 2),
         "p95_ms": round(float(np.percentile(totals, 95)), 2),
+        "p99_ms": round(float(np.percentile(totals, 99)), 2),
+        "steps": len(totals) * batch,
         "steps_per_s": round(batch * 1e3 / statistics.mean(totals), 2),
         "stages_p50_ms": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
     }

@@ -2,11 +2,15 @@
 
 Transports never call the model themselves: they `submit` a `StepJob` and wait on its
 future, so the event loop (HTTP) and Zenoh callbacks never block on torch. The worker takes
-the first waiting job, then gathers more for up to `batch_window_ms` (at most `max_batch`),
-groups them by model generation and sampling settings, and runs ONE `pipeline.step` per
-group. A job's `commit` (its session's bookkeeping) runs on the worker right after its step,
-before the waiter wakes. The queue is bounded: a full queue refuses at once with 503 and
-Retry-After instead of letting requests time out.
+the first waiting job and every job already waiting. It then waits for more only while a
+session of its latest batch has not sent its next step yet (a robot in a closed loop asks
+again as soon as it has its answer, so a fleet comes back together, spread over a few ms),
+each wait at most `batch_window_ms` after the latest arrival; with nothing expected, as
+with a single robot, it runs at once instead of paying the window on every step. It takes
+at most `max_batch` jobs, groups them by model generation and sampling settings, and runs
+ONE `pipeline.step` per group. A job's `commit` (its session's bookkeeping) runs on the
+worker right after its step, before the waiter wakes. The queue is bounded: a full queue
+refuses at once with 503 and Retry-After instead of letting requests time out.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ class StepJob:
     future: Future = field(default_factory=Future)
     enqueued_s: float = field(default_factory=time.perf_counter)
     queue_ms: float = 0.0  # set by the worker: submit -> its batch started
+    session_id: str = ""  # lets the worker expect this session's next step ('': never)
 
     def group_key(self) -> tuple:
         """Jobs with equal keys can share one pipeline call."""
@@ -80,6 +85,7 @@ class Batcher:
         self._queue: queue.Queue = queue.Queue(maxsize=queue_limit)
         self._on_batch = on_batch or (lambda size: None)
         self._thread: threading.Thread | None = None
+        self._last_served: set[str] = set()  # the sessions of the latest pipeline calls
 
     def start(self) -> None:
         """Start the worker thread (idempotent)."""
@@ -137,21 +143,8 @@ class Batcher:
             first = self._queue.get()
             if first is _STOP:
                 return
-            batch, stop = [first], False
-            deadline = time.perf_counter() + self._window_s
-            while len(batch) < self._max_batch:
-                remaining = deadline - time.perf_counter()
-                try:
-                    if remaining > 0:
-                        job = self._queue.get(timeout=remaining)
-                    else:  # past the window: take only what is already waiting
-                        job = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if job is _STOP:
-                    stop = True
-                    break
-                batch.append(job)
+            batch, stop = self._gather(first)
+            self._last_served = set()
             groups: dict[tuple, list[StepJob]] = {}
             for job in batch:
                 groups.setdefault(job.group_key(), []).append(job)
@@ -159,6 +152,40 @@ class Batcher:
                 self._run_group(jobs)
             if stop:
                 return
+
+    def _gather(self, first: StepJob) -> tuple[list[StepJob], bool]:
+        """`first`, the jobs already waiting, and the next steps of the sessions just served.
+
+        The sessions of the latest batch are expected back (a robot asks again as soon as it
+        has its answer); while one is missing, the worker waits for the next arrival, up to
+        the window after the latest one. Returns (the batch, whether a stop was met).
+        """
+        now = time.perf_counter()
+        expected = self._last_served - {first.session_id}
+        batch, last_arrival_s = [first], now
+        while len(batch) < self._max_batch:
+            try:
+                job = self._queue.get_nowait()
+            except queue.Empty:
+                remaining = last_arrival_s + self._window_s - time.perf_counter()
+                if not expected or remaining <= 0:
+                    break
+                try:
+                    job = self._queue.get(timeout=remaining)
+                except queue.Empty:
+                    break
+                last_arrival_s = time.perf_counter()
+            if job is _STOP:
+                return batch, True
+            expected.discard(job.session_id)
+            batch.append(job)
+        log.debug(
+            "batch of %d gathered in %.2f ms; %d expected session(s) missing",
+            len(batch),
+            (time.perf_counter() - now) * 1e3,
+            len(expected),
+        )
+        return batch, False
 
     def _run_group(self, jobs: list[StepJob]) -> None:
         start = time.perf_counter()
@@ -187,6 +214,7 @@ class Batcher:
                 )
             return
         self._on_batch(len(jobs))
+        self._last_served.update(j.session_id for j in jobs if j.session_id)
         for job, result in zip(jobs, results, strict=True):
             try:
                 job.commit(result)

@@ -12,17 +12,19 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import mapdream
 from mapdream_server import errors, schemas
 from mapdream_server.errors import StepError
+from mapdream_server.metrics import ServerMetrics
 from mapdream_server.registry import ModelRegistry
 from mapdream_server.routes import admin, ops, sessions, step
 from mapdream_server.routes.common import error_reply
@@ -144,12 +146,35 @@ def _add_handlers(app: FastAPI, service: StepService) -> None:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return error_reply(request, StepError(500, errors.INTERNAL, "internal error (logged)"))
 
-    @app.middleware("http")
-    async def count(request: Request, call_next: Callable[[Request], Awaitable[Response]]):
+    app.add_middleware(RequestMetrics, metrics=service.metrics)
+
+
+class RequestMetrics:
+    """Counts and times every HTTP request by route and status.
+
+    A plain ASGI middleware rather than `@app.middleware("http")`, whose per-request task
+    and streams cost about 0.2 ms of every step on a 2-core machine (mapdream-bench serve).
+    """
+
+    def __init__(self, app: ASGIApp, metrics: ServerMetrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
         t0 = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        label = getattr(route, "path", "unmatched")
-        service.metrics.requests.labels(route=label, status=str(response.status_code)).inc()
-        service.metrics.request_latency.labels(route=label).observe(time.perf_counter() - t0)
-        return response
+        status = 500  # what the outer error middleware answers if the app raises
+
+        async def send_and_note(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_note)
+        finally:
+            label = getattr(scope.get("route"), "path", "unmatched")
+            self.metrics.requests.labels(route=label, status=str(status)).inc()
+            self.metrics.request_latency.labels(route=label).observe(time.perf_counter() - t0)

@@ -133,6 +133,7 @@ class StepService:
                 seed,
                 request.options.return_bev,
                 commit=lambda result: self._commit(session, request, loaded, state, new_episode),
+                session_id=request.session_id,
             )
             future = self.batcher.submit(job)
             try:

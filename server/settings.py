@@ -87,7 +87,10 @@ class ServerSettings(BaseSettings):
         description="bearer token of the admin routes (checkpoint, rollback); unset: routes off",
     )
     batch_window_ms: float = Field(
-        5.0, ge=0, description="how long the model worker waits for more requests to batch"
+        5.0,
+        ge=0,
+        description="how long the model worker waits for the next step of a session it just "
+        "served, after the latest arrival, to batch it (nothing expected: no wait)",
     )
     max_batch: int = Field(16, ge=1, description="sessions per forward pass, at most")
     queue_limit: int = Field(

@@ -66,6 +66,7 @@ class RFTConfig:
     freeze_map: bool = _f(False, "train the policy only (the paper's 'RFT of the policy only')")
     freeze_policy: bool = _f(False, "train the map module only")
     roll_in_beta: float = _f(0.85, "roll-in noisy expert: chance of the expert's action")
+    goal_start_frac: float = _f(0.25, "share of start states within 6 steps of the goal")
     split: str = _f("train", "episodes to train on")
     scenes: int = _f(0, "use only the first N houses of the split (0: all)")
     data_dir: str = _f("", "read SPLIT.json.gz from here when written (else generate)")
@@ -86,7 +87,7 @@ class RFTConfig:
         """The rollout part."""
         return RolloutSettings(
             self.group_size, self.rollout_steps, self.policy_temperature, self.map_temperature,
-            self.roll_in_beta,
+            self.roll_in_beta, goal_start_frac=self.goal_start_frac,
         )  # fmt: skip
 
     def validate(self) -> None:
@@ -97,6 +98,8 @@ class RFTConfig:
         for name in (*positive, "checkpoint_every", "keep_checkpoints", "val_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+        if not 0 <= self.goal_start_frac <= 1:
+            raise ValueError("--goal-start-frac must be in [0, 1]")
         if self.lr <= 0 or self.clip_eps <= 0 or self.kl_coef < 0 or self.val_every < 0:
             raise ValueError("need --lr > 0, --clip-eps > 0, --kl-coef >= 0, --val-every >= 0")
         if self.freeze_map and self.freeze_policy:

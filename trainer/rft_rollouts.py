@@ -47,6 +47,7 @@ class RolloutSettings:
     map_temperature: float = 1.0
     roll_in_beta: float = 0.85  # noisy expert: chance of the expert's action
     roll_in_detour: float = 0.03  # noisy expert: per-step chance of a detour
+    goal_start_frac: float = 0.25  # starts drawn from the last GOAL_WINDOW steps of the path
 
 
 @dataclass
@@ -100,11 +101,27 @@ class RolloutBatch:
 _CTX_FIELDS = ("instr_ids", "instr_mask", "history", "history_mask", "current")
 
 
+GOAL_WINDOW = 6  # steps before the path's STOP state: two chunks
+
+
+def roll_in_length(n_actions: int, goal_start_frac: float, rng: np.random.Generator) -> int:
+    """How many roll-in steps: uniform over the path's states, the STOP state included, or
+    (with probability goal_start_frac) over its last GOAL_WINDOW states.
+
+    Why: STOP is right at few states, and GRPO can only reinforce what the group samples;
+    starts near the goal make every group there sample and score STOP (without them the
+    policy learns that stopping never pays and stops stopping).
+    """
+    last = n_actions - 1  # the GT actions end with STOP: `last` moves reach its state
+    low = max(0, last - GOAL_WINDOW) if rng.random() < goal_start_frac else 0
+    return int(rng.integers(low, last + 1))
+
+
 def _roll_in(sim, obs, gt: EpisodeGT, labeler: ExpertLabeler, cfg, rng) -> list:
     """Drive the noisy expert from the start for a random part of the path: its frames."""
     policy = NoisyExpert(labeler.action, rng, cfg.roll_in_beta, cfg.roll_in_detour)
     frames = [obs.rgb]
-    for _ in range(int(rng.integers(0, max(1, len(gt.actions) - 1)))):
+    for _ in range(roll_in_length(len(gt.actions), cfg.goal_start_frac, rng)):
         action = policy(sim.pose, obs)
         if action == STOP:
             break

@@ -24,8 +24,12 @@ JSON = "application/json"
 BINARY_SCHEMA = {"schema": {"type": "string", "format": "binary"}}
 
 
-def get_service(request: Request) -> StepService:
-    """The app's step service (tests may override this dependency)."""
+async def get_service(request: Request) -> StepService:
+    """The app's step service (tests may override this dependency).
+
+    A coroutine so that FastAPI calls it on the event loop: a plain function dependency is
+    run in the thread pool, one thread hop more on every request.
+    """
     return request.app.state.service
 
 

@@ -69,9 +69,7 @@ def free_port() -> int:
 
 
 @contextmanager
-def serving(
-    checkpoint: Path, step_fn: StepFn = pipeline.step, **overrides
-) -> Iterator[LiveServer]:
+def serving(checkpoint: Path, step_fn: StepFn = pipeline.step, **overrides) -> Iterator[LiveServer]:
     """The real app over `checkpoint`, under uvicorn on 127.0.0.1:<free port>.
 
     Its lifespan also starts the server's Zenoh bridge, listening on another free loopback

@@ -67,6 +67,10 @@ def test_bad_arguments_fail_clearly(written, tmp_path):
         )
 
 
-def test_commands_not_built_yet_say_so(capsys):
-    assert main(["rft"]) == 2
-    assert "not built yet" in capsys.readouterr().err
+@pytest.mark.parametrize("command", ["data", "collect", "spt", "eval", "rft", "push"])
+def test_every_command_explains_itself(command, capsys):
+    with pytest.raises(SystemExit) as done:
+        main([command, "--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: mapdream-trainer {command}") and "not built yet" not in out
