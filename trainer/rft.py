@@ -67,6 +67,9 @@ class RFTConfig:
     freeze_policy: bool = _f(False, "train the map module only")
     roll_in_beta: float = _f(0.85, "roll-in noisy expert: chance of the expert's action")
     goal_start_frac: float = _f(0.25, "share of start states within 6 steps of the goal")
+    stop_radius_m: float = _f(
+        0.5, "the reward's expert says STOP within this distance of the goal (its own: 0.5)"
+    )
     split: str = _f("train", "episodes to train on")
     scenes: int = _f(0, "use only the first N houses of the split (0: all)")
     data_dir: str = _f("", "read SPLIT.json.gz from here when written (else generate)")
@@ -75,6 +78,7 @@ class RFTConfig:
     val_every: int = _f(500, "evaluate a validation subset every N steps (0: never)")
     val_split: str = _f("val_seen", "the validation subset's split")
     val_episodes: int = _f(20, "episodes in the validation subset")
+    skip_start_val: bool = _f(False, "do not validate the initial model first")
     push: str = _f("", "comma-separated servers to announce checkpoints to: http://H:P, zenoh[:EP]")
     admin_token: str = _f("", "the servers' admin token (else --admin-token-file, else env)")
     admin_token_file: str = _f("", "a file holding the admin token")
@@ -88,6 +92,7 @@ class RFTConfig:
         return RolloutSettings(
             self.group_size, self.rollout_steps, self.policy_temperature, self.map_temperature,
             self.roll_in_beta, goal_start_frac=self.goal_start_frac,
+            stop_radius_m=self.stop_radius_m,
         )  # fmt: skip
 
     def validate(self) -> None:
@@ -98,6 +103,8 @@ class RFTConfig:
         for name in (*positive, "checkpoint_every", "keep_checkpoints", "val_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+        if not 0 < self.stop_radius_m < 3.0:
+            raise ValueError("--stop-radius-m must be in (0, 3) m (3 m: the success radius)")
         if not 0 <= self.goal_start_frac <= 1:
             raise ValueError("--goal-start-frac must be in [0, 1]")
         if self.lr <= 0 or self.clip_eps <= 0 or self.kl_coef < 0 or self.val_every < 0:
@@ -299,7 +306,7 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
     token = read_admin_token(cfg.admin_token, cfg.admin_token_file or None)
     targets = [PushTarget.parse(t.strip()) for t in cfg.push.split(",") if t.strip()]
     pusher = Pusher(targets if d.is_main else [], token, report=metrics.write)
-    if d.is_main and start == 0 and cfg.val_every:
+    if d.is_main and start == 0 and cfg.val_every and not cfg.skip_start_val:
         metrics.write(validate(model, Path(cfg.init), cfg, 0))
     bar = tqdm(
         total=cfg.steps, initial=start, desc="rft", disable=not (progress and d.is_main),

@@ -29,7 +29,7 @@ from mapdream.model.decoding import SamplingConfig
 from mapdream.model.mapdream_model import MapDreamModel
 from mapdream.pipeline import new_session, observe, step, step_context
 from mapdream.sim.episode import Action, Episode, EpisodeGT
-from mapdream.sim.expert import ShortestPathExpert
+from mapdream.sim.expert import ExpertConfig, ShortestPathExpert
 from mapdream.sim.metrics import SUCCESS_DISTANCE_M
 from mapdream_trainer.collect_rollouts import ExpertLabeler, NoisyExpert
 from mapdream_trainer.grpo import chunk_reward
@@ -48,6 +48,7 @@ class RolloutSettings:
     roll_in_beta: float = 0.85  # noisy expert: chance of the expert's action
     roll_in_detour: float = 0.03  # noisy expert: per-step chance of a detour
     goal_start_frac: float = 0.25  # starts drawn from the last GOAL_WINDOW steps of the path
+    stop_radius_m: float = 0.5  # the labelling expert says STOP within this geodesic distance
 
 
 @dataclass
@@ -147,7 +148,8 @@ def sample_group(
     """
     obs = sim.reset(episode)
     gx, _, gz = episode.goal_position
-    expert = ShortestPathExpert.toward(sim.grid, gx, gz, motion=sim.motion)
+    stop = ExpertConfig(stop_radius_m=cfg.stop_radius_m)
+    expert = ShortestPathExpert.toward(sim.grid, gx, gz, stop, motion=sim.motion)
     labeler = ExpertLabeler(expert, sim.grid, sim.motion)
     frames = _roll_in(sim, obs, gt, labeler, cfg, rng)
     g_size, n_act = cfg.group_size, model.config.chunk_actions

@@ -22,7 +22,12 @@ from mapdream_trainer.cli import main
 from mapdream_trainer.data import first_episodes
 from mapdream_trainer.evaluate import DEFAULT_CHECKPOINT
 from mapdream_trainer.rft import JointLogprobs, RFTConfig, run_rft, validate
-from mapdream_trainer.rft_rollouts import RolloutSettings, sample_group
+from mapdream_trainer.rft_rollouts import (
+    GOAL_WINDOW,
+    RolloutSettings,
+    roll_in_length,
+    sample_group,
+)
 from tests.server.conftest import decisive
 from tests.tiny_models import tiny_config
 
@@ -131,6 +136,8 @@ def test_freezing_a_module_leaves_it_unchanged(init_checkpoint, tmp_path):
         (["--group-size", "1"], "group-size must be >= 2"),
         (["--freeze-map", "--freeze-policy"], "nothing to train"),
         (["--steps", "0"], "steps must be >= 1"),
+        (["--stop-radius-m", "3.5"], "stop-radius-m"),
+        (["--goal-start-frac", "1.5"], "goal-start-frac"),
     ],
 )
 def test_bad_flags_are_clear_errors(init_checkpoint, tmp_path, flags, message):
@@ -180,3 +187,12 @@ def test_ddp_two_cpu_ranks_keep_identical_parameters(tmp_path):
     assert any(not torch.equal(w0[f"policy.{k}"], v) for k, v in start.items())
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["samples"] > 0 for r in rows if r["stage"] == "rft"] == [True, True]
+
+
+def test_start_states_cover_the_whole_path_and_the_goal_region_on_demand():
+    rng = np.random.default_rng(0)
+    anywhere = [roll_in_length(50, 0.0, rng) for _ in range(2000)]
+    assert min(anywhere) == 0 and max(anywhere) == 49  # 49 moves: the STOP state included
+    near = [roll_in_length(50, 1.0, rng) for _ in range(500)]
+    assert min(near) == 49 - GOAL_WINDOW and max(near) == 49
+    assert roll_in_length(1, 0.5, rng) == 0  # a path that is only STOP
