@@ -3,15 +3,18 @@
 (session states, newest frame(s) per session) -> per session: the BEV image, its tokens, the
 next 3 actions with the validity flag, and per-stage timings. Each new frame is encoded once;
 its history embedding is cached in the session, and O_t is a uniform sample of those cached
-embeddings (always including the first and the latest previous frame). Sessions are batched
-into one forward pass per stage. A session's state changes only after its step succeeded,
-so a failing request never leaves it half-updated.
+embeddings (always including the first and the latest previous frame). The instruction is
+run through each module once per episode: its keys and values are cached in the session too
+(valid while the module's weights are unchanged), so a step computes only what follows it.
+Sessions are batched into one forward pass per stage. A session's state changes only after
+its step succeeded, so a failing request never leaves it half-updated.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,6 +24,7 @@ from mapdream.model.context import StepContext
 from mapdream.model.decoding import GREEDY, SamplingConfig
 from mapdream.model.frame_encoder import resize_frames
 from mapdream.model.mapdream_model import MapDreamModel
+from mapdream.model.transformer import PrefixKV
 
 
 @dataclass
@@ -34,10 +38,14 @@ class SessionState:
     current: torch.Tensor | None = None  # (Gc^2, C) tokens of the newest frame
     frames_seen: int = 0
     steps: int = 0
+    # per module name: (its weights key, the instruction's keys and values, batch 1)
+    instruction_kv: dict[str, tuple[tuple, PrefixKV]] = field(default_factory=dict)
 
     def fork(self) -> SessionState:
         """An independent copy (GRPO's G rollouts from one state); embeddings are shared."""
-        return dataclasses.replace(self, history=list(self.history))
+        return dataclasses.replace(
+            self, history=list(self.history), instruction_kv=dict(self.instruction_kv)
+        )
 
 
 @dataclass
@@ -104,6 +112,42 @@ def _context(
         history_mask,
         torch.stack(currents),
     )
+
+
+_MODULE_TOKENS: weakref.WeakKeyDictionary[torch.nn.Module, object] = weakref.WeakKeyDictionary()
+
+
+def _weights_key(module: torch.nn.Module) -> tuple:
+    """Equal only for the same module object with the same weights.
+
+    Every in-place change of a tensor bumps its version counter (an optimizer step, a
+    `load_state_dict`), and the counters only grow, so their sum changes with the weights.
+    The token (not `id`, which a new module may reuse) tells module objects apart.
+    """
+    token = _MODULE_TOKENS.setdefault(module, object())
+    tensors = [*module.parameters(), *module.buffers()]
+    return token, sum(t._version for t in tensors)
+
+
+def _instruction_kv(
+    module: torch.nn.Module, name: str, sessions: list[SessionState]
+) -> tuple[PrefixKV | None, dict[int, tuple[tuple, PrefixKV]]]:
+    """The batch's cached instruction keys/values for `module` (None if it has no such
+    cache), and the entries computed now for the sessions that lacked a valid one."""
+    compute = getattr(module, "instruction_kv", None)
+    if compute is None:  # a backbone without a prompt cache reads the whole prefix each step
+        return None, {}
+    key = _weights_key(module)
+    missing = [i for i, s in enumerate(sessions) if s.instruction_kv.get(name, ((),))[0] != key]
+    fresh: dict[int, tuple[tuple, PrefixKV]] = {}
+    if missing:
+        device = next(module.parameters()).device
+        ids = torch.stack([sessions[i].instr_ids for i in missing]).to(device)
+        mask = torch.stack([sessions[i].instr_mask for i in missing]).to(device)
+        computed = compute(ids, mask)
+        fresh = {i: (key, computed.row(j)) for j, i in enumerate(missing)}
+    rows = [(fresh.get(i) or s.instruction_kv[name])[1] for i, s in enumerate(sessions)]
+    return PrefixKV.cat(rows), fresh
 
 
 def _encode(
@@ -194,17 +238,21 @@ def step(
         currents.append(current[offset + n - 1])
         offset += n
     ctx = _context(model, sessions, currents, histories)
-    map_lp = None
+    map_lp, cached = None, {}
     if map_tokens_override is not None:
         map_tokens = map_tokens_override.to(device)
     elif model.config.use_map or return_bev:
-        generated = model.map_module.generate(ctx, map_sampling or sampling, generator)
+        kv, cached["map"] = _instruction_kv(model.map_module, "map", sessions)
+        extra = {} if kv is None else {"instruction_kv": kv}
+        generated = model.map_module.generate(ctx, map_sampling or sampling, generator, **extra)
         map_tokens, map_lp = generated.tokens, generated.logprobs
     else:
         map_tokens = None
     t_map = time.perf_counter()
     codes = model.bev_tokenizer.embed_codes(map_tokens) if model.config.use_map else None
-    out = model.policy.generate(ctx, codes, sampling, generator)
+    kv, cached["policy"] = _instruction_kv(model.policy, "policy", sessions)
+    extra = {} if kv is None else {"instruction_kv": kv}
+    out = model.policy.generate(ctx, codes, sampling, generator, **extra)
     t_policy = time.perf_counter()
     bev = (
         model.bev_tokenizer.decode(map_tokens).cpu().numpy()
@@ -219,19 +267,23 @@ def step(
         "bev_decode_ms": (t_bev - t_policy) * 1e3,
         "total_ms": (t_bev - t0) * 1e3,
     }
+    # whole batches to numpy once (rows copied: a result must not pin the batch's arrays)
+    action_tokens = out.tokens.tolist()
+    action_lp = out.logprobs.cpu().numpy()
+    bev_tokens = None if map_tokens is None else map_tokens.cpu().numpy()
+    map_lp_np = None if map_lp is None else map_lp.cpu().numpy()
     results = []
-    for i in range(len(sessions)):
-        tokens = out.tokens[i].tolist()
+    for i, tokens in enumerate(action_tokens):
         parsed = model.actions.parse(tokens)
         results.append(
             StepResult(
                 bev=None if bev is None else bev[i],
-                bev_tokens=None if map_tokens is None else map_tokens[i].cpu().numpy().copy(),
+                bev_tokens=None if bev_tokens is None else bev_tokens[i].copy(),
                 actions=parsed.actions,
                 valid=parsed.valid,
                 action_tokens=tokens,
-                map_logprobs=None if map_lp is None else map_lp[i].cpu().numpy().copy(),
-                action_logprobs=out.logprobs[i].cpu().numpy().copy(),
+                map_logprobs=None if map_lp_np is None else map_lp_np[i].copy(),
+                action_logprobs=action_lp[i].copy(),
                 timings_ms=dict(timings),
             )
         )
@@ -243,4 +295,7 @@ def step(
         s.frames_seen += n
         s.steps += 1
         offset += n
+        for name, entries in cached.items():
+            if i in entries:
+                s.instruction_kv = {**s.instruction_kv, name: entries[i]}  # forks keep theirs
     return results

@@ -6,7 +6,11 @@ the first waiting job and every job already waiting. It then waits for more only
 session of its latest batch has not sent its next step yet (a robot in a closed loop asks
 again as soon as it has its answer, so a fleet comes back together, spread over a few ms),
 each wait at most `batch_window_ms` after the latest arrival; with nothing expected, as
-with a single robot, it runs at once instead of paying the window on every step. It takes
+with a single robot, it runs at once instead of paying the window on every step. A session
+is expected only if its latest "return gap" (its answer to its next arrival) was short: at
+most the window, or half the latest pipeline call, whichever is longer. A fleet in a closed
+loop comes back within a fraction of a step and is waited for; robots that take turns, or
+think between steps, come back a step or more later and are not. It takes
 at most `max_batch` jobs, groups them by model generation and sampling settings, and runs
 ONE `pipeline.step` per group. A job's `commit` (its session's bookkeeping) runs on the
 worker right after its step, before the waiter wakes. The queue is bounded: a full queue
@@ -19,6 +23,7 @@ import logging
 import queue
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -36,6 +41,7 @@ from mapdream_server.registry import LoadedModel, StepFn
 log = logging.getLogger(__name__)
 OVERLOAD_RETRY_AFTER_S = 1.0
 _STOP = object()
+_GAPS_KEPT = 4096  # sessions whose return gap is remembered (least recently served go)
 
 
 @dataclass
@@ -86,6 +92,10 @@ class Batcher:
         self._on_batch = on_batch or (lambda size: None)
         self._thread: threading.Thread | None = None
         self._last_served: set[str] = set()  # the sessions of the latest pipeline calls
+        # per session: when its latest answer was set, and its latest return gap (s)
+        self._answered_s: OrderedDict[str, float] = OrderedDict()
+        self._gap_s: dict[str, float] = {}
+        self._call_s = 0.0  # how long the latest pipeline call took
 
     def start(self) -> None:
         """Start the worker thread (idempotent)."""
@@ -161,7 +171,13 @@ class Batcher:
         the window after the latest one. Returns (the batch, whether a stop was met).
         """
         now = time.perf_counter()
-        expected = self._last_served - {first.session_id}
+        self._note_arrival(first)
+        short_gap_s = max(self._window_s, self._call_s / 2)
+        expected = {
+            s
+            for s in self._last_served - {first.session_id}
+            if self._gap_s.get(s, 0.0) <= short_gap_s  # a first return is expected
+        }
         batch, last_arrival_s = [first], now
         while len(batch) < self._max_batch:
             try:
@@ -177,6 +193,7 @@ class Batcher:
                 last_arrival_s = time.perf_counter()
             if job is _STOP:
                 return batch, True
+            self._note_arrival(job)
             expected.discard(job.session_id)
             batch.append(job)
         log.debug(
@@ -186,6 +203,22 @@ class Batcher:
             len(expected),
         )
         return batch, False
+
+    def _note_arrival(self, job: StepJob) -> None:
+        """Record the job's session's return gap (its answer -> this step's arrival)."""
+        answered = self._answered_s.get(job.session_id)
+        if answered is not None:
+            self._gap_s[job.session_id] = job.enqueued_s - answered
+
+    def _note_answered(self, jobs: list[StepJob]) -> None:
+        now = time.perf_counter()
+        for job in jobs:
+            if job.session_id:
+                self._answered_s[job.session_id] = now
+                self._answered_s.move_to_end(job.session_id)
+        while len(self._answered_s) > _GAPS_KEPT:
+            session_id, _ = self._answered_s.popitem(last=False)
+            self._gap_s.pop(session_id, None)
 
     def _run_group(self, jobs: list[StepJob]) -> None:
         start = time.perf_counter()
@@ -213,8 +246,10 @@ class Batcher:
                     StepError(500, errors.INTERNAL, "the model failed on this step (logged)")
                 )
             return
+        self._call_s = time.perf_counter() - start
         self._on_batch(len(jobs))
         self._last_served.update(j.session_id for j in jobs if j.session_id)
+        self._note_answered(jobs)
         for job, result in zip(jobs, results, strict=True):
             try:
                 job.commit(result)

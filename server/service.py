@@ -8,6 +8,12 @@ decode the images; (2) check out the session (busy -> 429); (3) check the sessio
 (unknown session, sequence continuity, instruction, model pinning); (4) hand the step to the
 model worker, whose commit is the only writer of session state.
 
+The door has three forms of the same two halves: `submit` (steps 1-4, non-blocking) and
+`finish` (wait for the worker, release the session, build the response). `step` is both
+in one call; `step_async` awaits the worker on an event loop, so an HTTP request never
+takes a thread-pool hop; the Zenoh bridge submits from its callback and finishes on a pool
+thread. Each hop costs a thread wake-up (about 0.14 ms after a model-length pause here).
+
 Session rules (docs/server.md): a new episode starts with an instruction (an unknown session
 without one is 404 `unknown_session`: it may have expired or been evicted) and frame 0;
 each later step's first frame is the last one seen plus 1 (409 otherwise); an episode stays
@@ -16,11 +22,15 @@ on the model that started it until reset (see registry.py).
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hmac
 import logging
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass
 
 import mapdream
 from mapdream import pipeline
@@ -38,6 +48,25 @@ from mapdream_server.validation import validate_request
 log = logging.getLogger(__name__)
 BEV_PNG_CHANNELS = ("occupancy", "distance", "landmark")  # R, G, B of `bev_png`
 NOT_READY_RETRY_AFTER_S = 2.0
+
+
+@dataclass
+class PendingStep:
+    """A step handed to the model worker; `StepService.finish` turns it into the answer."""
+
+    request: pb.StepRequest
+    session: Session
+    loaded: LoadedModel
+    state: SessionState
+    new_episode: bool
+    job: StepJob
+    t0: float  # the request reached the service
+    t_decode: float  # its images were decoded and checked
+
+    @property
+    def future(self) -> Future:
+        """Done when the worker has run (or failed) the step."""
+        return self.job.future
 
 
 class StepService:
@@ -104,15 +133,60 @@ class StepService:
             StepError: the request is refused (docs/server.md lists the codes); the
                 session is then exactly as it was before.
         """
+        return self.finish(self.submit(request), self.settings.request_timeout_s)
+
+    async def step_async(self, request: pb.StepRequest) -> pb.StepResponse:
+        """`step` for an event loop: the waiting is an await, not a blocked thread."""
+        pending = self.submit(request)
+        waiting = asyncio.wrap_future(pending.future)
+        # shield: a timeout must not cancel the worker's future (it still owns the state);
+        # on a timeout finish() answers 503 and releases the session once the worker is done
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(asyncio.shield(waiting), self.settings.request_timeout_s)
+        return self.finish(pending, timeout_s=0.0)
+
+    def submit(self, request: pb.StepRequest) -> PendingStep:
+        """Validate, check out the session and hand the step to the model worker (no wait).
+
+        Raises:
+            StepError: refused before the model; the session is unchanged.
+        """
         t0 = time.perf_counter()
         try:
-            return self._step(request, t0)
+            return self._submit(request, t0)
         except StepError as err:
-            err.session_id = err.session_id or request.session_id
-            self.metrics.step_errors.labels(code=err.code).inc()
-            raise
+            raise self._counted(err, request) from None
 
-    def _step(self, request: pb.StepRequest, t0: float) -> pb.StepResponse:
+    def finish(self, pending: PendingStep, timeout_s: float) -> pb.StepResponse:
+        """Wait (at most `timeout_s`) for the worker, release the session, build the answer.
+
+        Raises:
+            StepError: 503 `timeout`, or the worker's failure; the session is unchanged.
+        """
+        try:
+            result = pending.future.result(timeout=timeout_s)
+        except FutureTimeout:
+            # the worker still owns the state: release the session when it is done
+            pending.future.add_done_callback(lambda _: self.sessions.release(pending.session))
+            timeout = StepError(
+                503,
+                errors.TIMEOUT,
+                f"the model did not answer within {self.settings.request_timeout_s} s",
+                retry_after_s=1.0,
+            )
+            raise self._counted(timeout, pending.request) from None
+        except StepError as err:
+            self.sessions.release(pending.session)
+            raise self._counted(err, pending.request) from None
+        self.sessions.release(pending.session)
+        return self._response(pending, result)
+
+    def _counted(self, err: StepError, request: pb.StepRequest) -> StepError:
+        err.session_id = err.session_id or request.session_id
+        self.metrics.step_errors.labels(code=err.code).inc()
+        return err
+
+    def _submit(self, request: pb.StepRequest, t0: float) -> PendingStep:
         frames, sampling, seed = validate_request(request, self.settings)
         t_decode = time.perf_counter()
         live = self.registry.live
@@ -121,7 +195,6 @@ class StepService:
                 503, errors.NOT_READY, "no model is loaded yet", NOT_READY_RETRY_AFTER_S
             )
         session = self.sessions.checkout(request.session_id)
-        release_now = True
         try:
             loaded, state, new_episode = self._plan(session, request, live)
             self._check_sequence(session, request, new_episode)
@@ -135,22 +208,11 @@ class StepService:
                 commit=lambda result: self._commit(session, request, loaded, state, new_episode),
                 session_id=request.session_id,
             )
-            future = self.batcher.submit(job)
-            try:
-                result = future.result(timeout=self.settings.request_timeout_s)
-            except FutureTimeout:
-                release_now = False  # the worker still owns the state: release when it is done
-                future.add_done_callback(lambda _: self.sessions.release(session))
-                raise StepError(
-                    503,
-                    errors.TIMEOUT,
-                    f"the model did not answer within {self.settings.request_timeout_s} s",
-                    retry_after_s=1.0,
-                ) from None
-        finally:
-            if release_now:
-                self.sessions.release(session)
-        return self._response(request, loaded, state, job.queue_ms, result, t0, t_decode)
+            self.batcher.submit(job)
+        except BaseException:
+            self.sessions.release(session)
+            raise
+        return PendingStep(request, session, loaded, state, new_episode, job, t0, t_decode)
 
     def _plan(
         self, session: Session, request: pb.StepRequest, live: LoadedModel
@@ -214,32 +276,24 @@ class StepService:
             session.robot_id = request.robot_id
         session.last_sequence = request.frames[-1].sequence
 
-    def _response(
-        self,
-        request: pb.StepRequest,
-        loaded: LoadedModel,
-        state: SessionState,
-        queue_ms: float,
-        result: StepResult,
-        t0: float,
-        t_decode: float,
-    ) -> pb.StepResponse:
+    def _response(self, pending: PendingStep, result: StepResult) -> pb.StepResponse:
+        request = pending.request
         bev_png = b""
         if request.options.return_bev and result.bev is not None:
             bev_png = codec.encode_png(result.bev)
         timings = dict(result.timings_ms)
-        timings["decode_ms"] = (t_decode - t0) * 1e3
-        timings["queue_ms"] = queue_ms
-        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        timings["decode_ms"] = (pending.t_decode - pending.t0) * 1e3
+        timings["queue_ms"] = pending.job.queue_ms
+        timings["total_ms"] = (time.perf_counter() - pending.t0) * 1e3
         self.metrics.observe_stages(timings)
-        self.metrics.steps.labels(model_version=loaded.version).inc()
+        self.metrics.steps.labels(model_version=pending.loaded.version).inc()
         return pb.StepResponse(
             session_id=request.session_id,
             actions=list(result.actions),
             valid=result.valid,
             bev_png=bev_png,
-            model_version=loaded.version,
-            step_index=state.steps - 1,
+            model_version=pending.loaded.version,
+            step_index=pending.state.steps - 1,
             last_sequence=request.frames[-1].sequence,
             timings=pb.StageTimings(**{k: v for k, v in timings.items() if k.endswith("_ms")}),
         )

@@ -1,9 +1,12 @@
 """The Zenoh transport: the same `StepService.step` over the key expressions of zenoh_keys.py.
 
 Zenoh runs Python callbacks on its own runtime threads, and a callback that waits stalls
-every other message of the session. So each callback here only copies the payload and hands
-the work on: steps and info to a pool of `zenoh_workers` threads (each waits on the model
-batcher through `StepService.step`), checkpoint announcements to one admin thread.
+every other message of the session. So a callback never waits: a step query is decoded,
+checked and submitted to the model worker right in the callback (`StepService.submit`,
+CPU work of about 0.3 ms that saves a thread hop on every step; a refusal is answered at
+once), and a pool thread of `zenoh_workers` waits for the model and replies
+(`StepService.finish`); info and frames messages go to the pool whole, checkpoint
+announcements to one admin thread.
 
 Order: the frames a robot publishes are served one at a time in arrival order through one
 FIFO lane per robot (drained by at most one pool task at a time), so frames published back
@@ -34,7 +37,7 @@ from mapdream_client import mapdream_pb2 as pb
 from mapdream_server import errors
 from mapdream_server import zenoh_keys as keys
 from mapdream_server.errors import StepError
-from mapdream_server.service import StepService
+from mapdream_server.service import PendingStep, StepService
 from mapdream_server.settings import ServerSettings
 
 log = logging.getLogger(__name__)
@@ -233,7 +236,26 @@ class ZenohBridge:
     # --- callbacks (Zenoh threads: copy and hand over, never wait) ----------------------------
 
     def _on_step_query(self, query: zenoh.Query) -> None:
-        self._submit(self._serve_query, query)
+        t0 = time.perf_counter()
+        key = str(query.key_expr)
+        if any(c in key for c in "*$"):
+            error = StepError(
+                422,
+                errors.INVALID_REQUEST,
+                f"query key {key!r} has wildcards; ask mapdream/<robot_id>/step",
+            )
+            with query:
+                query.reply_err(pb.StepReply(error=error.to_proto()).SerializeToString())
+            return
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        robot = keys.robot_chunk(key)
+        try:
+            pending = self.service.submit(self._decode(robot, payload))
+        except Exception as err:  # refused before the model: answer now, from this thread
+            self._reply(query, key, self._error_reply(err, robot, t0))
+            return
+        if not self._submit(self._finish_query, query, key, robot, pending, t0):
+            self._submit_failed(pending)
 
     def _on_info_query(self, query: zenoh.Query) -> None:
         self._submit(self._serve_info, query)
@@ -255,19 +277,23 @@ class ZenohBridge:
 
     # --- work (pool threads) -------------------------------------------------------------------
 
-    def _serve_query(self, query: zenoh.Query) -> None:
+    def _finish_query(
+        self, query: zenoh.Query, key: str, robot: str, pending: PendingStep, t0: float
+    ) -> None:
+        try:
+            response = self.service.finish(pending, self.settings.request_timeout_s)
+            reply = self._counted(pb.StepReply(response=response), "zenoh/step", t0)
+        except Exception as err:
+            reply = self._error_reply(err, robot, t0)
+        self._reply(query, key, reply)
+
+    def _submit_failed(self, pending: PendingStep) -> None:
+        """Closing: nobody will finish this step; let the session go once the worker is done."""
+        pending.future.add_done_callback(lambda _: self.service.sessions.release(pending.session))
+
+    @staticmethod
+    def _reply(query: zenoh.Query, key: str, reply: pb.StepReply) -> None:
         with query:  # leaving it sends the query's final message
-            key = str(query.key_expr)
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            if any(c in key for c in "*$"):
-                error = StepError(
-                    422,
-                    errors.INVALID_REQUEST,
-                    f"query key {key!r} has wildcards; ask mapdream/<robot_id>/step",
-                )
-                query.reply_err(pb.StepReply(error=error.to_proto()).SerializeToString())
-                return
-            reply = self._step(keys.robot_chunk(key), payload, "zenoh/step")
             query.reply(key, reply.SerializeToString(), encoding=keys.PROTOBUF_ENCODING)
 
     def _serve_info(self, query: zenoh.Query) -> None:
@@ -311,12 +337,20 @@ class ZenohBridge:
         """Decode, step and encode; every failure becomes the reply's `error`."""
         t0 = time.perf_counter()
         try:
-            reply = pb.StepReply(response=self.service.step(self._decode(robot, payload)))
-        except StepError as err:
-            reply = pb.StepReply(error=err.to_proto())
-        except Exception:
-            log.exception("zenoh: unhandled error serving %s of robot %r", route, robot)
-            reply = pb.StepReply(error=_internal().to_proto())
+            response = self.service.step(self._decode(robot, payload))
+        except Exception as err:
+            return self._error_reply(err, robot, t0, route)
+        return self._counted(pb.StepReply(response=response), route, t0)
+
+    def _error_reply(
+        self, err: Exception, robot: str, t0: float, route: str = "zenoh/step"
+    ) -> pb.StepReply:
+        if not isinstance(err, StepError):
+            log.error("zenoh: unhandled error serving %s of robot %r", route, robot, exc_info=err)
+            err = _internal()
+        return self._counted(pb.StepReply(error=err.to_proto()), route, t0)
+
+    def _counted(self, reply: pb.StepReply, route: str, t0: float) -> pb.StepReply:
         status = reply.error.status if reply.WhichOneof("result") == "error" else 200
         metrics = self.service.metrics
         metrics.requests.labels(route=route, status=str(status)).inc()

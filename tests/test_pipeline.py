@@ -133,3 +133,56 @@ def test_forked_sessions_go_their_own_way(tiny_model):
     step(tiny_model, [a], [_frames(3, 41)])
     assert len(a.history) == 5 and len(b.history) == 2 and len(s.history) == 2
     assert a.steps == 2 and b.steps == 1
+
+
+class _Counting:
+    """Wraps a module's `instruction_kv`: how many instructions it was run on."""
+
+    def __init__(self, fn) -> None:
+        self.fn, self.rows = fn, 0
+
+    def __call__(self, ids, mask):
+        self.rows += ids.shape[0]
+        return self.fn(ids, mask)
+
+
+def _uncached(session):
+    fresh = copy.deepcopy(session)
+    fresh.instruction_kv = {}
+    return fresh
+
+
+def test_the_instruction_runs_once_per_episode_until_the_weights_change(tiny_model):
+    counters = {}
+    for name in ("map_module", "policy"):
+        module = getattr(tiny_model, name)
+        counters[name] = _Counting(module.instruction_kv)
+        module.instruction_kv = counters[name]
+    a, b = new_session(tiny_model, "go to the kitchen"), new_session(tiny_model, "turn left")
+    for i in range(3):
+        step(tiny_model, [a, b], [_frames(1, 20 + i), _frames(1, 30 + i)])
+    assert {n: c.rows for n, c in counters.items()} == {"map_module": 2, "policy": 2}
+
+    with torch.no_grad():  # an optimizer step, in place: the cached keys/values are stale now
+        for p in tiny_model.policy.parameters():
+            p.mul_(1.5)
+    reference = step(tiny_model, [_uncached(a)], [_frames(1, 40)])[0]
+    before = {n: c.rows for n, c in counters.items()}
+    got = step(tiny_model, [a], [_frames(1, 40)])[0]
+    assert counters["policy"].rows == before["policy"] + 1  # recomputed: its weights changed
+    assert counters["map_module"].rows == before["map_module"]  # still valid
+    assert got.action_tokens == reference.action_tokens
+    np.testing.assert_allclose(got.action_logprobs, reference.action_logprobs, atol=1e-5)
+
+
+def test_a_backbone_without_a_prompt_cache_reads_the_whole_prefix(tiny_model):
+    s = new_session(tiny_model, "exit the bedroom and turn left")
+    step(tiny_model, [s], [_frames(2, 50)])
+    cached = step(tiny_model, [copy.deepcopy(s)], [_frames(1, 51)])[0]
+    tiny_model.map_module.instruction_kv = None  # as a module with no such method
+    tiny_model.policy.instruction_kv = None
+    whole = step(tiny_model, [_uncached(s)], [_frames(1, 51)])[0]
+    assert np.array_equal(cached.bev_tokens, whole.bev_tokens)
+    assert cached.action_tokens == whole.action_tokens
+    np.testing.assert_allclose(cached.action_logprobs, whole.action_logprobs, atol=1e-5)
+    np.testing.assert_allclose(cached.map_logprobs, whole.map_logprobs, atol=1e-5)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from mapdream.model.transformer import KVCache, Transformer
+from mapdream.model.transformer import KVCache, PrefixKV, Transformer
 
 
 @dataclass(frozen=True)
@@ -77,10 +77,19 @@ def generate(
     n_tokens: int,
     sampling: SamplingConfig = GREEDY,
     generator: torch.Generator | None = None,
+    start: PrefixKV | None = None,
 ) -> Generated:
-    """Emit `n_tokens` after prefix (B, P, C) + bos (1, 1, C), with a KV cache."""
+    """Emit `n_tokens` after prefix (B, P, C) + bos (1, 1, C), with a KV cache.
+
+    `start` holds the keys and values of tokens that come before `prefix` (the instruction,
+    cached per episode); without it `prefix` is the whole sequence.
+    """
     b = prefix.shape[0]
-    cache = KVCache.empty(net.cfg, b, prefix.device, prefix.dtype)
+    length = (0 if start is None else start.k.shape[3]) + prefix.shape[1] + n_tokens  # + bos - 1
+    if start is None:
+        cache = KVCache.empty(net.cfg, b, prefix.device, prefix.dtype, length)
+    else:
+        cache = KVCache.starting_with(net.cfg, start, length)
     x = torch.cat([prefix, bos.expand(b, 1, -1)], dim=1)
     mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, 1)], dim=1)
     h = net(x, mask, cache)[:, -1]  # (B, C)

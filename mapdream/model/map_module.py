@@ -20,7 +20,7 @@ from mapdream.model.decoding import (
     generate,
     teacher_forced_logprobs,
 )
-from mapdream.model.transformer import Transformer, init_weights
+from mapdream.model.transformer import PrefixKV, Transformer, init_weights
 
 
 class MapModule(nn.Module):
@@ -41,10 +41,20 @@ class MapModule(nn.Module):
                 f"map_module.max_len {tc.max_len} < the {needed} tokens its layout needs"
             )
 
-    def _prefix(self, ctx: StepContext) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat([self.text(ctx.instr_ids), ctx.history, ctx.current], dim=1)
+    def _prefix(
+        self, ctx: StepContext, with_instruction: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        parts = [ctx.history, ctx.current]
         current_mask = ctx.instr_mask.new_ones(ctx.current.shape[:2])
-        return x, torch.cat([ctx.instr_mask, ctx.history_mask, current_mask], dim=1)
+        masks = [ctx.history_mask, current_mask]
+        if with_instruction:
+            parts.insert(0, self.text(ctx.instr_ids))
+            masks.insert(0, ctx.instr_mask)
+        return torch.cat(parts, dim=1), torch.cat(masks, dim=1)
+
+    def instruction_kv(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> PrefixKV:
+        """The instruction's keys and values (the sequence's first tokens), for `generate`."""
+        return self.net.prefix_kv(self.text(instr_ids), instr_mask)
 
     def _head(self, h: torch.Tensor) -> torch.Tensor:
         return h @ self.codes.weight.T  # (..., codebook_size)
@@ -54,9 +64,14 @@ class MapModule(nn.Module):
         ctx: StepContext,
         sampling: SamplingConfig = GREEDY,
         generator: torch.Generator | None = None,
+        instruction_kv: PrefixKV | None = None,
     ) -> Generated:
-        """BEV tokens (B, n) and their log-probs, with a KV cache."""
-        prefix, mask = self._prefix(ctx)
+        """BEV tokens (B, n) and their log-probs, with a KV cache.
+
+        `instruction_kv`: `instruction_kv(ctx.instr_ids, ctx.instr_mask)` computed earlier
+        (the step caches it per episode); the same tokens as without it, to float error.
+        """
+        prefix, mask = self._prefix(ctx, with_instruction=instruction_kv is None)
         return generate(
             self.net,
             prefix,
@@ -67,6 +82,7 @@ class MapModule(nn.Module):
             self.n_tokens,
             sampling,
             generator,
+            instruction_kv,
         )
 
     def logprobs(

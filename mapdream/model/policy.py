@@ -23,7 +23,7 @@ from mapdream.model.decoding import (
     generate,
     teacher_forced_logprobs,
 )
-from mapdream.model.transformer import Transformer, init_weights
+from mapdream.model.transformer import PrefixKV, Transformer, init_weights
 
 
 @dataclass(frozen=True)
@@ -89,14 +89,13 @@ class Policy(nn.Module):
             raise ValueError(f"policy.max_len {tc.max_len} < the {needed} tokens its layout needs")
 
     def _prefix(
-        self, ctx: StepContext, map_codes: torch.Tensor | None
+        self, ctx: StepContext, map_codes: torch.Tensor | None, with_instruction: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        parts = [
-            self.text(ctx.instr_ids),
-            self.frame_proj(ctx.history),
-            self.frame_proj(ctx.current),
-        ]
-        masks = [ctx.instr_mask, ctx.history_mask, ctx.instr_mask.new_ones(ctx.current.shape[:2])]
+        parts = [self.frame_proj(ctx.history), self.frame_proj(ctx.current)]
+        masks = [ctx.history_mask, ctx.instr_mask.new_ones(ctx.current.shape[:2])]
+        if with_instruction:
+            parts.insert(0, self.text(ctx.instr_ids))
+            masks.insert(0, ctx.instr_mask)
         if self.use_map:
             if map_codes is None:
                 raise ValueError("this policy reads the map: pass map_codes (B, n, code_dim)")
@@ -113,12 +112,26 @@ class Policy(nn.Module):
         map_codes: torch.Tensor | None,
         sampling: SamplingConfig = GREEDY,
         generator: torch.Generator | None = None,
+        instruction_kv: PrefixKV | None = None,
     ) -> Generated:
-        """Output tokens (B, N + 1) and their log-probs."""
-        prefix, mask = self._prefix(ctx, map_codes)
+        """Output tokens (B, N + 1) and their log-probs (`instruction_kv`: as the map module's)."""
+        prefix, mask = self._prefix(ctx, map_codes, with_instruction=instruction_kv is None)
         return generate(
-            self.net, prefix, mask, self.bos, self.text, self._head, self.n_out, sampling, generator
+            self.net,
+            prefix,
+            mask,
+            self.bos,
+            self.text,
+            self._head,
+            self.n_out,
+            sampling,
+            generator,
+            instruction_kv,
         )
+
+    def instruction_kv(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> PrefixKV:
+        """The instruction's keys and values (the sequence's first tokens), for `generate`."""
+        return self.net.prefix_kv(self.text(instr_ids), instr_mask)
 
     def logprobs(
         self,

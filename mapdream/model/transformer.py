@@ -6,6 +6,11 @@ Padding (short instructions, missing history frames) is a key mask, never a shif
 positions. The cache is written in place, so a decode step costs one small forward per
 layer with no concatenation: at these sizes the step is bound by operator dispatch, and the
 fewer ops per layer the better.
+
+Because attention is causal and the instruction comes first, the instruction's keys and
+values do not depend on anything after it: `prefix_kv` computes them once per episode
+(`PrefixKV`), and `KVCache.starting_with` lets every later step start from them (a prompt
+cache; at 16 sessions it saves a third of the step).
 """
 
 from __future__ import annotations
@@ -20,6 +25,31 @@ from mapdream.model.config import TransformerConfig
 
 
 @dataclass
+class PrefixKV:
+    """Keys and values of a sequence's first T tokens, (L, B, H, T, Dh) each, and their key
+    mask (B, T): what a later forward can start from instead of recomputing them."""
+
+    k: torch.Tensor
+    v: torch.Tensor
+    key_mask: torch.Tensor
+
+    def row(self, i: int) -> PrefixKV:
+        """Sequence i alone (batch 1), as its own storage (a session keeps it)."""
+        return PrefixKV(
+            self.k[:, i : i + 1].clone(), self.v[:, i : i + 1].clone(), self.key_mask[i : i + 1]
+        )
+
+    @staticmethod
+    def cat(parts: list[PrefixKV]) -> PrefixKV:
+        """Batch the sequences of `parts` (equal T)."""
+        return PrefixKV(
+            torch.cat([p.k for p in parts], dim=1),
+            torch.cat([p.v for p in parts], dim=1),
+            torch.cat([p.key_mask for p in parts], dim=0),
+        )
+
+
+@dataclass
 class KVCache:
     """Keys and values of every layer, (L, B, H, T_max, Dh), plus the key mask (B, T_max)."""
 
@@ -30,15 +60,36 @@ class KVCache:
 
     @classmethod
     def empty(
-        cls, cfg: TransformerConfig, batch: int, device: torch.device, dtype: torch.dtype
+        cls,
+        cfg: TransformerConfig,
+        batch: int,
+        device: torch.device,
+        dtype: torch.dtype,
+        length: int | None = None,
     ) -> KVCache:
+        """Room for `length` positions (default `cfg.max_len`); nothing is read before it
+        is written, so the keys and values are left uninitialized (no zero-fill)."""
         dh = cfg.d_model // cfg.n_heads
-        shape = (cfg.n_layers, batch, cfg.n_heads, cfg.max_len, dh)
+        length = cfg.max_len if length is None else length
+        shape = (cfg.n_layers, batch, cfg.n_heads, length, dh)
         return cls(
-            torch.zeros(shape, device=device, dtype=dtype),
-            torch.zeros(shape, device=device, dtype=dtype),
-            torch.zeros(batch, cfg.max_len, dtype=torch.bool, device=device),
+            torch.empty(shape, device=device, dtype=dtype),
+            torch.empty(shape, device=device, dtype=dtype),
+            torch.zeros(batch, length, dtype=torch.bool, device=device),
         )
+
+    @classmethod
+    def starting_with(
+        cls, cfg: TransformerConfig, prefix: PrefixKV, length: int | None = None
+    ) -> KVCache:
+        """A cache of `length` positions that already holds `prefix` at [0, T)."""
+        _, batch, _, t, _ = prefix.k.shape
+        cache = cls.empty(cfg, batch, prefix.k.device, prefix.k.dtype, length)
+        cache.k[:, :, :, :t] = prefix.k
+        cache.v[:, :, :, :t] = prefix.v
+        cache.key_mask[:, :t] = prefix.key_mask
+        cache.length = t
+        return cache
 
 
 class SelfAttention(nn.Module):
@@ -108,6 +159,10 @@ class Transformer(nn.Module):
         start = 0 if cache is None else cache.length
         if start + t > self.cfg.max_len:
             raise ValueError(f"sequence of {start + t} tokens exceeds max_len {self.cfg.max_len}")
+        if cache is not None and start + t > cache.k.shape[3]:
+            raise ValueError(
+                f"sequence of {start + t} tokens exceeds the cache's {cache.k.shape[3]}"
+            )
         x = x + self.pos[:, start : start + t]
         if cache is not None:
             cache.key_mask[:, start : start + t] = key_mask
@@ -124,6 +179,15 @@ class Transformer(nn.Module):
         if cache is not None:
             cache.length = start + t
         return self.ln_f(x)
+
+    def prefix_kv(self, x: torch.Tensor, key_mask: torch.Tensor) -> PrefixKV:
+        """The keys and values of x (B, T, C) at positions [0, T), for `KVCache.starting_with`."""
+        b, t, _ = x.shape
+        cache = KVCache.empty(self.cfg, b, x.device, x.dtype, t)
+        self(x, key_mask, cache)
+        return PrefixKV(
+            cache.k[:, :, :, :t].clone(), cache.v[:, :, :, :t].clone(), key_mask.clone()
+        )
 
 
 def init_weights(module: nn.Module) -> None:

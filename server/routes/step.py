@@ -20,6 +20,10 @@ from mapdream_server.routes.common import (
 )
 
 router = APIRouter(tags=["step"])
+# Bodies up to this size are decoded on the event loop (a 96 px JPEG takes ~0.3 ms), which
+# saves two thread hops per step; larger ones (big or many frames) go to the thread pool so
+# that decoding them never holds up the other robots' requests.
+INLINE_DECODE_BYTES = 64 * 1024
 
 _REQUEST_BODY = {
     "required": True,
@@ -48,7 +52,7 @@ _REQUEST_BODY = {
     openapi_extra={"requestBody": _REQUEST_BODY},
 )
 async def step(request: Request, service: ServiceDep) -> Response:
-    """Decode the body, run the transport-agnostic step off the event loop, encode."""
+    """Decode the body, run the transport-agnostic step (the model off the loop), encode."""
     kind = media_type(request.headers.get("content-type"))
     if kind not in (JSON, *PROTOBUF_TYPES):
         raise StepError(
@@ -59,5 +63,8 @@ async def step(request: Request, service: ServiceDep) -> Response:
     body = await read_body(request, service.settings.max_body_bytes)
     parse = codec.parse_json_request if kind == JSON else codec.parse_protobuf_request
     message = parse(body)
-    response = await run_in_threadpool(service.step, message)
+    if len(body) <= INLINE_DECODE_BYTES:
+        response = await service.step_async(message)
+    else:
+        response = await run_in_threadpool(service.step, message)
     return reply(request, response)

@@ -9,6 +9,7 @@ shared machine; nothing is timed against a speed target.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 from mapdream.model.decoding import GREEDY
@@ -41,8 +42,10 @@ class _Step:
         return [f"result-{s}" for s in states]
 
 
-def _job(session: str) -> StepJob:
-    return StepJob(_Loaded(), session, [], GREEDY, 0, False, lambda r: None, session_id=session)
+def _job(session: str, **fields) -> StepJob:
+    return StepJob(
+        _Loaded(), session, [], GREEDY, 0, False, lambda r: None, session_id=session, **fields
+    )
 
 
 def _batcher(step: _Step, window_ms: float = LONG_WINDOW_MS) -> Batcher:
@@ -124,3 +127,17 @@ def test_no_window_takes_only_what_is_already_waiting():
     finally:
         batcher.close()
     assert step.calls == [["a"], ["b", "c"], ["a"]]
+
+
+def test_a_session_that_came_back_late_is_not_waited_for():
+    """Robots that take turns (or think between steps) must not cost each other a window."""
+    step = _Step()
+    batcher = _batcher(step)  # 20 s: a wait for `a` would time the test out
+    try:
+        assert batcher.submit(_job("a")).result(ANSWER_S) == "result-a"
+        late = time.perf_counter() + 60.0  # as if `a` came back a minute after its answer
+        assert batcher.submit(_job("a", enqueued_s=late)).result(ANSWER_S) == "result-a"
+        assert batcher.submit(_job("b")).result(ANSWER_S) == "result-b"  # `a` not awaited
+    finally:
+        batcher.close()
+    assert step.calls == [["a"], ["a"], ["b"]]

@@ -138,3 +138,23 @@ def test_default_modules_implement_the_backbone_interfaces(tiny_model):
     assert isinstance(tiny_model.map_module, MapGenerator)
     assert isinstance(tiny_model.policy, NavPolicy)
     assert isinstance(tiny_model.bev_tokenizer, BEVCodec)
+
+
+def test_a_cached_instruction_gives_what_the_whole_prefix_gives(tiny_model):
+    """The prompt cache: the instruction's keys/values computed once, the rest after them."""
+    ctx = random_context(tiny_model.config, batch=3, seed=2)  # half-padded instructions
+    map_module, policy = tiny_model.map_module, tiny_model.policy
+    with torch.no_grad():
+        whole = map_module.generate(ctx)
+        cached = map_module.generate(
+            ctx, instruction_kv=map_module.instruction_kv(ctx.instr_ids, ctx.instr_mask)
+        )
+        codes = tiny_model.bev_tokenizer.embed_codes(whole.tokens)
+        act_whole = policy.generate(ctx, codes)
+        act_cached = policy.generate(
+            ctx, codes, instruction_kv=policy.instruction_kv(ctx.instr_ids, ctx.instr_mask)
+        )
+    assert torch.equal(whole.tokens, cached.tokens)
+    assert torch.allclose(whole.logprobs, cached.logprobs, atol=1e-5)
+    assert torch.equal(act_whole.tokens, act_cached.tokens)
+    assert torch.allclose(act_whole.logprobs, act_cached.logprobs, atol=1e-5)

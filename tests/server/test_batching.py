@@ -78,3 +78,23 @@ def test_steps_of_one_session_stay_in_order(serve):
     late = json_step(client, "s", frames(1, 9), 3)
     assert late.status_code == 409
     assert client.get("/v1/sessions/s").json()["last_sequence"] == 5
+
+
+def test_a_step_the_model_does_not_finish_in_time_is_503_and_frees_its_session(serve):
+    counter = CountingStep()
+    client, service = serve(step_fn=counter, request_timeout_s=0.2)
+    release = threading.Event()
+    counter.hold = release
+    try:
+        late = json_step(client, "slow", frames(1, 0), 0, INSTRUCTION)
+        assert late.status_code == 503 and late.json()["code"] == "timeout"
+        assert int(late.headers["retry-after"]) >= 1
+        busy = json_step(client, "slow", frames(1, 1), 0, INSTRUCTION, reset=True)
+        assert busy.status_code == 429  # the model still owns the session's state
+    finally:
+        release.set()
+    wait_until(lambda: counter.batch_sizes == [1], "the held step finished")
+    wait_until(lambda: service.sessions.get("slow") is not None, "the held step committed")
+    again = json_step(client, "slow", frames(1, 2), 1)  # the session is free and advanced
+    assert again.status_code == 200 and again.json()["last_sequence"] == 1
+    assert 'mapdream_step_errors_total{code="timeout"} 1.0' in client.get("/metrics").text

@@ -304,6 +304,22 @@ def test_a_full_lane_answers_429_and_serves_the_rest(start_server, connect):
     assert [r.response.last_sequence for r in replies[2:]] == [0, 1]
 
 
+def test_a_step_query_the_model_does_not_finish_in_time_gets_503(start_server, connect):
+    held = threading.Event()
+    counting = CountingStep()
+    counting.hold = held
+    served = start_server(step_fn=counting, request_timeout_s=0.2)
+    robot = connect(served.endpoint)
+    try:
+        reply = query_step(robot, step_request("slow", frames(1, 3), 0, INSTRUCTION))
+    finally:
+        held.set()
+    assert reply.error.status == 503 and reply.error.code == "timeout"
+    wait_until(lambda: served.service.sessions.get("slow") is not None, "the held step committed")
+    again = query_step(robot, step_request("slow", frames(1, 4), 1, ""))
+    assert again.WhichOneof("result") == "response" and again.response.last_sequence == 1
+
+
 # --- info, admin, liveliness -----------------------------------------------------------------
 
 
