@@ -2,13 +2,20 @@
 
 The targets are issue 7's, evaluated on the measured figures (printed, never asserted): at
 the default 36-token budget, HTTP adds under 3 ms and Zenoh under 1 ms to the in-process
-p50 of one robot; 16 robots get at least 3x the steps/s of one (batching) with a p99 under
+step of one robot; 16 robots get at least 3x the steps/s of one (batching) with a p99 under
 5x the one-robot p50; and no request fails.
+
+"Adds to the in-process step" is read per step, paired: the robot's latency minus that same
+step's model stages as the server timed them (`outside_model_p50_ms`). The difference of two
+p50s measured a minute apart (`overhead_p50_ms`, also reported) carries the machine's drift,
+which on these VMs is larger than the overhead itself (one-robot in-process p50s of 28 to
+55 ms in one session).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,10 +54,10 @@ def evaluate_targets(records: list[dict], tokens: int = DEFAULT_TOKENS) -> list[
     targets = []
     for kind, limit in OVERHEAD_LIMITS_MS.items():
         r = _find(records, kind, 1, tokens)
-        value = r.get("overhead_p50_ms") if r else None
+        value = r.get("outside_model_p50_ms") if r else None
         met = None if value is None else value < limit
-        name = f"{kind} overhead over in-process, p50, 1 robot"
-        if value is not None and value < 0:  # faster than the floor: the load changed
+        name = f"{kind} overhead over the in-process step, p50, 1 robot"
+        if value is not None and value < 0:  # below the model's own time: clocks disagree
             met = None
         targets.append(Target(name, value, f"< {limit} ms", met))
     for kind in ("http", "zenoh"):
@@ -121,10 +128,35 @@ def targets_table(targets: list[Target]) -> str:
     return "\n".join(lines)
 
 
-def markdown_report(records: list[dict], targets: list[Target], notes: list[str]) -> str:
-    """bench.md: the results table, the targets, and the notes (untrained models, ...)."""
+def floors_table(floors: list[dict], records: list[dict], tokens: int = DEFAULT_TOKENS) -> str:
+    """The bare transports against what our server adds to one robot's step (per transport)."""
+    lines = [
+        "| transport | payload B | bare round trip p50 ms (back to back) "
+        "| bare, after a step-long pause (ms) | ours: outside the model p50 ms "
+        "| ours over the bare floor ms |",
+        "|---|---|---|---|---|---|",
+    ]
+    for f in floors:
+        r = _find(records, f["transport"], 1, tokens)
+        ours = r.get("outside_model_p50_ms") if r else None
+        extra = None if ours is None else round(ours - f["p50_ms"], 2)
+        lines.append(
+            f"| {f['transport']} | {f['payload_bytes']} | {_fmt(f['back_to_back_p50_ms'], 2)} "
+            f"| {_fmt(f['p50_ms'], 2)} ({f['pause_ms']:.0f} ms pause) | {_fmt(ours, 2)} "
+            f"| {_fmt(extra, 2)} |"
+        )
+    return "\n".join(lines)
+
+
+def markdown_report(
+    records: list[dict], targets: list[Target], notes: list[str], floors: Sequence[dict] = ()
+) -> str:
+    """bench.md: the results table, the targets, the bare-transport floor and the notes."""
     parts = ["## Serving benchmark results", "", markdown_table(records), ""]
     parts += ["### Targets (default model, 36 tokens)", "", targets_table(targets), ""]
+    if floors:
+        parts += ["### The bare transports (the floor under the overhead)", ""]
+        parts += [floors_table(floors, records), ""]
     if notes:
         parts += ["### Notes", "", *[f"- {n}" for n in notes], ""]
     return "\n".join(parts)
@@ -186,12 +218,17 @@ def plot_latency(records: list[dict], path: Path) -> Path:
 
 
 def bench_json(
-    records: list[dict], targets: list[Target], notes: list[str], settings: dict
+    records: list[dict],
+    targets: list[Target],
+    notes: list[str],
+    settings: dict,
+    floors: Sequence[dict] = (),
 ) -> dict:
     """The bench.json document: `records` first (the documented schema), then the context."""
     return {
         "records": records,
         "targets": [t.as_dict() for t in targets],
+        "floors": list(floors),
         "notes": notes,
         "settings": settings,
         "schema_version": SCHEMA_VERSION,
@@ -205,16 +242,18 @@ def write_outputs(
     notes: list[str],
     settings: dict,
     with_json: bool,
+    floors: Sequence[dict] = (),
 ) -> list[Path]:
     """bench.md and bench.png (and bench.json when asked) in `out_dir`; the paths written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     md = out_dir / "bench.md"
-    md.write_text(markdown_report(records, targets, notes))
+    md.write_text(markdown_report(records, targets, notes, floors))
     written.append(md)
     if with_json:
         path = out_dir / "bench.json"
-        path.write_text(json.dumps(bench_json(records, targets, notes, settings), indent=2) + "\n")
+        doc = bench_json(records, targets, notes, settings, floors)
+        path.write_text(json.dumps(doc, indent=2) + "\n")
         written.append(path)
     if any(r["p50_ms"] is not None for r in records):
         written.append(plot_latency(records, out_dir / "bench.png"))

@@ -71,6 +71,7 @@ class ServeBenchConfig:
         server_args: extra `mapdream-server` options for the servers the bench starts.
         timeout_s: longest wait for one answer.
         start_timeout_s: longest wait for a started server to be ready.
+        floor_rounds: bare-transport round trips per figure (transport_floor.py); 0: none.
     """
 
     tokens: tuple[int, ...] = TOKEN_BUDGETS
@@ -90,6 +91,7 @@ class ServeBenchConfig:
     server_args: tuple[str, ...] = ()
     timeout_s: float = 30.0
     start_timeout_s: float = 180.0
+    floor_rounds: int = 40
 
     def __post_init__(self) -> None:
         bad = [t for t in self.transports if t not in TRANSPORTS]
@@ -102,6 +104,8 @@ class ServeBenchConfig:
             raise ValueError(f"robots {self.robots}: expected counts from 1 to 256")
         if self.steps < 1 or self.warmup < 1 or self.max_seconds <= 0 or self.threads < 1:
             raise ValueError("steps, warmup and threads must be >= 1 and max_seconds > 0")
+        if not 0 <= self.floor_rounds <= 1000:
+            raise ValueError(f"floor_rounds {self.floor_rounds}: expected 0..1000")
         if self.image_format not in ("jpeg", "png"):
             raise ValueError(f"image_format {self.image_format!r}: expected jpeg or png")
         if self.frame_px is not None and not 16 <= self.frame_px <= 1024:
@@ -138,6 +142,7 @@ class BenchRun:
     records: list[dict] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     settings: dict = field(default_factory=dict)
+    floors: list[dict] = field(default_factory=list)  # bare transports (transport_floor.py)
 
 
 def default_checkpoint() -> Path:
@@ -430,8 +435,31 @@ def run_serve_bench(cfg: ServeBenchConfig, progress: Progress = _stderr) -> Benc
                 cfg.start_timeout_s,
             ) as server:
                 done = _serve_all(cfg, budget, episodes, run, served, server, done, total, progress)
+        if served and cfg.floor_rounds:
+            run.floors = _floors(cfg, run.records, episodes, progress)
     add_overheads(run.records)
     return run
+
+
+def _floors(
+    cfg: ServeBenchConfig, records: list[dict], episodes: list[RobotEpisode], progress: Progress
+) -> list[dict]:
+    """The bare transports, paused like one robot: as long as its step (the model's stages)."""
+    from mapdream_bench.transport_floor import measure_floors
+    from mapdream_client.encoding import build_frames
+    from mapdream_client.mapdream_pb2 import StepRequest
+
+    one = [r for r in records if r["robots"] == 1 and r.get("stages_p50_ms")]
+    stages = one[0]["stages_p50_ms"] if one else {}
+    pause_ms = sum(stages.get(s, 0.0) for s in MODEL_STAGES) or 30.0
+    frames = build_frames([episodes[0].frames[-1]], 1, 0, None, cfg.image_format, 90)
+    payload = len(
+        StepRequest(session_id="bench-0", robot_id="bench-0", frames=frames).SerializeToString()
+    )
+    progress(
+        f"bare transports: {cfg.floor_rounds} round trips of {payload} B, {pause_ms:.0f} ms apart"
+    )
+    return measure_floors(pause_ms, payload, cfg.floor_rounds)
 
 
 def _serve_all(

@@ -105,6 +105,13 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     bounds.add_argument(
         "--timeout", type=float, default=30.0, help="seconds to wait for one answer (default 30)"
     )
+    bounds.add_argument(
+        "--floor-rounds",
+        type=int,
+        default=40,
+        help="round trips of the bare transports (a trivial FastAPI route and Zenoh queryable "
+        "in a child process), back to back and paused like a robot; 0: skip (default 40)",
+    )
     robot = p.add_argument_group("robots and server")
     robot.add_argument(
         "--threads",
@@ -205,6 +212,7 @@ def run_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             server_args=tuple(args.server_arg),
             timeout_s=args.timeout,
             start_timeout_s=args.start_timeout,
+            floor_rounds=args.floor_rounds,
         )
     except ValueError as err:
         parser.error(str(err))
@@ -234,8 +242,8 @@ def _run(cfg, out_dir: Path, with_json: bool) -> int:
         return 130
     targets = report.evaluate_targets(run.records)
     written = report.write_outputs(
-        out_dir, run.records, targets, run.notes, run.settings, with_json
+        out_dir, run.records, targets, run.notes, run.settings, with_json, run.floors
     )
-    print(report.markdown_report(run.records, targets, run.notes))
+    print(report.markdown_report(run.records, targets, run.notes, run.floors))
     print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
     return 0

@@ -87,7 +87,7 @@ class ServerSettings(BaseSettings):
         description="bearer token of the admin routes (checkpoint, rollback); unset: routes off",
     )
     batch_window_ms: float = Field(
-        5.0,
+        10.0,  # twice Python's GIL switch interval: a fleet's requests arrive up to 5 ms apart
         ge=0,
         description="how long the model worker waits for the next step of a session it just "
         "served, after the latest arrival, to batch it (nothing expected: no wait)",

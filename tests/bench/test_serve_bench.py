@@ -23,7 +23,18 @@ from tests.client.conftest import serving
 from tests.tiny_models import tiny_config
 
 REQUIRED = ("transport", "robots", "tokens", "p50_ms", "p95_ms", "p99_ms", "steps_per_s", "errors")
-SMALL = ["--steps", "3", "--warmup", "1", "--max-seconds", "5", "--threads", "1"]
+SMALL = [
+    "--steps",
+    "3",
+    "--warmup",
+    "1",
+    "--max-seconds",
+    "5",
+    "--threads",
+    "1",
+    "--floor-rounds",
+    "3",
+]
 
 
 @pytest.fixture(scope="module")
@@ -98,6 +109,7 @@ def test_a_full_run_writes_json_markdown_and_plot_here(tiny_checkpoint, tmp_path
             assert r["wire_p50_ms"] is not None and r["outside_model_p50_ms"] is not None
             assert {"decode_ms", "queue_ms", "map_ms", "total_ms"} <= set(r["stages_p50_ms"])
     assert {t["target"] for t in doc["targets"]} and doc["settings"]["frame_px"] == 32
+    assert [f["transport"] for f in doc["floors"]] == ["http", "zenoh"]
     assert "| 36 | http | 2 |" in (tmp_path / "bench.md").read_text()
     assert (tmp_path / "bench.png").read_bytes().startswith(b"\x89PNG")
 
@@ -137,36 +149,61 @@ def test_a_refused_checkpoint_fails_fast(tmp_path):
     assert server.process.poll() is not None  # stopped, not left running
 
 
-def _record(transport: str, robots: int, p50: float, p99: float, rate: float, errors=0):
+def _record(
+    transport: str, robots: int, p50: float, p99: float, rate: float, errors=0, outside=None
+):
     return {
         "transport": transport, "robots": robots, "tokens": 36, "p50_ms": p50,
         "p95_ms": p99, "p99_ms": p99, "steps_per_s": rate, "errors": errors, "steps": 10,
+        "outside_model_p50_ms": outside,
     }  # fmt: skip
 
 
 def test_targets_are_evaluated_on_the_figures_not_asserted():
     records = [
         _record("in-process", 1, 40.0, 45.0, 25.0),
-        _record("http", 1, 42.5, 50.0, 23.0),
-        _record("http", 16, 180.0, 210.0, 80.0),
-        _record("zenoh", 1, 41.5, 44.0, 24.0, errors=1),
+        _record("http", 1, 36.5, 50.0, 23.0, outside=2.5),  # a faster minute than the floor's
+        _record("http", 16, 150.0, 170.0, 80.0, outside=20.0),
+        _record("zenoh", 1, 41.5, 44.0, 24.0, errors=1, outside=1.5),
     ]
     add_overheads(records)
-    assert records[1]["overhead_p50_ms"] == 2.5 and records[0]["overhead_p50_ms"] is None
+    assert records[1]["overhead_p50_ms"] == -3.5 and records[0]["overhead_p50_ms"] is None
     targets = {t.name: t for t in report.evaluate_targets(records)}
-    assert targets["http overhead over in-process, p50, 1 robot"].met is True
-    assert targets["zenoh overhead over in-process, p50, 1 robot"].met is False  # 1.5 ms
+    # the overhead is read per step (latency minus the step's own model time), not p50 - p50
+    assert targets["http overhead over the in-process step, p50, 1 robot"].value == 2.5
+    assert targets["http overhead over the in-process step, p50, 1 robot"].met is True
+    assert targets["zenoh overhead over the in-process step, p50, 1 robot"].met is False
     assert targets["http steps/s, 16 robots over 1"].value == round(80 / 23, 2)
-    assert targets["http p99 of 16 robots over the p50 of 1"].met is True  # 210 / 42.5
+    assert targets["http p99 of 16 robots over the p50 of 1"].met is True  # 170 / 36.5
     assert targets["zenoh steps/s, 16 robots over 1"].met is None  # not measured
     assert targets["request errors, every configuration"].met is False
     table = report.markdown_table(records)
     assert "| 36 | zenoh | 1 |" in table and "| - |" in table  # missing figures as "-"
-    records[1]["p50_ms"] = 39.0  # faster than the floor: noise, not a transport at -1 ms
-    add_overheads(records)
+    records[1]["outside_model_p50_ms"] = -1.0  # server and robot clocks disagree: no verdict
     (http,) = [t for t in report.evaluate_targets(records) if t.name.startswith("http overhead")]
     assert http.value == -1.0 and http.met is None
     assert "no verdict" in report.targets_table([http])
+
+
+def test_the_bare_transport_floor_is_reported_under_the_overhead():
+    records = [_record("zenoh", 1, 40.0, 44.0, 24.0, outside=2.5)]
+    floors = [
+        {"transport": "zenoh", "pause_ms": 30.0, "payload_bytes": 3500, "rounds": 40,
+         "p50_ms": 1.0, "back_to_back_p50_ms": 0.35},
+    ]  # fmt: skip
+    table = report.floors_table(floors, records)
+    assert "| zenoh | 3500 | 0.35 | 1.00 (30 ms pause) | 2.50 | 1.50 |" in table
+    doc = report.bench_json(records, [], [], {}, floors)
+    assert doc["floors"] == floors and next(iter(doc)) == "records"
+
+
+def test_the_bare_transports_answer_back_to_back_and_after_a_pause():
+    from mapdream_bench.transport_floor import measure_floors
+
+    floors = measure_floors(pause_ms=5.0, payload_bytes=2000, rounds=3)
+    assert [f["transport"] for f in floors] == ["http", "zenoh"]
+    for f in floors:
+        assert f["p50_ms"] > 0 and f["back_to_back_p50_ms"] > 0 and f["payload_bytes"] == 2000
 
 
 def test_cpu_and_peak_rss_come_from_proc():
