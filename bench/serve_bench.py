@@ -404,41 +404,59 @@ def run_serve_bench(cfg: ServeBenchConfig, progress: Progress = _stderr) -> Benc
         progress(f"rendering {n} val_unseen episode(s) at {frame_px} px (expert paths)")
         episodes = render_episodes(n, cfg.warmup + cfg.steps, frame_px)
         run.settings["frame_px"] = frame_px
-        served = [t for t in cfg.transports if t != "in-process"]
-        total = len(budgets) * len(cfg.robots) * len(cfg.transports)
-        done = 0
-        for budget in budgets:
-            if budget.trained is False:
-                run.notes.append(
-                    f"{budget.tokens} tokens: an untrained model of the default architecture "
-                    f"({budget.version}); latency does not depend on the weights"
-                )
-            if "in-process" in cfg.transports:
-                model = MapDreamModel.load(budget.checkpoint)
-                for robots in cfg.robots:
-                    done += 1
-                    run.records.append(in_process_record(model, budget, robots, episodes, cfg))
-                    _log_record(progress, run.records[-1], done, total)
-                del model
-                gc.collect()
-            if not served:
-                continue
-            if cfg.drives_running_server:
-                done = _serve_all(cfg, budget, episodes, run, served, None, done, total, progress)
-                continue
-            progress(f"starting mapdream-server for {budget.tokens} tokens ({budget.version})")
-            with ServerProcess(
-                budget.checkpoint,
-                tmp / f"server-{budget.tokens}.log",
-                cfg.threads,
-                list(cfg.server_args),
-                cfg.start_timeout_s,
-            ) as server:
-                done = _serve_all(cfg, budget, episodes, run, served, server, done, total, progress)
-        if served and cfg.floor_rounds:
-            run.floors = _floors(cfg, run.records, episodes, progress)
+        # the robots' process holds torch and the renderer: keep its full garbage
+        # collections (tens of ms) out of the robots' latencies, as a thin client has none
+        gc.collect()
+        gc.freeze()
+        try:
+            _run_budgets(cfg, run, budgets, episodes, tmp, progress)
+        finally:
+            gc.unfreeze()
     add_overheads(run.records)
     return run
+
+
+def _run_budgets(
+    cfg: ServeBenchConfig,
+    run: BenchRun,
+    budgets: list[_Budget],
+    episodes: list[RobotEpisode],
+    tmp: Path,
+    progress: Progress,
+) -> None:
+    served = [t for t in cfg.transports if t != "in-process"]
+    total = len(budgets) * len(cfg.robots) * len(cfg.transports)
+    done = 0
+    for budget in budgets:
+        if budget.trained is False:
+            run.notes.append(
+                f"{budget.tokens} tokens: an untrained model of the default architecture "
+                f"({budget.version}); latency does not depend on the weights"
+            )
+        if "in-process" in cfg.transports:
+            model = MapDreamModel.load(budget.checkpoint)
+            for robots in cfg.robots:
+                done += 1
+                run.records.append(in_process_record(model, budget, robots, episodes, cfg))
+                _log_record(progress, run.records[-1], done, total)
+            del model
+            gc.collect()
+        if not served:
+            continue
+        if cfg.drives_running_server:
+            done = _serve_all(cfg, budget, episodes, run, served, None, done, total, progress)
+            continue
+        progress(f"starting mapdream-server for {budget.tokens} tokens ({budget.version})")
+        with ServerProcess(
+            budget.checkpoint,
+            tmp / f"server-{budget.tokens}.log",
+            cfg.threads,
+            list(cfg.server_args),
+            cfg.start_timeout_s,
+        ) as server:
+            done = _serve_all(cfg, budget, episodes, run, served, server, done, total, progress)
+    if served and cfg.floor_rounds:
+        run.floors = _floors(cfg, run.records, episodes, progress)
 
 
 def _floors(

@@ -9,6 +9,7 @@ false, so one process serves HTTP and Zenoh.
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -39,11 +40,21 @@ if asked, the generated BEV map). Bodies are `mapdream.v1` protos (protos/mapdre
 `application/x-protobuf`, or the same fields as JSON with images in base64."""
 
 
+def freeze_startup_heap() -> None:
+    """Put every object alive after start-up (modules, the app, the model) out of the cyclic
+    garbage collector's reach. A full collection of them took about 80 ms here, on whichever
+    thread triggered it: the event loop stalled for one HTTP step in a hundred. Objects made
+    later (requests, sessions, a hot-swapped model) are collected as usual."""
+    gc.collect()
+    gc.freeze()
+
+
 def _load_in_background(service: StepService, path: str) -> None:
     def run() -> None:
         try:
             service.registry.load(path)
             service.metrics.model_loads.labels(result="ok").inc()
+            freeze_startup_heap()
         except StepError as err:
             service.metrics.model_loads.labels(result="refused").inc()
             log.error("the start-up checkpoint was refused; not ready: %s", err.message)
