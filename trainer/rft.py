@@ -70,6 +70,11 @@ class RFTConfig:
     stop_radius_m: float = _f(
         0.5, "the reward's expert says STOP within this distance of the goal (its own: 0.5)"
     )
+    expert_in_group: float = _f(
+        0.0,
+        "chance per decision that one rollout of the group follows the expert's chunk "
+        "(beyond the paper: puts a rewarded STOP into goal groups; docs/rft.md)",
+    )
     split: str = _f("train", "episodes to train on")
     scenes: int = _f(0, "use only the first N houses of the split (0: all)")
     data_dir: str = _f("", "read SPLIT.json.gz from here when written (else generate)")
@@ -92,7 +97,7 @@ class RFTConfig:
         return RolloutSettings(
             self.group_size, self.rollout_steps, self.policy_temperature, self.map_temperature,
             self.roll_in_beta, goal_start_frac=self.goal_start_frac,
-            stop_radius_m=self.stop_radius_m,
+            stop_radius_m=self.stop_radius_m, expert_in_group=self.expert_in_group,
         )  # fmt: skip
 
     def validate(self) -> None:
@@ -107,6 +112,8 @@ class RFTConfig:
             raise ValueError("--stop-radius-m must be in (0, 3) m (3 m: the success radius)")
         if not 0 <= self.goal_start_frac <= 1:
             raise ValueError("--goal-start-frac must be in [0, 1]")
+        if not 0 <= self.expert_in_group <= 1:
+            raise ValueError("--expert-in-group must be in [0, 1]")
         if self.lr <= 0 or self.clip_eps <= 0 or self.kl_coef < 0 or self.val_every < 0:
             raise ValueError("need --lr > 0, --clip-eps > 0, --kl-coef >= 0, --val-every >= 0")
         if self.freeze_map and self.freeze_policy:

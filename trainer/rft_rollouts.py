@@ -15,10 +15,18 @@ the session and of the simulator state.
 Groups: the G samples of decision k of the G rollouts of one start form a group (their
 advantages are normalized together). A rollout that has ended (STOP, or the step budget)
 leaves a masked-out hole in its later groups.
+
+Expert in the group (`expert_in_group`, beyond the paper; 0 by default): with that chance
+per decision, the first live rollout executes the expert's chunk a* instead of its sample,
+scored and updated like the others (its old log-probs are the policy's own, teacher-forced
+on the same context and map, so its ratio starts at 1). Why: STOP is right at few states
+and a policy that under-stops rarely samples it there, so a group at the goal seldom holds
+a rewarded STOP, while wrong STOPs elsewhere are punished; the expert's chunk puts one in.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +57,7 @@ class RolloutSettings:
     roll_in_detour: float = 0.03  # noisy expert: per-step chance of a detour
     goal_start_frac: float = 0.25  # starts drawn from the last GOAL_WINDOW steps of the path
     stop_radius_m: float = 0.5  # the labelling expert says STOP within this geodesic distance
+    expert_in_group: float = 0.0  # chance per decision that one rollout follows a* (see above)
 
 
 @dataclass
@@ -174,10 +183,14 @@ def sample_group(
             return_bev=False, map_sampling=map_sampling,
         )  # fmt: skip
         ctx = step_context(model, live)
+        guided = rng.random() < cfg.expert_in_group
         rewards = []
-        for g, result in zip(idx, results, strict=True):
+        for j, (g, result) in enumerate(zip(idx, results, strict=True)):
             sim.restore(snaps[g])
-            reward = chunk_reward(result.actions, labeler.chunk(sim.pose, n_act), result.valid)
+            expert_chunk = labeler.chunk(sim.pose, n_act)
+            if guided and j == 0:
+                result = results[0] = _as_expert(model, ctx, result, expert_chunk, cfg)
+            reward = chunk_reward(result.actions, expert_chunk, result.valid)
             rewards.append(reward)
             pending[g] = []
             for action in list(result.actions) or [STOP]:
@@ -193,6 +206,25 @@ def sample_group(
     batch = RolloutBatch.concat([_as_batch(rows, g_size) for rows in groups])
     batch.rollouts_ended, batch.stops_at_goal = ended, at_goal
     return batch
+
+
+@torch.no_grad()
+def _as_expert(model: MapDreamModel, ctx: StepContext, result, expert_chunk, cfg: RolloutSettings):
+    """`result` (row 0 of `ctx`) with the expert's chunk as its actions and their log-probs
+    under the policy on the same context and map (what the update's ratio starts from)."""
+    tokens = model.actions.encode([int(a) for a in expert_chunk])
+    row = ctx.select(torch.tensor([0]))
+    codes = None
+    if model.config.use_map:
+        codes = model.bev_tokenizer.embed_codes(torch.as_tensor(result.bev_tokens)[None])
+    logp = model.policy.logprobs(row, codes, torch.tensor([tokens]), cfg.policy_temperature)
+    return dataclasses.replace(
+        result,
+        actions=tuple(int(a) for a in expert_chunk),
+        valid=True,
+        action_tokens=tokens,
+        action_logprobs=logp[0].cpu().numpy(),
+    )
 
 
 def _group_rows(idx: list[int], g_size: int, ctx: StepContext, results, rewards) -> dict:

@@ -69,6 +69,28 @@ def test_a_group_is_g_rollouts_from_one_state_scored_against_the_expert(init_che
     torch.testing.assert_close(map_lp, batch.map_logp_old, atol=1e-4, rtol=0)
 
 
+def test_an_expert_in_the_group_follows_a_star_and_replays_its_log_probs(init_checkpoint, episode):
+    model = MapDreamModel.load(init_checkpoint)
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
+    cfg = RolloutSettings(group_size=3, rollout_steps=2, expert_in_group=1.0)
+    try:
+        batch = sample_group(
+            model, sim, *episode, cfg, np.random.default_rng(1), torch.Generator().manual_seed(1)
+        )
+    finally:
+        sim.close()
+    firsts = batch.action_tokens[:: cfg.group_size]
+    action_ids = set(model.actions.action_ids)
+    for tokens in firsts.tolist():  # a* as a well-formed chunk: three actions, then the end
+        assert set(tokens[:3]) <= action_ids and tokens[3] == model.actions.end_id
+    assert (batch.action_reward[:: cfg.group_size] == 3).all()  # a* matches itself
+    assert (batch.format_reward[:: cfg.group_size] == 1).all()
+    rft = RFTConfig(init=str(init_checkpoint), map_temperature=cfg.map_temperature)
+    with torch.no_grad():
+        policy_lp, _ = JointLogprobs(model, rft)(batch)
+    torch.testing.assert_close(policy_lp, batch.action_logp_old, atol=1e-4, rtol=0)
+
+
 def _cfg(init, out, **kw) -> RFTConfig:
     """A few small steps. The training tests start from the shipped SPT model: an untrained
     tiny policy's chunks are all malformed, so every reward (and advantage) would be 0."""
@@ -138,6 +160,7 @@ def test_freezing_a_module_leaves_it_unchanged(init_checkpoint, tmp_path):
         (["--steps", "0"], "steps must be >= 1"),
         (["--stop-radius-m", "3.5"], "stop-radius-m"),
         (["--goal-start-frac", "1.5"], "goal-start-frac"),
+        (["--expert-in-group", "-0.1"], "expert-in-group"),
     ],
 )
 def test_bad_flags_are_clear_errors(init_checkpoint, tmp_path, flags, message):
