@@ -32,16 +32,14 @@ PROTOBUF = {"content-type": "application/x-protobuf"}
 START_TIMEOUT_S = 60.0
 
 
-def _zenoh_config(listen: str | None = None, connect: str | None = None):
+def _listen_config(endpoint: str):
+    """The child's peer config: listen on `endpoint`, no scouting (as the server's)."""
     import zenoh
 
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps("peer"))
     config.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps([listen]))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps([connect]))
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
     return config
 
 
@@ -62,7 +60,7 @@ def serve(http_port: int, zenoh_endpoint: str) -> None:
         with query:
             query.reply(KEY, REPLY)
 
-    session = zenoh.open(_zenoh_config(listen=zenoh_endpoint))
+    session = zenoh.open(_listen_config(zenoh_endpoint))
     queryable = session.declare_queryable(KEY, answer)
     try:
         uvicorn.run(app, host=LOOPBACK, port=http_port, log_level="warning")
@@ -110,6 +108,8 @@ def measure_floors(pause_ms: float, payload_bytes: int, rounds: int = 40) -> lis
     """
     import zenoh
 
+    from mapdream_client.transports.zenoh import peer_config
+
     http_port, zenoh_port = free_port(), free_port()
     endpoint = f"tcp/{LOOPBACK}:{zenoh_port}"
     command = [sys.executable, "-m", "mapdream_bench.transport_floor", "serve",
@@ -118,7 +118,7 @@ def measure_floors(pause_ms: float, payload_bytes: int, rounds: int = 40) -> lis
     payload = b"p" * payload_bytes
     try:
         http = httpx.Client(base_url=f"http://{LOOPBACK}:{http_port}", timeout=10.0)
-        session = zenoh.open(_zenoh_config(connect=endpoint))
+        session = zenoh.open(peer_config([endpoint]))  # the robots' own config
         try:
             post = lambda: http.post("/echo", content=payload, headers=PROTOBUF).read()  # noqa: E731
             _wait(lambda: post() is not None, "HTTP route", child)
