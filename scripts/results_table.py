@@ -1,9 +1,13 @@
 """Print a Markdown table of evaluation summaries (`mapdream-trainer eval --out DIR` dirs).
 
     .venv/bin/python scripts/results_table.py runs/eval/random runs/eval/spt ...
+    .venv/bin/python scripts/results_table.py --map-quality runs/eval/abl-*
 
 Rows in the order given, labelled by directory name; metrics as percentages where the
-paper reports them so (SR, SPL, OSR, nDTW, SDTW), NE in metres.
+paper reports them so (SR, SPL, OSR, nDTW, SDTW), NE in metres. `--map-quality` adds what
+the SPT run that made the checkpoint recorded of its map module (`metrics.jsonl` beside the
+checkpoint): the last map-stage training loss and the share of greedily generated BEV tokens
+equal to the GT map's over the training samples (the policy stage's map cache).
 """
 
 from __future__ import annotations
@@ -15,26 +19,48 @@ from pathlib import Path
 PERCENT = ("sr", "spl", "osr", "ndtw", "sdtw")
 
 
-def row(directory: Path) -> str:
+def map_quality(checkpoint: str | None) -> list[str]:
+    """[map-stage loss, map token accuracy in %] from the SPT run of a checkpoint, or dashes."""
+    metrics = Path(checkpoint or "").parent / "metrics.jsonl"
+    loss = accuracy = "-"
+    if checkpoint and metrics.is_file():
+        for line in metrics.read_text().splitlines():
+            record = json.loads(line)
+            if record.get("stage") == "map" and "loss" in record:
+                loss = f"{record['loss']:.2f}"
+            elif record.get("stage") == "map_cache":
+                accuracy = f"{100 * record['token_accuracy_vs_gt']:.1f}"
+    return [loss, accuracy]
+
+
+def row(directory: Path, with_map_quality: bool = False) -> str:
     """One table row from DIR/summary.json."""
     s = json.loads((directory / "summary.json").read_text())
     cells = [directory.name, str(s["episodes"])]
     cells += [f"{100 * s[k]:.1f}" for k in PERCENT] + [f"{s['ne']:.2f}", f"{s['steps']:.1f}"]
     latency = s.get("step_latency_ms")
     cells += ["-" if latency is None else f"{latency:.1f}", s.get("model_version") or "-"]
+    if with_map_quality:
+        cells += map_quality(s.get("checkpoint"))
     return "| " + " | ".join(cells) + " |"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dirs", nargs="+", type=Path, help="eval output directories")
+    parser.add_argument(
+        "--map-quality", action="store_true",
+        help="add the map-stage loss and map token accuracy recorded by each checkpoint's run",
+    )  # fmt: skip
     args = parser.parse_args()
     head = ["agent", "episodes", "SR", "SPL", "OSR", "nDTW", "SDTW", "NE (m)", "steps"]
     head += ["step ms", "model version"]
+    if args.map_quality:
+        head += ["map loss", "map token acc %"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for d in args.dirs:
-        print(row(d))
+        print(row(d, args.map_quality))
 
 
 if __name__ == "__main__":
