@@ -26,7 +26,12 @@ evaluate() {  # name
     $T eval --checkpoint "runs/abl-$1/checkpoint" $E --out "runs/eval/abl-$1" --no-progress \
         > "logs/eval-abl-$1.log" 2>&1
 }
-train all occupancy,distance,landmark & train distance distance & wait
-train occupancy occupancy & train landmark landmark & wait
+pair() {  # two variants side by side; a failed one stops the script (plain `wait` would not)
+    train "$1" "$2" & local a=$!
+    train "$3" "$4" & local b=$!
+    wait $a && wait $b
+}
+pair all occupancy,distance,landmark distance distance
+pair occupancy occupancy landmark landmark
 for v in all distance occupancy landmark; do evaluate $v; done
 .venv/bin/python scripts/results_table.py --map-quality runs/eval/abl-{occupancy,distance,landmark,all}
