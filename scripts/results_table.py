@@ -8,6 +8,8 @@ paper reports them so (SR, SPL, OSR, nDTW, SDTW), NE in metres. `--map-quality` 
 the SPT run that made the checkpoint recorded of its map module (`metrics.jsonl` beside the
 checkpoint): the last map-stage training loss and the share of greedily generated BEV tokens
 equal to the GT map's over the training samples (the policy stage's map cache).
+`--episodes N` re-summarizes each directory's first N episodes (its `episodes.jsonl`), so
+that runs evaluated on different episode counts compare on the same episodes.
 """
 
 from __future__ import annotations
@@ -15,6 +17,9 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
+
+from mapdream.sim.metrics import read_records, summarize
 
 PERCENT = ("sr", "spl", "osr", "ndtw", "sdtw")
 
@@ -33,9 +38,20 @@ def map_quality(checkpoint: str | None) -> list[str]:
     return [loss, accuracy]
 
 
-def row(directory: Path, with_map_quality: bool = False) -> str:
-    """One table row from DIR/summary.json."""
+def load_summary(directory: Path, episodes: int | None = None) -> dict[str, Any]:
+    """DIR/summary.json, with its metrics re-computed over the first `episodes` if given."""
     s = json.loads((directory / "summary.json").read_text())
+    if episodes is not None:
+        records = sorted(read_records(directory / "episodes.jsonl"), key=lambda r: r["episode_id"])
+        if len(records) < episodes:
+            raise SystemExit(f"{directory}: {len(records)} episodes, fewer than {episodes}")
+        s.update(summarize(records[:episodes]))
+    return s
+
+
+def row(directory: Path, with_map_quality: bool = False, episodes: int | None = None) -> str:
+    """One table row from DIR/summary.json (or its first `episodes` episodes)."""
+    s = load_summary(directory, episodes)
     cells = [directory.name, str(s["episodes"])]
     cells += [f"{100 * s[k]:.1f}" for k in PERCENT] + [f"{s['ne']:.2f}", f"{s['steps']:.1f}"]
     latency = s.get("step_latency_ms")
@@ -52,6 +68,10 @@ def main() -> None:
         "--map-quality", action="store_true",
         help="add the map-stage loss and map token accuracy recorded by each checkpoint's run",
     )  # fmt: skip
+    parser.add_argument(
+        "--episodes", type=int, default=None, metavar="N",
+        help="summarize only the first N episodes (by id) of each directory's episodes.jsonl",
+    )  # fmt: skip
     args = parser.parse_args()
     head = ["agent", "episodes", "SR", "SPL", "OSR", "nDTW", "SDTW", "NE (m)", "steps"]
     head += ["step ms", "model version"]
@@ -60,7 +80,7 @@ def main() -> None:
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for d in args.dirs:
-        print(row(d, args.map_quality))
+        print(row(d, args.map_quality, args.episodes))
 
 
 if __name__ == "__main__":
