@@ -4,7 +4,7 @@
 # each variant trains its own tokenizer, map module and policy on 40 train houses with fewer
 # steps, then runs closed loop on the first 300 val_unseen episodes (docs/training.md).
 # Two variants train side by side, one thread each (2 cores), about 41 min a pair; each
-# evaluation then takes both cores (2 worker processes), about 12 min. About 2.3 h in all.
+# evaluation then takes both cores (2 worker processes), 16-20 min. About 2.7 h in all.
 # RESUME=1 continues interrupted SPT runs; finished evaluations are skipped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
