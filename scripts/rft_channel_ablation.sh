@@ -3,13 +3,13 @@
 # SPT model of the channel ablation (scripts/channel_ablation.sh: occupancy-only,
 # distance-only, landmark-only, all channels), with the settings of docs/rft.md's try 10 for
 # 200 steps (the default recipe runs 2000), then each pair (SPT, SPT+RFT) on the same first
-# $EPISODES val_unseen episodes (default 150). One job at a time, both cores: about 6 min of
-# RFT and 8-12 min of evaluation per variant. Finished runs and evaluations are skipped;
+# $EPISODES val_unseen episodes (default 100). One job at a time, both cores: about 6 min of
+# RFT and 4 min of evaluation per variant (100 episodes), 45 min in all. Finished runs and evaluations are skipped;
 # RESUME=1 continues an interrupted RFT run from its saved state.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/mapdream-trainer
-N=${EPISODES:-150}
+N=${EPISODES:-100}
 R=${RESUME:+--resume}
 RFT="--data-dir data/episodes --lr 1e-5 --expert-in-group 1 --goal-start-frac 0.5"
 RFT="$RFT --stop-radius-m 1.75 --steps 200 --checkpoint-every 200 --val-every 0"
