@@ -4,8 +4,8 @@
 # distance-only, landmark-only, all channels), with the settings of docs/rft.md's try 10 for
 # 200 steps (the default recipe runs 2000), then each pair (SPT, SPT+RFT) on the same first
 # $EPISODES val_unseen episodes (default 100). One job at a time, both cores: about 6 min of
-# RFT and 4 min of evaluation per variant (100 episodes), 45 min in all. Finished runs and evaluations are skipped;
-# RESUME=1 continues an interrupted RFT run from its saved state.
+# RFT and 4 min of evaluation per variant (100 episodes), 45 min in all. Finished runs and
+# evaluations are skipped; RESUME=1 continues an interrupted RFT run from its saved state.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/mapdream-trainer
