@@ -10,12 +10,16 @@ checkpoint): the last map-stage training loss and the share of greedily generate
 equal to the GT map's over the training samples (the policy stage's map cache).
 `--episodes N` re-summarizes each directory's first N episodes (its `episodes.jsonl`), so
 that runs evaluated on different episode counts compare on the same episodes.
+`--paired` compares each directory's successes with the first one's, episode by episode:
+how many succeed under both, under one only, and McNemar's exact two-sided p-value (the
+binomial test of the discordant episodes), since a few SR points apart is often noise.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +65,30 @@ def row(directory: Path, with_map_quality: bool = False, episodes: int | None = 
     return "| " + " | ".join(cells) + " |"
 
 
+def mcnemar_exact_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value: the discordant pairs under Binomial(n, 1/2)."""
+    n = only_a + only_b
+    tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def paired(base: Path, other: Path, episodes: int | None = None) -> str:
+    """One row: successes under both / base only / other only, and McNemar's p."""
+
+    def successes(directory: Path) -> dict[str, bool]:
+        records = sorted(read_records(directory / "episodes.jsonl"), key=lambda r: r["episode_id"])
+        return {str(r["episode_id"]): r["sr"] > 0 for r in records[:episodes]}
+
+    a, b = successes(base), successes(other)
+    if a.keys() != b.keys():
+        raise SystemExit(f"{base} and {other} hold different episodes")
+    both = sum(a[k] and b[k] for k in a)
+    only_a = sum(a[k] and not b[k] for k in a)
+    only_b = sum(b[k] and not a[k] for k in a)
+    p = mcnemar_exact_p(only_a, only_b)
+    return f"| {other.name} | {len(a)} | {both} | {only_a} | {only_b} | {p:.2f} |"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dirs", nargs="+", type=Path, help="eval output directories")
@@ -72,6 +100,10 @@ def main() -> None:
         "--episodes", type=int, default=None, metavar="N",
         help="summarize only the first N episodes (by id) of each directory's episodes.jsonl",
     )  # fmt: skip
+    parser.add_argument(
+        "--paired", action="store_true",
+        help="then compare each directory's successes with the first's (McNemar's exact test)",
+    )  # fmt: skip
     args = parser.parse_args()
     head = ["agent", "episodes", "SR", "SPL", "OSR", "nDTW", "SDTW", "NE (m)", "steps"]
     head += ["step ms", "model version"]
@@ -81,6 +113,12 @@ def main() -> None:
     print("|" + "---|" * len(head))
     for d in args.dirs:
         print(row(d, args.map_quality, args.episodes))
+    if args.paired:
+        base = args.dirs[0].name
+        print(f"\n| agent | episodes | successes under both | {base} only | agent only | p |")
+        print("|---|---|---|---|---|---|")
+        for d in args.dirs[1:]:
+            print(paired(args.dirs[0], d, args.episodes))
 
 
 if __name__ == "__main__":

@@ -75,6 +75,11 @@ class RFTConfig:
         "chance per decision that one rollout of the group follows the expert's chunk "
         "(beyond the paper: puts a rewarded STOP into goal groups; docs/rft.md)",
     )
+    accept_stop_within_m: float = _f(
+        0.0,
+        "score a sampled STOP as right within this distance of the goal, whatever the reward's "
+        "expert says (3.0: the success rule; 0: off; beyond the paper, docs/rft.md)",
+    )
     split: str = _f("train", "episodes to train on")
     scenes: int = _f(0, "use only the first N houses of the split (0: all)")
     data_dir: str = _f("", "read SPLIT.json.gz from here when written (else generate)")
@@ -98,6 +103,7 @@ class RFTConfig:
             self.group_size, self.rollout_steps, self.policy_temperature, self.map_temperature,
             self.roll_in_beta, goal_start_frac=self.goal_start_frac,
             stop_radius_m=self.stop_radius_m, expert_in_group=self.expert_in_group,
+            accept_stop_within_m=self.accept_stop_within_m,
         )  # fmt: skip
 
     def validate(self) -> None:
@@ -110,6 +116,8 @@ class RFTConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
         if not 0 < self.stop_radius_m < 3.0:
             raise ValueError("--stop-radius-m must be in (0, 3) m (3 m: the success radius)")
+        if not 0 <= self.accept_stop_within_m <= 3.0:
+            raise ValueError("--accept-stop-within-m must be in [0, 3] m (3 m: the success radius)")
         if not 0 <= self.goal_start_frac <= 1:
             raise ValueError("--goal-start-frac must be in [0, 1]")
         if not 0 <= self.expert_in_group <= 1:

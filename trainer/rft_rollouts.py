@@ -58,6 +58,7 @@ class RolloutSettings:
     goal_start_frac: float = 0.25  # starts drawn from the last GOAL_WINDOW steps of the path
     stop_radius_m: float = 0.5  # the labelling expert says STOP within this geodesic distance
     expert_in_group: float = 0.0  # chance per decision that one rollout follows a* (see above)
+    accept_stop_within_m: float = 0.0  # a sampled STOP this close to the goal scores as a*'s
 
 
 @dataclass
@@ -190,6 +191,10 @@ def sample_group(
             expert_chunk = labeler.chunk(sim.pose, n_act)
             if guided and j == 0:
                 result = results[0] = _as_expert(model, ctx, result, expert_chunk, cfg)
+            elif cfg.accept_stop_within_m:
+                expert_chunk = labeler.chunk(
+                    sim.pose, n_act, result.actions, cfg.accept_stop_within_m
+                )
             reward = chunk_reward(result.actions, expert_chunk, result.valid)
             rewards.append(reward)
             pending[g] = []

@@ -16,9 +16,16 @@ from safetensors.torch import load_file, save_file
 
 from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.sim.env import MiniWorldSimulator
+from mapdream.sim.episode import Action
+from mapdream.sim.expert import ShortestPathExpert
+from mapdream.sim.house import load_scene
+from mapdream.sim.motion import MotionConfig, Pose, apply_action
+from mapdream.sim.navgrid import NavGrid
+from mapdream.sim.scene import quaternion_to_heading
 from mapdream.sim.simulator import SimConfig
 from mapdream.sim.splits import get_split
 from mapdream_trainer.cli import main
+from mapdream_trainer.collect_rollouts import ExpertLabeler
 from mapdream_trainer.data import first_episodes
 from mapdream_trainer.evaluate import DEFAULT_CHECKPOINT
 from mapdream_trainer.rft import JointLogprobs, RFTConfig, run_rft, validate
@@ -161,6 +168,7 @@ def test_freezing_a_module_leaves_it_unchanged(init_checkpoint, tmp_path):
         (["--stop-radius-m", "3.5"], "stop-radius-m"),
         (["--goal-start-frac", "1.5"], "goal-start-frac"),
         (["--expert-in-group", "-0.1"], "expert-in-group"),
+        (["--accept-stop-within-m", "3.5"], "accept-stop-within-m"),
     ],
 )
 def test_bad_flags_are_clear_errors(init_checkpoint, tmp_path, flags, message):
@@ -219,3 +227,27 @@ def test_start_states_cover_the_whole_path_and_the_goal_region_on_demand():
     near = [roll_in_length(50, 1.0, rng) for _ in range(500)]
     assert min(near) == 49 - GOAL_WINDOW and max(near) == 49
     assert roll_in_length(1, 0.5, rng) == 0  # a path that is only STOP
+
+
+def test_the_success_rule_accepts_a_stop_within_its_radius_only(episode):
+    ep, gt = episode
+    grid = NavGrid.from_scene(load_scene(ep.scene_id))
+    gx, _, gz = ep.goal_position
+    labeler = ExpertLabeler(ShortestPathExpert.toward(grid, gx, gz), grid, MotionConfig())
+    dist = labeler.expert.field.at
+    x, _, z = ep.start_position
+    poses = [Pose(float(x), float(z), quaternion_to_heading(ep.start_rotation))]
+    for a in gt.actions[:-1]:
+        poses.append(apply_action(grid, poses[-1], Action(a))[0])
+    far = next(p for p in poses if dist(p.x, p.z) > 4.0)
+    ring = [p for p in poses if 1.0 < dist(p.x, p.z) < 2.5]
+    near = ring[0]
+    stop = [0, 0, 0]
+    moving = labeler.chunk(near, 3).tolist()
+    assert moving[0] != 0  # the expert itself walks on until 0.5 m
+    assert labeler.chunk(near, 3, stop).tolist() == moving  # off by default
+    assert labeler.chunk(near, 3, stop, 3.0).tolist() == stop
+    assert labeler.chunk(near, 3, stop, 0.5).tolist() == moving  # not within 0.5 m
+    assert labeler.chunk(far, 3, stop, 3.0).tolist() == labeler.chunk(far, 3).tolist()
+    # a STOP after a correct first action is judged where that action leads
+    assert labeler.chunk(near, 3, [moving[0], 0, 0], 3.0).tolist() == [moving[0], 0, 0]

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Issue 6's search for an RFT that beats SPT (docs/rft.md, "Stopping by the success rule"):
+# RFT variants from the shipped SPT model, 200 steps each (about 6 min), then each variant
+# and SPT on the same first $EPISODES val_unseen episodes (default 300; --batch 8, about
+# 2x faster than batch 1 and the same greedy decisions up to float rounding, so SPT is
+# re-evaluated the same way). One job at a time on both cores. Finished runs and
+# evaluations are skipped. VARIANTS="a b" picks some of the variants below.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+T=.venv/bin/mapdream-trainer
+N=${EPISODES:-300}
+BASE="--init mapdream/checkpoints/default --data-dir data/episodes --lr 1e-5 --expert-in-group 1"
+BASE="$BASE --steps 200 --checkpoint-every 100 --val-every 0"
+declare -A FLAGS=(
+    # try 10 of docs/rft.md: the reward's expert stops within 1.75 m, half the starts near the goal
+    [try10]="--stop-radius-m 1.75 --goal-start-frac 0.5"
+    # a sampled STOP within 3 m of the goal (the success rule) scores as the expert's
+    [success-r1]="--stop-radius-m 1.0 --goal-start-frac 0.5 --accept-stop-within-m 3.0"
+    [success-r175-g25]="--stop-radius-m 1.75 --goal-start-frac 0.25 --accept-stop-within-m 3.0"
+    # try 10 with fewer starts near the goal
+    [r175-g25]="--stop-radius-m 1.75 --goal-start-frac 0.25"
+    # try 10 with maps sampled closer to the greedy ones it is served
+    [try10-map03]="--stop-radius-m 1.75 --goal-start-frac 0.5 --map-temperature 0.3"
+)
+VARIANTS=${VARIANTS:-success-r1 r175-g25 success-r175-g25 try10-map03}
+E="--split val_unseen --episodes $N --data-dir data/episodes --workers 2 --batch 8 --no-progress"
+mkdir -p logs runs/eval
+for s in train val_unseen; do
+    [ -f "data/episodes/${s}_gt.json.gz" ] || $T data episodes --split $s --out data/episodes
+done
+[ -f runs/eval/sweep-spt/summary.json ] \
+    || $T eval $E --out runs/eval/sweep-spt > logs/eval-sweep-spt.log 2>&1
+for v in $VARIANTS; do
+    [ -n "${FLAGS[$v]:-}" ] || { echo "unknown variant $v (one of ${!FLAGS[*]})" >&2; exit 2; }
+    [ -f "runs/rft-$v/checkpoint/manifest.json" ] \
+        || $T rft $BASE ${FLAGS[$v]} --out "runs/rft-$v" > "logs/rft-$v.log" 2>&1
+    [ -f "runs/eval/sweep-$v/summary.json" ] \
+        || $T eval --checkpoint "runs/rft-$v/checkpoint" $E --out "runs/eval/sweep-$v" \
+            > "logs/eval-sweep-$v.log" 2>&1
+done
+.venv/bin/python scripts/results_table.py runs/eval/sweep-spt $(printf 'runs/eval/sweep-%s ' $VARIANTS)
