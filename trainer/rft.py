@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import json
 import shutil
 import sys
 import time
@@ -38,7 +39,12 @@ from mapdream_trainer import train_utils as tu
 from mapdream_trainer.evaluate import DEFAULT_CHECKPOINT
 from mapdream_trainer.grpo import grpo_objective
 from mapdream_trainer.push import Pusher, PushTarget, read_admin_token
-from mapdream_trainer.rft_rollouts import RolloutBatch, RolloutSettings, sample_group
+from mapdream_trainer.rft_rollouts import (
+    RolloutBatch,
+    RolloutSettings,
+    read_trajectories,
+    sample_group,
+)
 
 _f = tu.flag
 
@@ -79,6 +85,11 @@ class RFTConfig:
         0.0,
         "score a sampled STOP as right within this distance of the goal, whatever the reward's "
         "expert says (3.0: the success rule; 0: off; beyond the paper, docs/rft.md)",
+    )
+    start_trajectories: str = _f(
+        "",
+        "an `eval --out` dir of an agent on --split: start states on its own recorded "
+        "trajectories instead of the noisy expert's (only its episodes; docs/rft.md)",
     )
     split: str = _f("train", "episodes to train on")
     scenes: int = _f(0, "use only the first N houses of the split (0: all)")
@@ -229,10 +240,19 @@ def batch_stats(batch: RolloutBatch) -> torch.Tensor:
 
 
 def load_episodes(cfg: RFTConfig) -> list:
-    """The training episodes with their ground truth (read from --data-dir or generated)."""
+    """The training episodes as (episode, ground truth, start trajectory or None): read from
+    --data-dir or generated; only those --start-trajectories recorded, if given."""
     from mapdream.sim.splits import get_split
     from mapdream_trainer.data import load_or_generate
 
+    if cfg.start_trajectories:  # before the split is loaded: that can take minutes
+        summary = Path(cfg.start_trajectories) / "summary.json"
+        recorded = json.loads(summary.read_text()).get("split") if summary.is_file() else None
+        if recorded != cfg.split:
+            raise ValueError(
+                f"--start-trajectories {cfg.start_trajectories}: needs an eval of split "
+                f"{cfg.split!r} (its summary.json says {recorded!r})"
+            )
     spec = get_split(cfg.split, n_scenes=cfg.scenes or None)
     episodes, gt = load_or_generate(spec, Path(cfg.data_dir) if cfg.data_dir else None)
     if cfg.scenes:  # a written split may hold more houses than asked for
@@ -240,7 +260,16 @@ def load_episodes(cfg: RFTConfig) -> list:
         episodes = [e for e in episodes if e.scene_id in keep]
     if not episodes:
         raise ValueError(f"split {cfg.split!r} has no episodes")
-    return [(e, gt[e.episode_id]) for e in episodes]
+    if not cfg.start_trajectories:
+        return [(e, gt[e.episode_id], None) for e in episodes]
+    trajectories = read_trajectories(cfg.start_trajectories)
+    picked = [(e, gt[e.episode_id], trajectories[e.episode_id]) for e in episodes
+              if e.episode_id in trajectories]  # fmt: skip
+    if not picked:
+        raise ValueError(
+            f"--start-trajectories {cfg.start_trajectories}: no episode of split {cfg.split!r}"
+        )
+    return picked
 
 
 def validate(model: MapDreamModel, checkpoint: Path, cfg: RFTConfig, step: int) -> dict:
@@ -335,8 +364,8 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
             gen = torch.Generator().manual_seed(int(rng.integers(1 << 62)))
             groups = []
             for _ in range(cfg.groups_per_step):
-                episode, gt = episodes[int(rng.integers(len(episodes)))]
-                groups.append(sample_group(model, sim, episode, gt, cfg.rollout(), rng, gen))
+                episode, gt, start = episodes[int(rng.integers(len(episodes)))]
+                groups.append(sample_group(model, sim, episode, gt, cfg.rollout(), rng, gen, start))
             batch = _to(RolloutBatch.concat(groups), d.device)
             t1 = time.perf_counter()
             lr = tu.cosine_lr(step, cfg.steps, cfg.lr, cfg.warmup_steps, min_frac=1.0)

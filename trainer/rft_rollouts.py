@@ -12,6 +12,11 @@ the roll-in frames enter the history without decisions (`pipeline.observe`). The
 rollouts then run in lock-step, one batched `step` per decision, each in its own copy of
 the session and of the simulator state.
 
+Policy starts (`RFT --start-trajectories`, beyond the paper): the roll-in replays an
+agent's own recorded trajectory (an `eval` record on the training split) instead, so the
+groups start where that policy goes, overshoots of the goal included; with
+`goal_start_frac` the start is one of its states within 3 m of the goal, where it has any.
+
 Groups: the G samples of decision k of the G rollouts of one start form a group (their
 advantages are normalized together). A rollout that has ended (STOP, or the step budget)
 leaves a masked-out hole in its later groups.
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -38,7 +44,7 @@ from mapdream.model.mapdream_model import MapDreamModel
 from mapdream.pipeline import new_session, observe, step, step_context
 from mapdream.sim.episode import Action, Episode, EpisodeGT
 from mapdream.sim.expert import ExpertConfig, ShortestPathExpert
-from mapdream.sim.metrics import SUCCESS_DISTANCE_M
+from mapdream.sim.metrics import SUCCESS_DISTANCE_M, read_records
 from mapdream_trainer.collect_rollouts import ExpertLabeler, NoisyExpert
 from mapdream_trainer.grpo import chunk_reward
 
@@ -128,10 +134,43 @@ def roll_in_length(n_actions: int, goal_start_frac: float, rng: np.random.Genera
     return int(rng.integers(low, last + 1))
 
 
-def _roll_in(sim, obs, gt: EpisodeGT, labeler: ExpertLabeler, cfg, rng) -> list:
-    """Drive the noisy expert from the start for a random part of the path: its frames."""
-    policy = NoisyExpert(labeler.action, rng, cfg.roll_in_beta, cfg.roll_in_detour)
+@dataclass(frozen=True)
+class Trajectory:
+    """An agent's recorded moves in one episode, and the geodesic distance before each."""
+
+    actions: tuple[int, ...]  # up to its STOP (excluded)
+    distances_m: tuple[float, ...]  # len(actions) + 1: before each move, and after the last
+
+    def start_index(self, goal_start_frac: float, rng: np.random.Generator) -> int:
+        """How many of its moves to replay: uniform over its states, or (with probability
+        goal_start_frac) over those within the success distance of the goal, if any."""
+        near = [i for i, d in enumerate(self.distances_m) if d <= SUCCESS_DISTANCE_M]
+        if near and rng.random() < goal_start_frac:
+            return int(near[rng.integers(len(near))])
+        return int(rng.integers(len(self.actions) + 1))
+
+
+def read_trajectories(eval_dir: str | Path) -> dict[int, Trajectory]:
+    """The trajectories of an `eval --out DIR` run, by episode id."""
+    out = {}
+    for r in read_records(Path(eval_dir) / "episodes.jsonl"):
+        ids = [int(Action[a]) for a in r["actions"]]
+        n = ids.index(STOP) if STOP in ids else len(ids)
+        out[int(r["episode_id"])] = Trajectory(tuple(ids[:n]), tuple(r["distances_m"][: n + 1]))
+    return out
+
+
+def _roll_in(
+    sim, obs, gt: EpisodeGT, labeler: ExpertLabeler, cfg, rng, trajectory: Trajectory | None
+) -> list:
+    """The start state: the noisy expert driven from the start for a random part of the
+    path, or a random prefix of `trajectory` replayed; the frames it saw."""
     frames = [obs.rgb]
+    if trajectory is not None:
+        for action in trajectory.actions[: trajectory.start_index(cfg.goal_start_frac, rng)]:
+            frames.append(sim.step(action).rgb)
+        return frames
+    policy = NoisyExpert(labeler.action, rng, cfg.roll_in_beta, cfg.roll_in_detour)
     for _ in range(roll_in_length(len(gt.actions), cfg.goal_start_frac, rng)):
         action = policy(sim.pose, obs)
         if action == STOP:
@@ -151,8 +190,10 @@ def sample_group(
     cfg: RolloutSettings,
     rng: np.random.Generator,
     generator: torch.Generator,
+    trajectory: Trajectory | None = None,
 ) -> RolloutBatch:
-    """One start state of `episode`, G rollouts of K decisions from it, every chunk scored.
+    """One start state of `episode` (on `trajectory` if given), G rollouts of K decisions
+    from it, every chunk scored.
 
     Returns K' groups of G rows (K' <= K: decisions after every rollout ended are dropped).
     """
@@ -161,7 +202,7 @@ def sample_group(
     stop = ExpertConfig(stop_radius_m=cfg.stop_radius_m)
     expert = ShortestPathExpert.toward(sim.grid, gx, gz, stop, motion=sim.motion)
     labeler = ExpertLabeler(expert, sim.grid, sim.motion)
-    frames = _roll_in(sim, obs, gt, labeler, cfg, rng)
+    frames = _roll_in(sim, obs, gt, labeler, cfg, rng, trajectory)
     g_size, n_act = cfg.group_size, model.config.chunk_actions
     session = new_session(model, episode.instruction_text)
     if len(frames) > 1:

@@ -19,6 +19,7 @@ from mapdream.sim.env import MiniWorldSimulator
 from mapdream.sim.episode import Action
 from mapdream.sim.expert import ShortestPathExpert
 from mapdream.sim.house import load_scene
+from mapdream.sim.metrics import read_records
 from mapdream.sim.motion import MotionConfig, Pose, apply_action
 from mapdream.sim.navgrid import NavGrid
 from mapdream.sim.scene import quaternion_to_heading
@@ -32,6 +33,7 @@ from mapdream_trainer.rft import JointLogprobs, RFTConfig, run_rft, validate
 from mapdream_trainer.rft_rollouts import (
     GOAL_WINDOW,
     RolloutSettings,
+    read_trajectories,
     roll_in_length,
     sample_group,
 )
@@ -251,3 +253,44 @@ def test_the_success_rule_accepts_a_stop_within_its_radius_only(episode):
     assert labeler.chunk(far, 3, stop, 3.0).tolist() == labeler.chunk(far, 3).tolist()
     # a STOP after a correct first action is judged where that action leads
     assert labeler.chunk(near, 3, [moving[0], 0, 0], 3.0).tolist() == [moving[0], 0, 0]
+
+
+def _eval_one_house(tmp_path: Path, split: str, agent: str, episodes: int) -> Path:
+    """An `eval` of `agent` on the first episodes of a one-house copy of `split`."""
+    data, out = tmp_path / "data", tmp_path / f"{agent}-{split}"
+    main(["data", "episodes", "--split", split, "--scenes", "1", "--out", str(data)])
+    main(["eval", "--agent", agent, "--split", split, "--episodes", str(episodes),
+          "--data-dir", str(data), "--out", str(out), "--no-progress"])  # fmt: skip
+    return out
+
+
+def test_start_trajectories_are_an_agents_own_path_and_replay_exactly(tmp_path):
+    out = _eval_one_house(tmp_path, "train", "expert", 2)
+    records = {r["episode_id"]: r for r in read_records(out / "episodes.jsonl")}
+    trajectories = read_trajectories(out)
+    assert trajectories.keys() == records.keys()
+    ep, _ = first_episodes(get_split("train", n_scenes=1), None, 1)[0]
+    t, record = trajectories[ep.episode_id], records[ep.episode_id]
+    assert 0 not in t.actions and len(t.distances_m) == len(t.actions) + 1  # up to its STOP
+    rng = np.random.default_rng(0)
+    near = {t.start_index(1.0, rng) for _ in range(50)}
+    assert near and all(t.distances_m[i] <= 3.0 for i in near)
+    anywhere = {t.start_index(0.0, rng) for _ in range(300)}
+    assert min(anywhere) == 0 and max(anywhere) == len(t.actions)
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
+    try:
+        sim.reset(ep)
+        k = len(t.actions) // 2
+        for a in t.actions[:k]:
+            sim.step(a)
+        x, _, z = record["positions"][k]
+        np.testing.assert_allclose([sim.pose.x, sim.pose.z], [x, z], atol=1e-3)
+    finally:
+        sim.close()
+
+
+def test_start_trajectories_of_another_split_are_refused(init_checkpoint, tmp_path):
+    out = _eval_one_house(tmp_path, "val_unseen", "random", 1)
+    with pytest.raises(SystemExit, match="needs an eval of split 'train'"):
+        main(["rft", "--init", str(init_checkpoint), "--out", str(tmp_path / "x"),
+              "--start-trajectories", str(out)])  # fmt: skip
