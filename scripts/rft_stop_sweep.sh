@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Issue 6's search for an RFT that beats SPT (docs/rft.md, "Stopping by the success rule"):
-# RFT variants from the shipped SPT model, 200 steps each (about 6 min), then each variant
-# and SPT on the same first $EPISODES val_unseen episodes (default 300; --batch 8, about
-# 2x faster than batch 1 and the same greedy decisions up to float rounding, so SPT is
-# re-evaluated the same way). One job at a time on both cores. Finished runs and
-# evaluations are skipped. VARIANTS="a b" picks some of the variants below.
+# RFT variants from the shipped SPT model, 200 steps each, then each variant and SPT on
+# the same first $EPISODES val_unseen episodes (default 300; --batch 8: SPT scores the same
+# as at batch 1, in 8 min). One job at a time on both cores; measured: 7.5-9 min of RFT a
+# variant (13 with own starts) and 8-16 min of evaluation. Finished runs and evaluations
+# are skipped; VARIANTS="a b" picks some of the variants below.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/mapdream-trainer
@@ -19,15 +19,20 @@ declare -A FLAGS=(
     [success-r175-g25]="--stop-radius-m 1.75 --goal-start-frac 0.25 --accept-stop-within-m 3.0"
     # try 10 with fewer starts near the goal
     [r175-g25]="--stop-radius-m 1.75 --goal-start-frac 0.25"
-    # try 10 with maps sampled closer to the greedy ones it is served
-    [try10-map03]="--stop-radius-m 1.75 --goal-start-frac 0.5 --map-temperature 0.3"
+    # try 10 with its starts on SPT's own greedy trajectories (half of them within 3 m of
+    # the goal, where SPT has been there) instead of the noisy expert's
+    [own-r175]="--stop-radius-m 1.75 --goal-start-frac 0.5 --start-trajectories runs/eval/spt-train"
 )
-VARIANTS=${VARIANTS:-success-r1 r175-g25 success-r175-g25 try10-map03}
+VARIANTS=${VARIANTS:-success-r1 r175-g25 success-r175-g25 own-r175}
 E="--split val_unseen --episodes $N --data-dir data/episodes --workers 2 --batch 8 --no-progress"
 mkdir -p logs runs/eval
 for s in train val_unseen; do
     [ -f "data/episodes/${s}_gt.json.gz" ] || $T data episodes --split $s --out data/episodes
 done
+# SPT's own trajectories on the first 360 training episodes (30 houses), for own-r175
+[ -f runs/eval/spt-train/summary.json ] || $T eval --split train --episodes 360 \
+    --data-dir data/episodes --workers 2 --batch 8 --no-progress --out runs/eval/spt-train \
+    > logs/eval-spt-train.log 2>&1
 [ -f runs/eval/sweep-spt/summary.json ] \
     || $T eval $E --out runs/eval/sweep-spt > logs/eval-sweep-spt.log 2>&1
 for v in $VARIANTS; do
