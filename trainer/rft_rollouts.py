@@ -155,7 +155,8 @@ def read_trajectories(eval_dir: str | Path) -> dict[int, Trajectory]:
     out = {}
     for r in read_records(Path(eval_dir) / "episodes.jsonl"):
         ids = [int(Action[a]) for a in r["actions"]]
-        n = ids.index(STOP) if STOP in ids else len(ids)
+        # an episode the step budget ended: its last state has no step left to start from
+        n = ids.index(STOP) if STOP in ids else len(ids) - 1
         out[int(r["episode_id"])] = Trajectory(tuple(ids[:n]), tuple(r["distances_m"][: n + 1]))
     return out
 

@@ -277,6 +277,12 @@ def test_start_trajectories_are_an_agents_own_path_and_replay_exactly(tmp_path):
     assert near and all(t.distances_m[i] <= 3.0 for i in near)
     anywhere = {t.start_index(0.0, rng) for _ in range(300)}
     assert min(anywhere) == 0 and max(anywhere) == len(t.actions)
+    # an episode the step budget ended (its last action a turn, not STOP) loses its last
+    # move, so that its last start state has a step left
+    cut = {**record, "stop_called": False, "actions": [*record["actions"][:-1], "TURN_LEFT"]}
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "episodes.jsonl").write_text(json.dumps(cut) + "\n")
+    assert read_trajectories(tmp_path / "cut")[ep.episode_id].actions == t.actions
     sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
     try:
         sim.reset(ep)
