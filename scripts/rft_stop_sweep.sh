@@ -14,6 +14,8 @@ BASE="$BASE --steps 200 --checkpoint-every 100 --val-every 0"
 declare -A FLAGS=(
     # try 10 of docs/rft.md: the reward's expert stops within 1.75 m, half the starts near the goal
     [try10]="--stop-radius-m 1.75 --goal-start-frac 0.5"
+    # the same with another seed (other episodes, roll-ins and samples)
+    [try10-seed1]="--stop-radius-m 1.75 --goal-start-frac 0.5 --seed 1"
     # a sampled STOP within 3 m of the goal (the success rule) scores as the expert's
     [success-r1]="--stop-radius-m 1.0 --goal-start-frac 0.5 --accept-stop-within-m 3.0"
     [success-r175-g25]="--stop-radius-m 1.75 --goal-start-frac 0.25 --accept-stop-within-m 3.0"
@@ -23,7 +25,7 @@ declare -A FLAGS=(
     # the goal, where SPT has been there) instead of the noisy expert's
     [own-r175]="--stop-radius-m 1.75 --goal-start-frac 0.5 --start-trajectories runs/eval/spt-train"
 )
-VARIANTS=${VARIANTS:-success-r1 r175-g25 success-r175-g25 own-r175}
+VARIANTS=${VARIANTS:-success-r1 r175-g25 success-r175-g25 own-r175 try10-seed1}
 E="--split val_unseen --episodes $N --data-dir data/episodes --workers 2 --batch 8 --no-progress"
 mkdir -p logs runs/eval
 for s in train val_unseen; do
