@@ -230,10 +230,10 @@ def sample_group(
         rewards = []
         for j, (g, result) in enumerate(zip(idx, results, strict=True)):
             sim.restore(snaps[g])
-            expert_chunk = labeler.chunk(sim.pose, n_act)
             if guided and j == 0:
+                expert_chunk = labeler.chunk(sim.pose, n_act)
                 result = results[0] = _as_expert(model, ctx, result, expert_chunk, cfg)
-            elif cfg.accept_stop_within_m:
+            else:
                 expert_chunk = labeler.chunk(
                     sim.pose, n_act, result.actions, cfg.accept_stop_within_m
                 )
