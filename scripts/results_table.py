@@ -42,11 +42,16 @@ def map_quality(checkpoint: str | None) -> list[str]:
     return [loss, accuracy]
 
 
+def records_by_id(directory: Path) -> list[dict[str, Any]]:
+    """DIR/episodes.jsonl, validated, in episode-id order."""
+    return sorted(read_records(directory / "episodes.jsonl"), key=lambda r: r["episode_id"])
+
+
 def load_summary(directory: Path, episodes: int | None = None) -> dict[str, Any]:
     """DIR/summary.json, with its metrics re-computed over the first `episodes` if given."""
     s = json.loads((directory / "summary.json").read_text())
     if episodes is not None:
-        records = sorted(read_records(directory / "episodes.jsonl"), key=lambda r: r["episode_id"])
+        records = records_by_id(directory)
         if len(records) < episodes:
             raise SystemExit(f"{directory}: {len(records)} episodes, fewer than {episodes}")
         s.update(summarize(records[:episodes]))
@@ -76,8 +81,7 @@ def paired(base: Path, other: Path, episodes: int | None = None) -> str:
     """One row: successes under both / base only / other only, and McNemar's p."""
 
     def successes(directory: Path) -> dict[str, bool]:
-        records = sorted(read_records(directory / "episodes.jsonl"), key=lambda r: r["episode_id"])
-        return {str(r["episode_id"]): r["sr"] > 0 for r in records[:episodes]}
+        return {str(r["episode_id"]): r["sr"] > 0 for r in records_by_id(directory)[:episodes]}
 
     a, b = successes(base), successes(other)
     if a.keys() != b.keys():

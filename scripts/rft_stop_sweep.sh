@@ -32,9 +32,10 @@ for s in train val_unseen; do
     [ -f "data/episodes/${s}_gt.json.gz" ] || $T data episodes --split $s --out data/episodes
 done
 # SPT's own trajectories on the first 360 training episodes (30 houses), for own-r175
-[ -f runs/eval/spt-train/summary.json ] || $T eval --split train --episodes 360 \
-    --data-dir data/episodes --workers 2 --batch 8 --no-progress --out runs/eval/spt-train \
-    > logs/eval-spt-train.log 2>&1
+if [[ " $VARIANTS " == *" own-r175 "* && ! -f runs/eval/spt-train/summary.json ]]; then
+    $T eval --split train --episodes 360 --data-dir data/episodes --workers 2 --batch 8 \
+        --no-progress --out runs/eval/spt-train > logs/eval-spt-train.log 2>&1
+fi
 [ -f runs/eval/sweep-spt/summary.json ] \
     || $T eval $E --out runs/eval/sweep-spt > logs/eval-sweep-spt.log 2>&1
 for v in $VARIANTS; do
