@@ -13,6 +13,10 @@ that runs evaluated on different episode counts compare on the same episodes.
 `--paired` compares each directory's successes with the first one's, episode by episode:
 how many succeed under both, under one only, and McNemar's exact two-sided p-value (the
 binomial test of the discordant episodes), since a few SR points apart is often noise.
+`--endings` counts how each directory's episodes end: by a successful STOP, by a STOP
+outside the success distance, or at the step budget, there either still walking or turning
+in place (no forward move in the last `TURN_LOOP_ACTIONS` actions: greedy decoding caught in
+a left/right cycle such as LLL, RRR, LLL, ...).
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ from typing import Any
 from mapdream.sim.metrics import read_records, summarize
 
 PERCENT = ("sr", "spl", "osr", "ndtw", "sdtw")
+TURN_LOOP_ACTIONS = 30  # ten chunks without a forward move: no longer going anywhere
+ENDINGS = ("success", "wrong STOP", "out of steps, walking", "out of steps, turning in place")
 
 
 def map_quality(checkpoint: str | None) -> list[str]:
@@ -93,6 +99,21 @@ def paired(base: Path, other: Path, episodes: int | None = None) -> str:
     return f"| {other.name} | {len(a)} | {both} | {only_a} | {only_b} | {p:.2f} |"
 
 
+def ending(record: dict[str, Any]) -> str:
+    """How an episode ended: one of `ENDINGS`."""
+    if record["stop_called"]:
+        return ENDINGS[0] if record["sr"] > 0 else ENDINGS[1]
+    tail = record["actions"][-TURN_LOOP_ACTIONS:]
+    return ENDINGS[2] if "MOVE_FORWARD" in tail else ENDINGS[3]
+
+
+def endings(directory: Path, episodes: int | None = None) -> str:
+    """One row: the number of episodes ending each way (`ENDINGS`)."""
+    records = records_by_id(directory)[:episodes]
+    counts = [sum(ending(r) == e for r in records) for e in ENDINGS]
+    return f"| {directory.name} | {len(records)} | " + " | ".join(map(str, counts)) + " |"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dirs", nargs="+", type=Path, help="eval output directories")
@@ -107,6 +128,10 @@ def main() -> None:
     parser.add_argument(
         "--paired", action="store_true",
         help="then compare each directory's successes with the first's (McNemar's exact test)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--endings", action="store_true",
+        help="then count how each directory's episodes end (STOP, out of steps, turn loop)",
     )  # fmt: skip
     args = parser.parse_args()
     head = ["agent", "episodes", "SR", "SPL", "OSR", "nDTW", "SDTW", "NE (m)", "steps"]
@@ -123,6 +148,11 @@ def main() -> None:
         print("|---|---|---|---|---|---|")
         for d in args.dirs[1:]:
             print(paired(args.dirs[0], d, args.episodes))
+    if args.endings:
+        print("\n| agent | episodes | " + " | ".join(ENDINGS) + " |")
+        print("|" + "---|" * (len(ENDINGS) + 2))
+        for d in args.dirs:
+            print(endings(d, args.episodes))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,62 @@
+"""scripts/results_table.py: how episodes end, and the paired test, on hand-made records."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+
+from mapdream.sim.metrics import build_record, write_records
+
+F, L, R, S = "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT", "STOP"
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "results_table.py"
+GOAL = (4.0, 0.0, 0.0)
+GT = [(float(x), 0.0, 0.0) for x in range(5)]
+
+
+@pytest.fixture(scope="module")
+def table():
+    spec = importlib.util.spec_from_file_location("results_table", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def record(episode_id: int, actions: list[str]) -> dict:
+    """Drive a 1 m-per-forward agent along +x (turns do not move it) and record the episode."""
+    positions, x = [(0.0, 0.0, 0.0)], 0.0
+    for a in actions:
+        x += 1.0 if a == F else 0.0
+        positions.append((x, 0.0, 0.0))
+    distances = [math.dist(p, GOAL) for p in positions]
+    return build_record(episode_id, positions, distances, actions, GT, 4.0)
+
+
+def test_endings_tell_each_way_an_episode_ends(table) -> None:
+    loop = [F] + [L, L, L, R, R, R] * 5  # then 30 turns, no forward move
+    walking = [F] * 2 + [L] * 27 + [F]  # out of steps, but a forward move among the last 30
+    cases = {
+        table.ENDINGS[0]: [F, F, S],  # 2 m from the goal: inside 3 m
+        table.ENDINGS[1]: [S],  # 4 m from the goal
+        table.ENDINGS[2]: walking,
+        table.ENDINGS[3]: loop,
+    }
+    for expected, actions in cases.items():
+        assert table.ending(record(0, actions)) == expected
+
+
+def test_endings_row_counts_episodes_in_id_order(table, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    records = [record(2, [S]), record(1, [F, F, S]), record(3, [F, F, S])]
+    write_records(run / "episodes.jsonl", records)
+    assert table.endings(run) == "| run | 3 | 2 | 1 | 0 | 0 |"
+    assert table.endings(run, episodes=1) == "| run | 1 | 1 | 0 | 0 | 0 |"  # id 1 only
+
+
+def test_mcnemar_exact_p_by_hand(table) -> None:
+    assert table.mcnemar_exact_p(0, 0) == 1.0
+    assert table.mcnemar_exact_p(3, 0) == pytest.approx(2 * 1 / 8)  # 2 * P(X <= 0), n = 3
+    assert table.mcnemar_exact_p(1, 4) == pytest.approx(2 * 6 / 32)  # 2 * P(X <= 1), n = 5
