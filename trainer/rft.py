@@ -86,6 +86,11 @@ class RFTConfig:
         "score a sampled STOP as right within this distance of the goal, whatever the reward's "
         "expert says (3.0: the success rule; 0: off; beyond the paper, docs/rft.md)",
     )
+    progress_coef: float = _f(
+        0.0,
+        "add this times the chunk's geodesic progress toward the goal (over 3 forward steps' "
+        "worth, in [-1, 1]) to the reward (0: off; beyond the paper, docs/rft.md)",
+    )
     start_trajectories: str = _f(
         "",
         "an `eval --out` dir of an agent on --split: start states on its own recorded "
@@ -114,7 +119,7 @@ class RFTConfig:
             self.group_size, self.rollout_steps, self.policy_temperature, self.map_temperature,
             self.roll_in_beta, goal_start_frac=self.goal_start_frac,
             stop_radius_m=self.stop_radius_m, expert_in_group=self.expert_in_group,
-            accept_stop_within_m=self.accept_stop_within_m,
+            accept_stop_within_m=self.accept_stop_within_m, progress_coef=self.progress_coef,
         )  # fmt: skip
 
     def validate(self) -> None:
@@ -129,6 +134,8 @@ class RFTConfig:
             raise ValueError("--stop-radius-m must be in (0, 3) m (3 m: the success radius)")
         if not 0 <= self.accept_stop_within_m <= 3.0:
             raise ValueError("--accept-stop-within-m must be in [0, 3] m (3 m: the success radius)")
+        if self.progress_coef < 0:
+            raise ValueError("--progress-coef must be >= 0 (it rewards progress toward the goal)")
         if not 0 <= self.goal_start_frac <= 1:
             raise ValueError("--goal-start-frac must be in [0, 1]")
         if not 0 <= self.expert_in_group <= 1:
@@ -219,8 +226,12 @@ def update(
     return stats
 
 
+N_BATCH_STATS = 9
+
+
 def batch_stats(batch: RolloutBatch) -> torch.Tensor:
-    """Sums to all-reduce: samples, rewards and parts, entropies, ended rollouts."""
+    """Sums to all-reduce (`N_BATCH_STATS`): samples, reward, its action and format parts,
+    entropies, ended rollouts, STOPs at the goal, the progress part."""
     v = batch.sample_mask.float()
     pol_h = -(batch.action_logp_old.mean(1) * v).sum()
     map_h = 0.0 if batch.map_logp_old is None else -(batch.map_logp_old.mean(1) * v).sum()
@@ -234,6 +245,7 @@ def batch_stats(batch: RolloutBatch) -> torch.Tensor:
             float(map_h),
             batch.rollouts_ended,
             batch.stops_at_goal,
+            float((batch.progress_reward * v).sum()),
         ],
         dtype=torch.float64,
     )
@@ -356,7 +368,7 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
         total=cfg.steps, initial=start, desc="rft", disable=not (progress and d.is_main),
         file=sys.stderr,
     )  # fmt: skip
-    acc, t_roll, t_upd = torch.zeros(8, dtype=torch.float64), 0.0, 0.0
+    acc, t_roll, t_upd = torch.zeros(N_BATCH_STATS, dtype=torch.float64), 0.0, 0.0
     try:
         for step in range(start, cfg.steps):
             t0 = time.perf_counter()
@@ -384,12 +396,13 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
                     "reward": s[1] / n, "action_reward": s[2] / n, "format_reward": s[3] / n,
                     "format_valid_rate": s[3] / n, "policy_entropy": s[4] / n,
                     "map_entropy": s[5] / n, "rollouts_ended": int(s[6]),
-                    "stops_at_goal": int(s[7]), "rollout_s": t_roll / cfg.log_every,
+                    "stops_at_goal": int(s[7]), "progress_reward": s[8] / n,
+                    "rollout_s": t_roll / cfg.log_every,
                     "update_s": t_upd / cfg.log_every, **stats,
                 }  # fmt: skip
                 metrics.write(rec)
                 bar.set_postfix(reward=f"{rec['reward']:.3f}", kl=f"{stats['approx_kl']:.4f}")
-                acc, t_roll, t_upd = torch.zeros(8, dtype=torch.float64), 0.0, 0.0
+                acc, t_roll, t_upd = torch.zeros(N_BATCH_STATS, dtype=torch.float64), 0.0, 0.0
             bar.update(1)
             if done % cfg.checkpoint_every == 0 and done < cfg.steps:
                 _save(model, opt, cfg, d, done, pusher, metrics, final=False)
@@ -419,7 +432,7 @@ def _save(model, opt, cfg: RFTConfig, d: tu.Dist, step: int, pusher, metrics, fi
 
 
 PLOTS = {
-    "reward": ("reward", "action_reward", "format_reward"),
+    "reward": ("reward", "action_reward", "format_reward", "progress_reward"),
     "ratio": ("clip_frac", "approx_kl"),
     "entropy": ("policy_entropy", "map_entropy"),
     "val": ("sr", "spl"),

@@ -65,6 +65,7 @@ class RolloutSettings:
     stop_radius_m: float = 0.5  # the labelling expert says STOP within this geodesic distance
     expert_in_group: float = 0.0  # chance per decision that one rollout follows a* (see above)
     accept_stop_within_m: float = 0.0  # a sampled STOP this close to the goal scores as a*'s
+    progress_coef: float = 0.0  # + coef * the chunk's geodesic progress / its most possible
 
 
 @dataclass
@@ -78,6 +79,7 @@ class RolloutBatch:
     action_logp_old: torch.Tensor  # (B, N + 1)
     action_reward: torch.Tensor  # (B,)
     format_reward: torch.Tensor  # (B,)
+    progress_reward: torch.Tensor  # (B,) 0 unless `progress_coef`
     sample_mask: torch.Tensor  # (B,) bool: the sample exists
     group_size: int
     rollouts_ended: int = 0  # rollouts that ended (STOP or budget) within their K steps
@@ -85,7 +87,7 @@ class RolloutBatch:
 
     @property
     def rewards(self) -> torch.Tensor:
-        return self.action_reward + self.format_reward
+        return self.action_reward + self.format_reward + self.progress_reward
 
     def __len__(self) -> int:
         return self.action_reward.shape[0]
@@ -104,7 +106,7 @@ class RolloutBatch:
         ctx = StepContext(*(torch.cat([getattr(c, f) for c in ctxs]) for f in _CTX_FIELDS))
         tensors = (
             "map_tokens", "map_logp_old", "action_tokens", "action_logp_old", "action_reward",
-            "format_reward", "sample_mask",
+            "format_reward", "progress_reward", "sample_mask",
         )  # fmt: skip
         return RolloutBatch(
             ctx,
@@ -214,6 +216,7 @@ def sample_group(
     alive = [not sim.episode_over] * g_size
     policy_sampling = SamplingConfig(greedy=False, temperature=cfg.policy_temperature)
     map_sampling = SamplingConfig(greedy=False, temperature=cfg.map_temperature)
+    most_progress_m = n_act * sim.motion.forward_step_m
     groups: list[dict] = []
     ended = at_goal = 0
     for _ in range(cfg.rollout_steps):
@@ -238,12 +241,14 @@ def sample_group(
                     sim.pose, n_act, result.actions, cfg.accept_stop_within_m
                 )
             reward = chunk_reward(result.actions, expert_chunk, result.valid)
-            rewards.append(reward)
+            distance_before_m = sim.distance_to_goal()
             pending[g] = []
             for action in list(result.actions) or [STOP]:
                 pending[g].append(sim.step(action).rgb)
                 if sim.episode_over:
                     break
+            progress = (distance_before_m - sim.distance_to_goal()) / most_progress_m
+            rewards.append((reward, cfg.progress_coef * float(np.clip(progress, -1.0, 1.0))))
             if sim.episode_over:
                 alive[g] = False
                 ended += 1
@@ -289,8 +294,9 @@ def _group_rows(idx: list[int], g_size: int, ctx: StepContext, results, rewards)
         "map_logp_old": stack([r.map_logprobs for r in results]).float() if has_map else None,
         "action_tokens": stack([r.action_tokens for r in results]).long(),
         "action_logp_old": stack([r.action_logprobs for r in results]).float(),
-        "action_reward": torch.tensor([r.action for r in rewards])[pick],
-        "format_reward": torch.tensor([r.format for r in rewards])[pick],
+        "action_reward": torch.tensor([r.action for r, _ in rewards])[pick],
+        "format_reward": torch.tensor([r.format for r, _ in rewards])[pick],
+        "progress_reward": torch.tensor([p for _, p in rewards], dtype=torch.float32)[pick],
         "sample_mask": torch.tensor([g in idx for g in range(g_size)]),
     }
 

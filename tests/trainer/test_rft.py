@@ -100,6 +100,41 @@ def test_an_expert_in_the_group_follows_a_star_and_replays_its_log_probs(init_ch
     torch.testing.assert_close(policy_lp, batch.action_logp_old, atol=1e-4, rtol=0)
 
 
+def test_the_progress_term_adds_the_chunks_geodesic_progress_and_nothing_else(
+    init_checkpoint, episode
+):
+    model = MapDreamModel.load(init_checkpoint)
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
+    batches = {}
+    try:
+        for coef in (0.0, 0.5):
+            cfg = RolloutSettings(group_size=3, rollout_steps=2, expert_in_group=1.0,
+                                  progress_coef=coef)  # fmt: skip
+            batches[coef] = sample_group(
+                model, sim, *episode, cfg, np.random.default_rng(2),
+                torch.Generator().manual_seed(2),
+            )  # fmt: skip
+    finally:
+        sim.close()
+    off, on = batches[0.0], batches[0.5]
+    assert (off.progress_reward == 0).all()
+    # the term reads the simulator only: the same samples, action and format rewards
+    assert torch.equal(off.action_tokens, on.action_tokens)
+    assert torch.equal(off.action_reward, on.action_reward)
+    torch.testing.assert_close(on.rewards, on.action_reward + on.format_reward + on.progress_reward)
+    assert ((on.progress_reward >= -0.5) & (on.progress_reward <= 0.5)).all()
+    forward = model.actions.action_ids[Action.MOVE_FORWARD]
+    moved = (on.action_tokens[:, :3] == forward).any(1)
+    assert (on.progress_reward[~moved] == 0).all()  # turns and STOP do not move the agent
+    experts = on.progress_reward[::3][moved[::3]]  # a* walks the shortest path
+    assert len(experts) and (experts > 0).all()
+
+
+def test_the_progress_term_must_not_be_negative(tmp_path) -> None:
+    with pytest.raises(ValueError, match="--progress-coef"):
+        RFTConfig(out=str(tmp_path / "o"), progress_coef=-1.0).validate()
+
+
 def _cfg(init, out, **kw) -> RFTConfig:
     """A few small steps. The training tests start from the shipped SPT model: an untrained
     tiny policy's chunks are all malformed, so every reward (and advantage) would be 0."""
