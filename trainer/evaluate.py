@@ -42,7 +42,8 @@ class EvalConfig:
     split: str = "val_unseen"
     agent: str = "model"
     checkpoint: Path | None = None  # None: DEFAULT_CHECKPOINT (model agent only)
-    episodes: int | None = None  # the first N episodes; None: all
+    episodes: int | None = None  # the first N episodes (after skip_episodes); None: all
+    skip_episodes: int = 0  # leave out the split's first K episodes (a fresh held-out set)
     data_dir: Path | None = None  # read SPLIT.json.gz from here when present
     out: Path = Path("runs/eval")
     workers: int = 1
@@ -59,6 +60,8 @@ class EvalConfig:
             raise ValueError(f"unknown agent {self.agent!r}; expected one of {list(AGENTS)}")
         if self.episodes is not None and self.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.skip_episodes < 0:
+            raise ValueError(f"--skip-episodes must be >= 0, got {self.skip_episodes}")
         if self.workers < 1 or self.pictures < 0 or self.max_steps < 1 or self.batch < 1:
             raise ValueError("--workers, --batch and max_steps must be >= 1, --pictures >= 0")
         if self.batch > 1 and self.agent != "model":
@@ -356,11 +359,13 @@ def load_model(cfg: EvalConfig):
 
 
 def load_episodes(cfg: EvalConfig) -> list[tuple[Episode, EpisodeGT]]:
-    """The split's first `episodes` episodes with their ground truth (read or generated)."""
+    """The split's first `episodes` episodes after its first `skip_episodes`, with their
+    ground truth (read or generated)."""
     from mapdream_trainer.data import first_episodes
 
     data_dir = None if cfg.data_dir is None else Path(cfg.data_dir)
-    return first_episodes(get_split(cfg.split), data_dir, cfg.episodes)
+    last = None if cfg.episodes is None else cfg.skip_episodes + cfg.episodes
+    return first_episodes(get_split(cfg.split), data_dir, last)[cfg.skip_episodes :]
 
 
 _WORKER: Runner | None = None
@@ -385,7 +390,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     model = load_model(cfg) if cfg.agent == "model" else None  # fail here, not in workers
     pairs = load_episodes(cfg)
     if not pairs:
-        raise ValueError(f"split {cfg.split!r} has no episodes")
+        after = f" after its first {cfg.skip_episodes}" if cfg.skip_episodes else ""
+        raise ValueError(f"split {cfg.split!r} has no episodes{after}")
     jobs = [(i, e, g) for i, (e, g) in enumerate(pairs)]
     # a unit of work: one episode, or (batched) a few batches' worth so that slots refill
     size = 1 if cfg.batch == 1 else 3 * cfg.batch
@@ -420,6 +426,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "model_version": None if model is None else model.version,
         "gt_maps": cfg.gt_maps,
         "seed": cfg.seed,
+        "skip_episodes": cfg.skip_episodes,
         "decisions": sum(r.decisions for r in results),
         "wall_s": round(wall, 3),
         "episodes_per_s": round(len(records) / wall, 4),
@@ -450,6 +457,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent", choices=AGENTS, default=d.agent, help="default model")
     p.add_argument("--split", default=d.split, help=f"one of {', '.join(SPLITS)}")
     p.add_argument("--episodes", type=int, help="evaluate the first N episodes (default all)")
+    p.add_argument(
+        "--skip-episodes", type=int, default=d.skip_episodes, metavar="K",
+        help="leave out the split's first K episodes: with --episodes N, episodes K+1..K+N "
+        "(fresh episodes to confirm a comparison made on the first K) (default 0)",
+    )  # fmt: skip
     p.add_argument("--data-dir", type=Path, help="read the split's json.gz from here if written")
     p.add_argument("--out", type=Path, default=d.out, help=f"output dir (default {d.out})")
     p.add_argument("--workers", type=int, default=d.workers, help="worker processes (default 1)")

@@ -89,6 +89,21 @@ def test_generated_split_matches_the_written_one(data_dir, tmp_path):
     assert read["sr"] == made["sr"]
 
 
+def test_skip_episodes_evaluates_the_episodes_after_the_first_k(data_dir, tmp_path):
+    both = evaluate(cfg_for(data_dir, tmp_path / "both", agent="random"), progress=False)
+    later = evaluate(
+        cfg_for(data_dir, tmp_path / "later", agent="random", skip_episodes=1), progress=False
+    )
+    records = read_records(tmp_path / "both" / "episodes.jsonl")
+    # seeded per episode id: the second episode's record does not depend on the first's
+    assert read_records(tmp_path / "later" / "episodes.jsonl") == records[1:]
+    assert (both["skip_episodes"], later["skip_episodes"], later["episodes"]) == (0, 1, 1)
+    with pytest.raises(ValueError, match="no episodes after its first 2"):
+        evaluate(cfg_for(data_dir, tmp_path / "none", agent="random", skip_episodes=2))
+    with pytest.raises(ValueError, match="--skip-episodes must be >= 0"):
+        EvalConfig(skip_episodes=-1)
+
+
 def test_random_agent_is_seeded(data_dir, tmp_path):
     runs = {}
     for name, seed in (("a", 3), ("b", 3), ("c", 4)):
