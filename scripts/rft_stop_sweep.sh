@@ -4,7 +4,8 @@
 # the same first $EPISODES val_unseen episodes (default 300; --batch 8: SPT scores the same
 # as at batch 1, in 8 min). One job at a time on both cores; measured: 7.5-9 min of RFT a
 # variant (13 with own starts) and 8-16 min of evaluation. Finished runs and evaluations
-# are skipped; VARIANTS="a b" picks some of the variants below.
+# are skipped; VARIANTS="a b" picks some of the variants below. FRESH="a b" then evaluates
+# SPT and those variants on the next $EPISODES episodes (301-600: not used to pick them).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/mapdream-trainer
@@ -21,11 +22,19 @@ declare -A FLAGS=(
     [success-r175-g25]="--stop-radius-m 1.75 --goal-start-frac 0.25 --accept-stop-within-m 3.0"
     # try 10 with fewer starts near the goal
     [r175-g25]="--stop-radius-m 1.75 --goal-start-frac 0.25"
+    # try 10 with the chunks sampled nearer the greedy ones the evaluator executes
+    [try10-t05]="--stop-radius-m 1.75 --goal-start-frac 0.5 --policy-temperature 0.5"
+    # try 10 with twice the start states a step (a less noisy update at the same step size)
+    [try10-g4]="--stop-radius-m 1.75 --goal-start-frac 0.5 --groups-per-step 4"
+    # try 10 with the chunk's geodesic progress toward the goal added to the reward, three seeds
+    [try10-p1]="--stop-radius-m 1.75 --goal-start-frac 0.5 --progress-coef 1.0"
+    [try10-p1-seed1]="--stop-radius-m 1.75 --goal-start-frac 0.5 --progress-coef 1.0 --seed 1"
+    [try10-p1-seed2]="--stop-radius-m 1.75 --goal-start-frac 0.5 --progress-coef 1.0 --seed 2"
     # try 10 with its starts on SPT's own greedy trajectories (half of them within 3 m of
     # the goal, where SPT has been there) instead of the noisy expert's
     [own-r175]="--stop-radius-m 1.75 --goal-start-frac 0.5 --start-trajectories runs/eval/spt-train"
 )
-VARIANTS=${VARIANTS:-success-r1 r175-g25 success-r175-g25 own-r175 try10-seed1}
+VARIANTS=${VARIANTS:-success-r1 r175-g25 success-r175-g25 own-r175 try10-seed1 try10-t05 try10-g4 try10-p1 try10-p1-seed1 try10-p1-seed2}
 E="--split val_unseen --episodes $N --data-dir data/episodes --workers 2 --batch 8 --no-progress"
 mkdir -p logs runs/eval
 for s in train val_unseen; do
@@ -47,3 +56,14 @@ for v in $VARIANTS; do
             > "logs/eval-sweep-$v.log" 2>&1
 done
 .venv/bin/python scripts/results_table.py runs/eval/sweep-spt $(printf 'runs/eval/sweep-%s ' $VARIANTS)
+[ -n "${FRESH:-}" ] || exit 0
+F="$E --skip-episodes $N"
+[ -f runs/eval/fresh-spt/summary.json ] \
+    || $T eval $F --out runs/eval/fresh-spt > logs/eval-fresh-spt.log 2>&1
+for v in $FRESH; do
+    [ -f "runs/eval/fresh-$v/summary.json" ] \
+        || $T eval --checkpoint "runs/rft-$v/checkpoint" $F --out "runs/eval/fresh-$v" \
+            > "logs/eval-fresh-$v.log" 2>&1
+done
+.venv/bin/python scripts/results_table.py --paired --endings runs/eval/fresh-spt \
+    $(printf 'runs/eval/fresh-%s ' $FRESH)
