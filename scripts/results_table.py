@@ -13,6 +13,9 @@ that runs evaluated on different episode counts compare on the same episodes.
 `--paired` compares each directory's successes with the first one's, episode by episode:
 how many succeed under both, under one only, and McNemar's exact two-sided p-value (the
 binomial test of the discordant episodes), since a few SR points apart is often noise.
+A directory argument `A,B` joins the episodes of several evaluations of one agent (on
+disjoint episodes, e.g. `--skip-episodes`) into one row, labelled `A+B`; its metrics are
+re-computed over all their episodes, its step time and model version are A's.
 `--endings` counts how each directory's episodes end: by a successful STOP, by a STOP
 outside the success distance, or at the step budget, there either still walking or turning
 in place (no forward move in the last `TURN_LOOP_ACTIONS` actions: greedy decoding caught in
@@ -48,17 +51,32 @@ def map_quality(checkpoint: str | None) -> list[str]:
     return [loss, accuracy]
 
 
+def parts(directory: Path) -> list[Path]:
+    """The evaluation directories an argument names: one, or several joined by commas."""
+    return [Path(p) for p in str(directory).split(",")]
+
+
+def label(directory: Path) -> str:
+    """A row's name: the directory's, or the joined directories' names with '+'."""
+    return "+".join(p.name for p in parts(directory))
+
+
 def records_by_id(directory: Path) -> list[dict[str, Any]]:
-    """DIR/episodes.jsonl, validated, in episode-id order."""
-    return sorted(read_records(directory / "episodes.jsonl"), key=lambda r: r["episode_id"])
+    """DIR/episodes.jsonl (of each joined DIR), validated, in episode-id order."""
+    records = [r for p in parts(directory) for r in read_records(p / "episodes.jsonl")]
+    ids = [r["episode_id"] for r in records]
+    if len(set(ids)) != len(ids):
+        raise SystemExit(f"{label(directory)}: the joined evaluations share episodes")
+    return sorted(records, key=lambda r: r["episode_id"])
 
 
 def load_summary(directory: Path, episodes: int | None = None) -> dict[str, Any]:
-    """DIR/summary.json, with its metrics re-computed over the first `episodes` if given."""
-    s = json.loads((directory / "summary.json").read_text())
-    if episodes is not None:
+    """DIR/summary.json, with its metrics re-computed over the first `episodes` if given
+    (and over all the joined directories' episodes)."""
+    s = json.loads((parts(directory)[0] / "summary.json").read_text())
+    if episodes is not None or len(parts(directory)) > 1:
         records = records_by_id(directory)
-        if len(records) < episodes:
+        if episodes is not None and len(records) < episodes:
             raise SystemExit(f"{directory}: {len(records)} episodes, fewer than {episodes}")
         s.update(summarize(records[:episodes]))
     return s
@@ -67,7 +85,7 @@ def load_summary(directory: Path, episodes: int | None = None) -> dict[str, Any]
 def row(directory: Path, with_map_quality: bool = False, episodes: int | None = None) -> str:
     """One table row from DIR/summary.json (or its first `episodes` episodes)."""
     s = load_summary(directory, episodes)
-    cells = [directory.name, str(s["episodes"])]
+    cells = [label(directory), str(s["episodes"])]
     cells += [f"{100 * s[k]:.1f}" for k in PERCENT] + [f"{s['ne']:.2f}", f"{s['steps']:.1f}"]
     latency = s.get("step_latency_ms")
     cells += ["-" if latency is None else f"{latency:.1f}", s.get("model_version") or "-"]
@@ -91,12 +109,12 @@ def paired(base: Path, other: Path, episodes: int | None = None) -> str:
 
     a, b = successes(base), successes(other)
     if a.keys() != b.keys():
-        raise SystemExit(f"{base} and {other} hold different episodes")
+        raise SystemExit(f"{label(base)} and {label(other)} hold different episodes")
     both = sum(a[k] and b[k] for k in a)
     only_a = sum(a[k] and not b[k] for k in a)
     only_b = sum(b[k] and not a[k] for k in a)
     p = mcnemar_exact_p(only_a, only_b)
-    return f"| {other.name} | {len(a)} | {both} | {only_a} | {only_b} | {p:.2f} |"
+    return f"| {label(other)} | {len(a)} | {both} | {only_a} | {only_b} | {p:.2f} |"
 
 
 def ending(record: dict[str, Any]) -> str:
@@ -111,7 +129,7 @@ def endings(directory: Path, episodes: int | None = None) -> str:
     """One row: the number of episodes ending each way (`ENDINGS`)."""
     records = records_by_id(directory)[:episodes]
     counts = [sum(ending(r) == e for r in records) for e in ENDINGS]
-    return f"| {directory.name} | {len(records)} | " + " | ".join(map(str, counts)) + " |"
+    return f"| {label(directory)} | {len(records)} | " + " | ".join(map(str, counts)) + " |"
 
 
 def main() -> None:
@@ -143,7 +161,7 @@ def main() -> None:
     for d in args.dirs:
         print(row(d, args.map_quality, args.episodes))
     if args.paired:
-        base = args.dirs[0].name
+        base = label(args.dirs[0])
         print(f"\n| agent | episodes | successes under both | {base} only | agent only | p |")
         print("|---|---|---|---|---|---|")
         for d in args.dirs[1:]:

@@ -60,3 +60,18 @@ def test_mcnemar_exact_p_by_hand(table) -> None:
     assert table.mcnemar_exact_p(0, 0) == 1.0
     assert table.mcnemar_exact_p(3, 0) == pytest.approx(2 * 1 / 8)  # 2 * P(X <= 0), n = 3
     assert table.mcnemar_exact_p(1, 4) == pytest.approx(2 * 6 / 32)  # 2 * P(X <= 1), n = 5
+
+
+def test_joined_directories_make_one_row_over_all_their_episodes(table, tmp_path: Path) -> None:
+    first, fresh = tmp_path / "first", tmp_path / "fresh"
+    for directory, records in ((first, [record(1, [F, F, S])]), (fresh, [record(2, [S])])):
+        directory.mkdir()
+        write_records(directory / "episodes.jsonl", records)
+        (directory / "summary.json").write_text('{"episodes": 1, "sr": 1.0, "model_version": "v"}')
+    joined = Path(f"{first},{fresh}")
+    assert table.endings(joined) == "| first+fresh | 2 | 1 | 1 | 0 | 0 |"
+    summary = table.load_summary(joined)
+    assert (summary["episodes"], summary["sr"], summary["model_version"]) == (2, 0.5, "v")
+    assert table.paired(joined, joined).startswith("| first+fresh | 2 | 1 | 0 | 0 |")
+    with pytest.raises(SystemExit, match="share episodes"):
+        table.records_by_id(Path(f"{first},{first}"))
