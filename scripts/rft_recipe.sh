@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# The default Stage-2 recipe on a 2-core CPU (about 60-75 min; docs/rft.md): GRPO joint
-# fine-tuning of the SPT model (runs/spt/checkpoint, from scripts/spt_recipe.sh) online in
-# the simulator on the 300 train houses, then SPT+RFT through the staged-learning evaluator.
+# The Stage-2 recipe of the shipped SPT+RFT model on a 2-core CPU (about 10 min of RFT, then
+# the evaluation; docs/rft.md): GRPO joint fine-tuning of the SPT model (runs/spt/checkpoint:
+# scripts/spt_recipe.sh, or scripts/restore_spt.sh) online in the simulator on the 300 train
+# houses for 200 steps with the compact model's settings (try 10 plus the progress term),
+# then SPT+RFT through the staged-learning evaluator. The paper's defaults (2000 steps,
+# lr 1e-6, no expert in the group, no progress term) are plain `mapdream-trainer rft`.
 # Resumes: rerun with RESUME=1 after an interruption. PUSH=http://HOST:PORT announces every
 # checkpoint to a running server (its admin token in $MAPDREAM_ADMIN_TOKEN).
 set -euo pipefail
@@ -10,7 +13,11 @@ T=.venv/bin/mapdream-trainer
 R=${RESUME:+--resume}
 P=${PUSH:+--push $PUSH}
 [ -f data/episodes/train_gt.json.gz ] || $T data episodes --split train --out data/episodes
-# --lr 1e-5: the compact model's value (the paper's 1e-6 moves it too little; docs/rft.md)
-$T rft --init runs/spt/checkpoint --out runs/rft --data-dir data/episodes --lr 1e-5 $R $P
+[ -f runs/spt/checkpoint/manifest.json ] || bash scripts/restore_spt.sh
+# --lr 1e-5: the compact model's value (the paper's 1e-6 moves it too little); the rest:
+# docs/rft.md ("A progress term in the reward")
+$T rft --init runs/spt/checkpoint --out runs/rft --data-dir data/episodes --lr 1e-5 \
+    --steps 200 --expert-in-group 1 --stop-radius-m 1.75 --goal-start-frac 0.5 \
+    --progress-coef 1.0 --checkpoint-every 100 --val-every 0 $R $P
 E="--split val_unseen --episodes ${EPISODES:-300} --data-dir data/episodes --workers 2"
 $T eval --checkpoint runs/rft/checkpoint $E --out runs/eval/spt-rft --pictures 4

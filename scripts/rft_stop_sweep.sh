@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Issue 6's search for an RFT that beats SPT (docs/rft.md, "Stopping by the success rule"):
-# RFT variants from the shipped SPT model, 200 steps each, then each variant and SPT on
+# RFT variants from the SPT model (shipped until try10-p1 replaced it), 200 steps each, then each variant and SPT on
 # the same first $EPISODES val_unseen episodes (default 300; --batch 8: SPT scores the same
 # as at batch 1, in 8 min). One job at a time on both cores; measured: 7.5-9 min of RFT a
 # variant (13 with own starts) and 8-16 min of evaluation. Finished runs and evaluations
@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/mapdream-trainer
 N=${EPISODES:-300}
-BASE="--init mapdream/checkpoints/default --data-dir data/episodes --lr 1e-5 --expert-in-group 1"
+BASE="--init runs/spt/checkpoint --data-dir data/episodes --lr 1e-5 --expert-in-group 1"
 BASE="$BASE --steps 200 --checkpoint-every 100 --val-every 0"
 declare -A FLAGS=(
     # try 10 of docs/rft.md: the reward's expert stops within 1.75 m, half the starts near the goal
@@ -37,16 +37,18 @@ declare -A FLAGS=(
 VARIANTS=${VARIANTS:-success-r1 r175-g25 success-r175-g25 own-r175 try10-seed1 try10-t05 try10-g4 try10-p1 try10-p1-seed1 try10-p1-seed2}
 E="--split val_unseen --episodes $N --data-dir data/episodes --workers 2 --batch 8 --no-progress"
 mkdir -p logs runs/eval
+[ -f runs/spt/checkpoint/manifest.json ] || bash scripts/restore_spt.sh  # shipped until RFT
 for s in train val_unseen; do
     [ -f "data/episodes/${s}_gt.json.gz" ] || $T data episodes --split $s --out data/episodes
 done
 # SPT's own trajectories on the first 360 training episodes (30 houses), for own-r175
 if [[ " $VARIANTS " == *" own-r175 "* && ! -f runs/eval/spt-train/summary.json ]]; then
-    $T eval --split train --episodes 360 --data-dir data/episodes --workers 2 --batch 8 \
-        --no-progress --out runs/eval/spt-train > logs/eval-spt-train.log 2>&1
+    $T eval --checkpoint runs/spt/checkpoint --split train --episodes 360 \
+        --data-dir data/episodes --workers 2 --batch 8 --no-progress --out runs/eval/spt-train > logs/eval-spt-train.log 2>&1
 fi
 [ -f runs/eval/sweep-spt/summary.json ] \
-    || $T eval $E --out runs/eval/sweep-spt > logs/eval-sweep-spt.log 2>&1
+    || $T eval --checkpoint runs/spt/checkpoint $E --out runs/eval/sweep-spt \
+        > logs/eval-sweep-spt.log 2>&1
 for v in $VARIANTS; do
     [ -n "${FLAGS[$v]:-}" ] || { echo "unknown variant $v (one of ${!FLAGS[*]})" >&2; exit 2; }
     [ -f "runs/rft-$v/checkpoint/manifest.json" ] \
@@ -59,7 +61,8 @@ done
 [ -n "${FRESH:-}" ] || exit 0
 F="$E --skip-episodes $N"
 [ -f runs/eval/fresh-spt/summary.json ] \
-    || $T eval $F --out runs/eval/fresh-spt > logs/eval-fresh-spt.log 2>&1
+    || $T eval --checkpoint runs/spt/checkpoint $F --out runs/eval/fresh-spt \
+        > logs/eval-fresh-spt.log 2>&1
 for v in $FRESH; do
     [ -f "runs/eval/fresh-$v/summary.json" ] \
         || $T eval --checkpoint "runs/rft-$v/checkpoint" $F --out "runs/eval/fresh-$v" \

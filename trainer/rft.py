@@ -53,7 +53,11 @@ _f = tu.flag
 class RFTConfig:
     """Settings of one RFT job (each field is a --flag; see `mapdream-trainer rft --help`)."""
 
-    init: str = _f(str(DEFAULT_CHECKPOINT), "the SPT checkpoint to start from")
+    init: str = _f(
+        str(DEFAULT_CHECKPOINT),
+        "the checkpoint to start from: an SPT model (runs/spt/checkpoint, from "
+        "scripts/spt_recipe.sh or scripts/restore_spt.sh); the default is the shipped SPT+RFT one",
+    )
     out: str = _f("runs/rft", "output: state/, checkpoints/, checkpoint/, metrics.jsonl, plots/")
     seed: int = _f(0, "seed of the episodes, roll-ins and sampling")
     steps: int = _f(2000, "optimizer steps (each: new rollouts, then --updates-per-batch updates)")
