@@ -165,7 +165,7 @@ def run_model_bench(checkpoint: Path | None, steps: int = 30, threads: int = 2) 
             "map_ms": t["stages_p50_ms"]["map_ms"],
         }
     wide = dataclasses.replace(
-        ModelConfig(), map_module=TransformerConfig(d_model=256, n_layers=4, n_heads=4, max_len=160)
+        ModelConfig(), map_module=TransformerConfig(d_model=256, n_layers=4, n_heads=4, max_len=200)
     )
     wide_model = load_or_build(None, wide)
     alternatives = {

@@ -24,6 +24,7 @@ from mapdream.model.context import StepContext
 from mapdream.model.decoding import GREEDY, SamplingConfig
 from mapdream.model.frame_encoder import resize_frames
 from mapdream.model.mapdream_model import MapDreamModel
+from mapdream.model.poses import N_POSE_FEATURES, Pose, dead_reckon, relative_features
 from mapdream.model.transformer import PrefixKV
 
 
@@ -38,13 +39,19 @@ class SessionState:
     current: torch.Tensor | None = None  # (Gc^2, C) tokens of the newest frame
     frames_seen: int = 0
     steps: int = 0
+    poses: list[Pose] = field(default_factory=list)  # per previous frame, like `history`
+    current_pose: Pose | None = None  # the newest frame's
+    issued: tuple[int, ...] = ()  # the last step's actions (dead reckoning without odometry)
     # per module name: (its weights key, the instruction's keys and values, batch 1)
     instruction_kv: dict[str, tuple[tuple, PrefixKV]] = field(default_factory=dict)
 
     def fork(self) -> SessionState:
         """An independent copy (GRPO's G rollouts from one state); embeddings are shared."""
         return dataclasses.replace(
-            self, history=list(self.history), instruction_kv=dict(self.instruction_kv)
+            self,
+            history=list(self.history),
+            poses=list(self.poses),
+            instruction_kv=dict(self.instruction_kv),
         )
 
 
@@ -98,20 +105,63 @@ def pack_history(
     return history, history_mask
 
 
+def pack_poses(
+    past_poses: list[list[Pose]],
+    current_poses: list[Pose],
+    n_slots: int,
+    tokens_per_frame: int,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """Per row, the previous frames' poses and the current one -> (B, Hs, 5) pose features
+    laid out as `pack_history` lays out the tokens (empty slots zero)."""
+    out = torch.zeros(len(past_poses), n_slots * tokens_per_frame, N_POSE_FEATURES)
+    for i, (past, current) in enumerate(zip(past_poses, current_poses, strict=True)):
+        slots = history_slots(len(past), n_slots)
+        feats = relative_features([past[j] for j in slots], current, [len(past) - j for j in slots])
+        out[i, : len(slots) * tokens_per_frame] = feats.repeat_interleave(tokens_per_frame, 0)
+    return out.to(device)
+
+
 def _context(
-    model: MapDreamModel, sessions: list[SessionState], currents: list, histories: list
+    model: MapDreamModel,
+    sessions: list[SessionState],
+    currents: list,
+    histories: list,
+    poses: tuple[list[list[Pose]], list[Pose]] | None = None,
 ) -> StepContext:
     cfg, device = model.config, currents[0].device
+    per_frame = cfg.frame.history_grid**2
     history, history_mask = pack_history(
-        histories, cfg.history_frames, cfg.frame.history_grid**2, cfg.map_module.d_model, device
+        histories, cfg.history_frames, per_frame, cfg.map_module.d_model, device
     )
+    history_pose = None
+    if cfg.use_poses:
+        history_pose = pack_poses(*poses, cfg.history_frames, per_frame, device)
     return StepContext(
         torch.stack([s.instr_ids for s in sessions]).to(device),
         torch.stack([s.instr_mask for s in sessions]).to(device),
         history,
         history_mask,
         torch.stack(currents),
+        history_pose,
     )
+
+
+def _frame_poses(session: SessionState, n: int, given: list | None) -> list[Pose]:
+    """The poses of a session's n new frames: the robot's odometry, else dead reckoning
+    from the newest pose along the actions the last step issued (the first frame of an
+    episode is the origin; frames beyond the issued actions keep the last pose)."""
+    if given is not None:
+        poses = [tuple(float(v) for v in p) for p in given]
+        if len(poses) != n or any(len(p) != 3 or not np.isfinite(p).all() for p in poses):
+            raise ValueError(f"odometry: expected {n} finite (x, z, heading) poses, got {given}")
+        return poses
+    if session.current_pose is None:
+        start, poses, actions = (0.0, 0.0, 0.0), [(0.0, 0.0, 0.0)], ()
+    else:
+        start, poses, actions = session.current_pose, [], session.issued
+    poses += dead_reckon(start, actions[: n - len(poses)])
+    return poses + [poses[-1] if poses else start] * (n - len(poses))
 
 
 _MODULE_TOKENS: weakref.WeakKeyDictionary[torch.nn.Module, object] = weakref.WeakKeyDictionary()
@@ -168,21 +218,33 @@ def _encode(
 
 @torch.inference_mode()
 def observe(
-    model: MapDreamModel, sessions: list[SessionState], new_frames: list[list[np.ndarray]]
+    model: MapDreamModel,
+    sessions: list[SessionState],
+    new_frames: list[list[np.ndarray]],
+    new_poses: list[list[Pose] | None] | None = None,
+    actions: list[list[int]] | None = None,
 ) -> None:
     """Add frames to the sessions' histories without a decision (e.g. an RFT roll-in).
 
-    The next `step` then sees them exactly as if they had arrived with it.
+    The next `step` then sees them exactly as if they had arrived with it. `actions`: what
+    led to each session's frames, for dead reckoning when `new_poses` is not given.
     """
     if len(sessions) != len(new_frames):
         raise ValueError(f"{len(sessions)} sessions but {len(new_frames)} frame lists")
     if not sessions:
         return
+    new_poses = new_poses or [None] * len(sessions)
     counts, current, hist = _encode(model, new_frames)
     offset = 0
-    for s, n in zip(sessions, counts, strict=True):
+    for i, (s, n) in enumerate(zip(sessions, counts, strict=True)):
+        if actions is not None:
+            s.issued = tuple(actions[i])
+        poses = _frame_poses(s, n, new_poses[i])
         s.history = s.history + list(hist[offset : offset + n])
+        s.poses = s.poses + poses
         s.current = current[offset + n - 1]
+        s.current_pose = poses[-1]
+        s.issued = ()
         s.frames_seen += n
         offset += n
 
@@ -196,7 +258,8 @@ def step_context(model: MapDreamModel, sessions: list[SessionState]) -> StepCont
     if any(s.steps == 0 or s.current is None for s in sessions):
         raise ValueError("step_context needs sessions that have taken a step")
     currents = [s.current for s in sessions]
-    return _context(model, sessions, currents, [s.history[:-1] for s in sessions])
+    poses = ([s.poses[:-1] for s in sessions], [s.current_pose for s in sessions])
+    return _context(model, sessions, currents, [s.history[:-1] for s in sessions], poses)
 
 
 @torch.inference_mode()
@@ -209,6 +272,7 @@ def step(
     return_bev: bool = True,
     map_tokens_override: torch.Tensor | None = None,
     map_sampling: SamplingConfig | None = None,
+    new_poses: list[list[Pose] | None] | None = None,
 ) -> list[StepResult]:
     """Advance every session by one decision step, batched.
 
@@ -219,6 +283,9 @@ def step(
             (the GT-map upper bound); the map module is then skipped.
         map_sampling: how the map module chooses its tokens, when not as `sampling` (RFT
             samples maps and actions at their own temperatures).
+        new_poses: per session, the odometry (x, z, heading_rad) of each new frame, or None
+            for that session (or for all): the step then dead-reckons from the actions it
+            issued last (mapdream.model.poses).
     Raises:
         ValueError: mismatched lengths, a session with no new frame, or a malformed frame;
             nothing in any session has changed then.
@@ -229,6 +296,12 @@ def step(
         return []
     t0 = time.perf_counter()
     counts, current, hist = _encode(model, new_frames)
+    new_poses = new_poses or [None] * len(sessions)
+    if len(new_poses) != len(sessions):
+        raise ValueError(f"{len(sessions)} sessions but {len(new_poses)} pose lists")
+    frame_poses = [
+        _frame_poses(s, n, p) for s, n, p in zip(sessions, counts, new_poses, strict=True)
+    ]
     device = current.device
     t_enc = time.perf_counter()
     currents, histories, offset = [], [], 0
@@ -237,7 +310,9 @@ def step(
         histories.append(s.history + list(hist[offset : offset + n - 1]))
         currents.append(current[offset + n - 1])
         offset += n
-    ctx = _context(model, sessions, currents, histories)
+    past_poses = [s.poses + p[:-1] for s, p in zip(sessions, frame_poses, strict=True)]
+    poses = (past_poses, [p[-1] for p in frame_poses])
+    ctx = _context(model, sessions, currents, histories, poses)
     map_lp, cached = None, {}
     if map_tokens_override is not None:
         map_tokens = map_tokens_override.to(device)
@@ -291,7 +366,10 @@ def step(
     offset = 0
     for i, (s, n) in enumerate(zip(sessions, counts, strict=True)):
         s.history = [*histories[i], hist[offset + n - 1]]
+        s.poses = [*past_poses[i], frame_poses[i][-1]]
         s.current = currents[i]
+        s.current_pose = frame_poses[i][-1]
+        s.issued = results[i].actions
         s.frames_seen += n
         s.steps += 1
         offset += n

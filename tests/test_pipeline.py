@@ -186,3 +186,70 @@ def test_a_backbone_without_a_prompt_cache_reads_the_whole_prefix(tiny_model):
     assert cached.action_tokens == whole.action_tokens
     np.testing.assert_allclose(cached.action_logprobs, whole.action_logprobs, atol=1e-5)
     np.testing.assert_allclose(cached.map_logprobs, whole.map_logprobs, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def posed_model(tokenizer):
+    """The tiny model reading history poses."""
+    from mapdream.model.mapdream_model import build_model
+    from tests.tiny_models import tiny_config
+
+    return build_model(tiny_config(tokenizer.vocab_size, use_poses=True), tokenizer, 0).eval()
+
+
+def test_relative_pose_features_are_egocentric():
+    from mapdream.model.poses import AGE_SCALE, OFFSET_SCALE_M, relative_features
+
+    # facing -z (heading 0): a frame taken 2 m behind (+z) and 1 m to the right (+x)
+    f = relative_features([(1.0, 2.0, np.pi / 2)], (0.0, 0.0, 0.0), [3])[0]
+    want = [-2 / OFFSET_SCALE_M, 1 / OFFSET_SCALE_M, 1.0, 0.0, 3 / AGE_SCALE]
+    np.testing.assert_allclose(f.numpy(), want, atol=1e-6)
+    # the same layout turned by 90 deg left: forward is now -x
+    f = relative_features([(2.0, 1.0, np.pi)], (0.0, 0.0, np.pi / 2), [1])[0]
+    np.testing.assert_allclose(f[:2].numpy(), [-2 / OFFSET_SCALE_M, -1 / OFFSET_SCALE_M], atol=1e-6)
+
+
+def test_dead_reckoning_follows_the_issued_actions():
+    from mapdream.model.poses import FORWARD_M, TURN_RAD, dead_reckon
+
+    poses = dead_reckon((0.0, 0.0, 0.0), [1, 2, 1, 3, 0])
+    np.testing.assert_allclose(poses[0], (0.0, -FORWARD_M, 0.0), atol=1e-9)
+    np.testing.assert_allclose(poses[1], (0.0, -FORWARD_M, TURN_RAD), atol=1e-9)
+    x, z = -FORWARD_M * np.sin(TURN_RAD), -FORWARD_M - FORWARD_M * np.cos(TURN_RAD)
+    np.testing.assert_allclose(poses[2], (x, z, TURN_RAD), atol=1e-9)
+    np.testing.assert_allclose(poses[4], (x, z, 0.0), atol=1e-9)  # STOP does not move
+
+
+def test_odometry_reaches_the_context_and_changes_the_output(posed_model):
+    m = posed_model
+    frames = _frames(3, 20)
+    a, b = new_session(m, "walk past the sofa"), new_session(m, "walk past the sofa")
+    step(m, [a, b], [frames[:2], frames[:2]], new_poses=[[(0, 0, 0), (0, -1, 0)], None])
+    ra, rb = step(m, [a, b], [frames[2:], frames[2:]], new_poses=[[(0.5, -3, 1.0)], None])
+    ctx = step_context(m, [a, b])
+    assert ctx.history_pose.shape == (2, ctx.history.shape[1], 5)
+    assert not torch.equal(ctx.history_pose[0], ctx.history_pose[1])
+    assert a.poses == [(0.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.5, -3.0, 1.0)]
+    assert b.poses[0] == (0.0, 0.0, 0.0)  # dead reckoning: the episode starts at the origin
+    assert not np.array_equal(ra.action_logprobs, rb.action_logprobs)
+
+
+def test_without_odometry_the_step_dead_reckons_its_own_actions(posed_model):
+    m = posed_model
+    s = new_session(m, "go to the kitchen")
+    (r,) = step(m, [s], [_frames(1, 21)])
+    step(m, [s], [_frames(len(r.actions) or 1, 22)])
+    from mapdream.model.poses import dead_reckon
+
+    want = [(0.0, 0.0, 0.0), *dead_reckon((0.0, 0.0, 0.0), r.actions)]
+    np.testing.assert_allclose(np.array(s.poses[: len(want)]), np.array(want), atol=1e-9)
+
+
+def test_bad_odometry_is_refused_and_changes_no_session(posed_model):
+    s = new_session(posed_model, "go to the kitchen")
+    step(posed_model, [s], [_frames(1, 23)])
+    before = copy.deepcopy(s)
+    for bad in ([(0, 0, 0)] * 2, [(0, float("nan"), 0)], [(0, 0)]):
+        with pytest.raises(ValueError, match="odometry"):
+            step(posed_model, [s], [_frames(1, 24)], new_poses=[bad])
+    assert s.poses == before.poses and s.steps == before.steps

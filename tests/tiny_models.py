@@ -25,7 +25,9 @@ def tiny_config(vocab_size: int, **overrides) -> ModelConfig:
     """A model small enough to build and train in milliseconds."""
     tc = TransformerConfig(d_model=32, n_layers=2, n_heads=2, max_len=160)
     cfg = ModelConfig(
-        frame=FrameEncoderConfig(frame_size_px=32, channels=(8, 8, 16, 16), current_grid=2),
+        frame=FrameEncoderConfig(
+            frame_size_px=32, channels=(8, 8, 16, 16), current_grid=2, history_grid=1
+        ),
         bev=BEVTokenizerConfig(
             bev_size_px=96, codebook_size=64, code_dim=8, channels=(8, 8, 16, 16)
         ),

@@ -144,14 +144,18 @@ class ModelAgent:
         self.generator = torch.Generator().manual_seed(self.seed * 1_000_003 + episode.episode_id)
         self.valid, self.latency_ms, self.maps = [], [], []
 
-    def inputs(self, observations: list[Observations]) -> tuple[list, torch.Tensor | None, object]:
-        """The step's inputs for this episode: frames, GT-map tokens (or None), the GT BEV."""
+    def inputs(
+        self, observations: list[Observations]
+    ) -> tuple[list, torch.Tensor | None, object, list]:
+        """The step's inputs for this episode: frames, GT-map tokens (or None), the GT BEV,
+        and the frames' poses (the simulator's odometry, as a robot sends its own)."""
         override, gt = None, None
         if self.gt_maps or self.keep_maps:
             gt = self.sim.ground_truth_bev()
         if self.gt_maps:
             override = self.model.bev_tokenizer.encode(torch.from_numpy(gt)[None])
-        return [o.rgb for o in observations], override, gt
+        poses = [(o.pose.x, o.pose.z, o.pose.heading_rad) for o in observations]
+        return [o.rgb for o in observations], override, gt, poses
 
     def take(self, result, observations: list[Observations], gt) -> list[int]:
         """Record a step's result for this episode; its parsed actions."""
@@ -165,10 +169,11 @@ class ModelAgent:
         """One step of the model on the frames since the last step; its parsed actions."""
         from mapdream.pipeline import step
 
-        frames, override, gt = self.inputs(observations)
+        frames, override, gt, poses = self.inputs(observations)
         (result,) = step(  # sampling, generator, return_bev, map_tokens_override
-            self.model, [self.session], [frames], GREEDY, self.generator, self.keep_maps, override
-        )
+            self.model, [self.session], [frames], GREEDY, self.generator, self.keep_maps, override,
+            new_poses=[poses],
+        )  # fmt: skip
         return self.take(result, observations, gt)
 
 
@@ -184,7 +189,8 @@ def act_batch(agents: list[ModelAgent], observations: list[list[Observations]]) 
     override = torch.cat([i[1] for i in inputs]) if agents[0].gt_maps else None
     keep = any(a.keep_maps for a in agents)
     sessions = [a.session for a in agents]
-    results = step(agents[0].model, sessions, [i[0] for i in inputs], GREEDY, None, keep, override)
+    frames, poses = [i[0] for i in inputs], [i[3] for i in inputs]
+    results = step(agents[0].model, sessions, frames, GREEDY, None, keep, override, new_poses=poses)
     return [
         a.take(r, o, i[2]) for a, r, o, i in zip(agents, results, observations, inputs, strict=True)
     ]

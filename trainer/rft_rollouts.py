@@ -167,22 +167,27 @@ def _roll_in(
     sim, obs, gt: EpisodeGT, labeler: ExpertLabeler, cfg, rng, trajectory: Trajectory | None
 ) -> list:
     """The start state: the noisy expert driven from the start for a random part of the
-    path, or a random prefix of `trajectory` replayed; the frames it saw."""
-    frames = [obs.rgb]
+    path, or a random prefix of `trajectory` replayed; the observations it made."""
+    seen = [obs]
     if trajectory is not None:
         for action in trajectory.actions[: trajectory.start_index(cfg.goal_start_frac, rng)]:
-            frames.append(sim.step(action).rgb)
-        return frames
+            seen.append(sim.step(action))
+        return seen
     policy = NoisyExpert(labeler.action, rng, cfg.roll_in_beta, cfg.roll_in_detour)
     for _ in range(roll_in_length(len(gt.actions), cfg.goal_start_frac, rng)):
         action = policy(sim.pose, obs)
         if action == STOP:
             break
         obs = sim.step(action)
-        frames.append(obs.rgb)
+        seen.append(obs)
         if sim.episode_over:
             break
-    return frames
+    return seen
+
+
+def _odometry(observations: list) -> list[tuple[float, float, float]]:
+    """The simulator's poses of observations, as a robot's odometry."""
+    return [(o.pose.x, o.pose.z, o.pose.heading_rad) for o in observations]
 
 
 def sample_group(
@@ -205,14 +210,14 @@ def sample_group(
     stop = ExpertConfig(stop_radius_m=cfg.stop_radius_m)
     expert = ShortestPathExpert.toward(sim.grid, gx, gz, stop, motion=sim.motion)
     labeler = ExpertLabeler(expert, sim.grid, sim.motion)
-    frames = _roll_in(sim, obs, gt, labeler, cfg, rng, trajectory)
+    seen = _roll_in(sim, obs, gt, labeler, cfg, rng, trajectory)
     g_size, n_act = cfg.group_size, model.config.chunk_actions
     session = new_session(model, episode.instruction_text)
-    if len(frames) > 1:
-        observe(model, [session], [frames[:-1]])
+    if len(seen) > 1:
+        observe(model, [session], [[o.rgb for o in seen[:-1]]], [_odometry(seen[:-1])])
     sessions = [session.fork() for _ in range(g_size)]
     snaps = [sim.snapshot()] * g_size
-    pending = [[frames[-1]] for _ in range(g_size)]
+    pending = [[seen[-1]] for _ in range(g_size)]
     alive = [not sim.episode_over] * g_size
     policy_sampling = SamplingConfig(greedy=False, temperature=cfg.policy_temperature)
     map_sampling = SamplingConfig(greedy=False, temperature=cfg.map_temperature)
@@ -225,8 +230,9 @@ def sample_group(
             break
         live = [sessions[g] for g in idx]
         results = step(
-            model, live, [pending[g] for g in idx], policy_sampling, generator,
+            model, live, [[o.rgb for o in pending[g]] for g in idx], policy_sampling, generator,
             return_bev=False, map_sampling=map_sampling,
+            new_poses=[_odometry(pending[g]) for g in idx],
         )  # fmt: skip
         ctx = step_context(model, live)
         guided = rng.random() < cfg.expert_in_group
@@ -244,7 +250,7 @@ def sample_group(
             distance_before_m = sim.distance_to_goal()
             pending[g] = []
             for action in list(result.actions) or [STOP]:
-                pending[g].append(sim.step(action).rgb)
+                pending[g].append(sim.step(action))
                 if sim.episode_over:
                     break
             progress = (distance_before_m - sim.distance_to_goal()) / most_progress_m

@@ -1,25 +1,33 @@
 """`mapdream-trainer spt`: Stage 1, supervised pre-training (paper, "Supervised Pre-training").
 
-Three stages, each a plain loop (AdamW, warm-up + cosine LR, grad clipping), run in order:
+Four stages, each a plain loop (AdamW, warm-up + cosine LR, grad clipping), run in order:
 1. tokenizer: the BEV VQ tokenizer on the samples' GT BEV maps (`BEVTokenizer.loss`);
-2. map: frame encoder + map module, L_Map = cross-entropy over the frozen tokenizer's codes of
-   the GT BEV map, conditioned on (I, O_t, o_t) laid out as the served step does
-   (`pipeline.pack_history`);
-3. policy: the map of every training sample is generated once (greedy) by the trained map
+2. frame: the frame encoder's CNN trunk on dense targets the simulator gives for free (the
+   current view's local BEV, object and room classes: `mapdream.model.frame_pretrain`), the
+   counterpart of the paper's pretrained vision towers; the trunk is then frozen and every
+   collected frame's features are cached once (`TrunkFeatures`);
+3. map: the frame encoder's token heads + map module, L_Map = cross-entropy over the frozen
+   tokenizer's codes of the GT BEV map, conditioned on (I, O_t, o_t) and the history
+   frames' poses laid out as the served step does (`pipeline.pack_history`, `pack_poses`);
+   with scheduled sampling (some input tokens are the module's own predictions: the
+   remedy for exposure bias) and a pixel-space loss through the frozen BEV decoder (the
+   expected code under the predicted distribution, so near-identical codes are near-right);
+4. policy: the map of every training sample is generated once (greedy) by the trained map
    module and cached; the policy learns L_Action = cross-entropy over the expert's 3 actions +
    <END> given those imperfect maps ("the generated BEV maps are then used to condition the VLN
    policy"), frame encoder and map module frozen, on oracle and DAgger samples as collected.
    Variants: --no-map (ModelConfig.use_map=False) and --gt-maps (GT-map tokens: upper bound).
-Under torchrun each rank streams its share of shards (DDP, gloo on CPU); rank 0 logs and saves.
+Every batch is drawn uniformly from all samples of all houses (`SampleTable`).
+Under torchrun each rank draws its own batches (DDP, gloo on CPU); rank 0 logs and saves.
 Training state is saved every --checkpoint-every steps and at each stage's end; --resume
-continues from it (step, data position, RNG). The result is a verified checkpoint directory.
+continues from it (step and RNG; batches come from per-step seeds). The result is a verified
+checkpoint directory.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -28,16 +36,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
-from safetensors import safe_open
+import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from mapdream.data.samples import SampleShards, StepSampleDataset
 from mapdream.model.config import (
     BEVTokenizerConfig,
     FrameEncoderConfig,
@@ -48,11 +53,11 @@ from mapdream.model.context import StepContext
 from mapdream.model.frame_encoder import resize_frames
 from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.model.text_tokenizer import TextTokenizer, train_default_tokenizer
-from mapdream.pipeline import pack_history
 from mapdream_trainer import train_utils as tu
+from mapdream_trainer.sample_table import SampleTable, TrunkFeatures
 
 _f = tu.flag  # a config field with its --help text
-STAGES = ("tokenizer", "map", "policy")
+STAGES = ("tokenizer", "frame", "map", "policy")
 VARIANTS = ("map", "no-map", "gt-maps")
 
 
@@ -69,22 +74,31 @@ class SPTConfig:
     batch_size: int = _f(32, "samples per optimizer step per rank")
     map_cache_batch_size: int = _f(256, "samples per forward pass when caching generated maps")
     tokenizer_epochs: float = _f(1.0, "passes over the samples in the tokenizer stage")
+    frame_epochs: float = _f(1.0, "passes in the frame stage")
     map_epochs: float = _f(1.0, "passes in the map stage (the paper: one epoch)")
     policy_epochs: float = _f(2.0, "passes in the policy stage")
     tokenizer_steps: int = _f(1500, "optimizer steps of the tokenizer stage (0: from epochs)")
+    frame_steps: int = _f(1500, "optimizer steps of the frame stage (0: from epochs)")
     map_steps: int = _f(2000, "optimizer steps of the map stage (0: from epochs)")
     policy_steps: int = _f(3000, "optimizer steps of the policy stage (0: from epochs)")
     tokenizer_lr: float = _f(1e-3, "peak LR of the tokenizer stage")
+    frame_lr: float = _f(1e-3, "peak LR of the frame stage")
     map_lr: float = _f(3e-4, "peak LR of the map stage (paper 1e-4 for pretrained Janus-Pro)")
     policy_lr: float = _f(3e-4, "peak LR of the policy stage (paper 1e-5 for pretrained NVILA)")
+    scheduled_sampling: float = _f(
+        0.25, "share of the map module's input tokens replaced by its own greedy predictions"
+        " (a no-grad pass first): the remedy for exposure bias; 0: plain teacher forcing",
+    )  # fmt: skip
+    pixel_loss_weight: float = _f(
+        0.5, "weight of the map stage's pixel-space loss through the frozen BEV decoder"
+    )
+    no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
     warmup_steps: int = _f(100, "linear LR warm-up steps (at most a fifth of a stage)")
     min_lr_frac: float = _f(0.1, "the cosine decays to this fraction of the peak LR")
     weight_decay: float = _f(0.01, "AdamW weight decay")
     grad_clip: float = _f(1.0, "clip the global gradient norm to this")
     checkpoint_every: int = _f(500, "save the training state every N steps (and at stage end)")
     log_every: int = _f(10, "write a metrics record every N steps")
-    num_workers: int = _f(1, "DataLoader workers per rank (PNG decoding)")
-    shuffle_buffer: int = _f(2048, "samples in the streaming shuffle buffer")
     text_tokenizer: str = _f("default", "default (train split text), samples, or a directory")
     text_vocab_size: int = _f(2048, "BPE vocabulary size when the tokenizer is trained here")
     map_channels: str = _f(
@@ -96,16 +110,17 @@ class SPTConfig:
     stop_after_steps: int = _f(0, "save and stop after N steps in this run (0: run to the end)")
     resume: bool = _f(False, "continue from --out/state (else --out must hold no state)")
     init_from: str = _f(
-        "", "a run directory whose tokenizer and map stages are done: train only the policy"
-        " from its state (how the no-map and GT-map variants share one frame encoder and map"
-        " module)",
+        "", "a run directory whose tokenizer, frame and map stages are done: train only the"
+        " policy from its state (how the no-map and GT-map variants share one frame encoder"
+        " and map module)",
     )  # fmt: skip
 
 
 SMOKE = dict(
-    batch_size=8, tokenizer_steps=40, map_steps=40, policy_steps=40, warmup_steps=5,
-    checkpoint_every=20, log_every=1, num_workers=0, shuffle_buffer=256, text_tokenizer="samples",
-    text_vocab_size=400, tiny_model=True, tokenizer_lr=3e-3, map_lr=2e-3, policy_lr=2e-3, threads=1,
+    batch_size=8, tokenizer_steps=40, frame_steps=40, map_steps=40, policy_steps=40,
+    warmup_steps=5, checkpoint_every=20, log_every=1, text_tokenizer="samples",
+    text_vocab_size=400, tiny_model=True, tokenizer_lr=3e-3, frame_lr=3e-3, map_lr=2e-3,
+    policy_lr=2e-3, threads=1,
 )  # fmt: skip
 
 
@@ -118,151 +133,59 @@ def model_config(cfg: SPTConfig, frame_px: int, bev_px: int) -> ModelConfig:
             codebook_size=64, code_dim=8, channels=(8, 8, 16, 16), vq_warmup_steps=4,
             restart_after=20,
         )  # fmt: skip
-        frame = FrameEncoderConfig(channels=(8, 8, 16, 16), current_grid=2)
+        frame = FrameEncoderConfig(channels=(8, 8, 16, 16), current_grid=2, history_grid=2)
         mc = ModelConfig(frame, bev, tc, tc, history_frames=4, instruction_max_tokens=24)
     frame = dataclasses.replace(mc.frame, frame_size_px=frame_px)
     bev = dataclasses.replace(mc.bev, bev_size_px=bev_px)
     channels = tuple(c.strip() for c in cfg.map_channels.split(",") if c.strip())
     use_map = cfg.variant != "no-map"
-    return dataclasses.replace(mc, frame=frame, bev=bev, use_map=use_map, bev_channels=channels)
+    return dataclasses.replace(
+        mc, frame=frame, bev=bev, use_map=use_map, bev_channels=channels,
+        use_poses=not cfg.no_poses,
+    )  # fmt: skip
 
 
-def _context(
-    model: MapDreamModel, batch: dict, current: torch.Tensor, past: list, device: torch.device
-) -> StepContext:
-    """StepContext from current-frame tokens (B, Gc^2, C) and each sample's history tokens."""
-    cfg = model.config
-    history, history_mask = pack_history(
-        past, cfg.history_frames, cfg.frame.history_grid**2, current.shape[-1], device
-    )
-    ids, mask = model.tokenizer.encode_batch(batch["instruction"], cfg.instruction_max_tokens)
-    return StepContext(ids.to(device), mask.to(device), history, history_mask, current)
-
-
-def step_context(
-    model: MapDreamModel, batch: dict, device: torch.device, history_grad: bool = True
-) -> StepContext:
-    """The StepContext of a batch of samples, laid out exactly as `pipeline.step` builds it.
-
-    history_grad=False runs the CNN trunk of the history frames without autograd (their
-    token head still learns): 8 of a sample's 9 frames are history, so this cuts the map
-    stage's time 1.6x, and the trunk still learns through the current frame.
-    """
-    cfg, enc = model.config, model.frame_encoder
-    frames, hist, hmask = batch["frame"], batch["history"], batch["history_mask"]
-    b = frames.shape[0]
-    flat = torch.cat([frames, hist[hmask]])  # current frames, then every valid history frame
-    if flat.shape[1] != cfg.frame.frame_size_px:
-        flat = torch.from_numpy(resize_frames(flat.numpy(), cfg.frame.frame_size_px))
-    flat = flat.to(device)
-    if history_grad or flat.shape[0] == b:
-        current, past = enc(flat)  # (F, Gc^2, C), (F, Gh^2, C)
-        current, past = current[:b], past[b:]
-    else:
-        current = enc(flat[:b])[0]
-        with torch.no_grad():
-            feat = enc.trunk(flat[b:])
-        past = enc.history(feat)
-    rows = past.split(hmask.sum(1).tolist())  # per sample: its previous frames, in order
-    return _context(model, batch, current, [list(r) for r in rows], device)
-
-
-class FrameFeatures:
-    """Tokens of every collected frame under the frozen frame encoder, looked up by sample.
-
-    Why: after the map stage the frame encoder no longer changes, and a frame appears in up
-    to 9 samples (as o_t and in O_t of later steps); encoding each once makes the map cache
-    and the policy stage run at the transformers' speed.
-    """
-
-    FILE = "frame_features.safetensors"
-
-    def __init__(self, rows: torch.Tensor, current: torch.Tensor, history: torch.Tensor) -> None:
-        self.rows, self.current, self.history = rows, current, history
-
-    @classmethod
-    def load_or_compute(cls, model: MapDreamModel, cfg: SPTConfig, d: tu.Dist) -> FrameFeatures:
-        """From --out (or --init-from) when made by this frame encoder on these samples."""
-        key = _features_key(model, cfg)
-        for where in filter(None, (cfg.out, cfg.init_from)):
-            path = Path(where) / cls.FILE
-            if path.is_file():
-                with safe_open(str(path), "pt") as f:
-                    if (f.metadata() or {}).get("key") == key:
-                        return cls(*(f.get_tensor(k) for k in ("rows", "current", "history")))
-        features = cls.compute(model, cfg, d)
-        if d.is_main:
-            tmp = Path(cfg.out) / f".{cls.FILE}.tmp"
-            tensors = {"rows": features.rows, "current": features.current}
-            save_file({**tensors, "history": features.history}, tmp, metadata={"key": key})
-            os.replace(tmp, Path(cfg.out) / cls.FILE)
-        return features
-
-    @classmethod
-    def compute(cls, model: MapDreamModel, cfg: SPTConfig, d: tu.Dist) -> FrameFeatures:
-        """Encode every frame of --data once (inference mode, batches of 256)."""
-        index = SampleShards(cfg.data, model.config.history_frames)
-        size, enc = model.config.frame.frame_size_px, model.frame_encoder.eval()
-        current, history = [], []
-        bar = tqdm(total=len(index), desc="frame features", disable=not d.is_main, file=sys.stderr)
-        with torch.inference_mode():
-            for k in range(len(index.shards)):
-                shard = index.shard(k)
-                frames = np.concatenate([shard.frames(r) for r in range(len(shard.rollouts))])
-                for chunk in np.array_split(frames, max(1, len(frames) // 256)):
-                    c, h = enc(torch.from_numpy(resize_frames(chunk, size)).to(d.device))
-                    current.append(c.cpu())
-                    history.append(h.cpu())
-                bar.update(len(frames))
-        bar.close()
-        rows = torch.from_numpy(index.rollout_rows())
-        return cls(rows, torch.cat(current), torch.cat(history))
-
-    def sample_rows(self, batch: dict) -> torch.Tensor:
-        """Feature row of each sample's current frame."""
-        return self.rows[batch["rollout"]] + batch["t"]
-
-    def context(self, model: MapDreamModel, batch: dict, device: torch.device) -> StepContext:
-        """The same StepContext as `step_context`, from cached tokens (no frames needed)."""
-        first = self.rows[batch["rollout"]]
-        index, mask = batch["history_index"], batch["history_mask"]
-        past = [
-            list(self.history[first[i] + index[i][mask[i]]].to(device)) for i in range(len(first))
-        ]
-        current = self.current[first + batch["t"]].to(device)
-        return _context(model, batch, current, past, device)
-
-
-def _features_key(model: MapDreamModel, cfg: SPTConfig) -> str:
-    """Digest of the frame encoder's weights and the samples' manifest."""
-    h = hashlib.sha256(SampleShards(cfg.data, 1).fingerprint().encode())
-    for name, t in sorted(model.frame_encoder.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
-def tokenizer_loss(model: MapDreamModel, batch: dict, device: torch.device) -> torch.Tensor:
-    """BEV tokenizer loss on the GT maps (left-right flipped at random: still a valid map)."""
-    bev = batch["bev"].to(device)
+def tokenizer_loss(model: MapDreamModel, bev: torch.Tensor) -> torch.Tensor:
+    """BEV tokenizer loss on GT maps (left-right flipped at random: still a valid map)."""
     flip = torch.rand(bev.shape[0]) < 0.5
-    bev = torch.where(flip.to(device)[:, None, None, None], bev.flip(2), bev)
+    bev = torch.where(flip.to(bev.device)[:, None, None, None], bev.flip(2), bev)
     return model.bev_tokenizer.loss(bev)[0]
 
 
-def map_loss(model: MapDreamModel, batch: dict, device: torch.device) -> torch.Tensor:
-    """L_Map: cross-entropy over the (frozen) tokenizer's codes of the GT BEV map."""
-    targets = model.bev_tokenizer.encode(batch["bev"].to(device))  # (B, n)
-    ctx = step_context(model, batch, device, history_grad=False)
-    return model.map_module.loss(ctx, targets)
+def map_loss(
+    model: MapDreamModel,
+    ctx: StepContext,
+    targets: torch.Tensor,
+    bev: torch.Tensor,
+    cfg: SPTConfig,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_Map (cross-entropy over the GT codes) with scheduled sampling, plus the pixel loss."""
+    mm, tok = model.map_module, model.bev_tokenizer
+    inputs = targets
+    if cfg.scheduled_sampling > 0:
+        with torch.no_grad():
+            own = mm.logits(ctx, targets).argmax(-1)
+        swap = torch.rand(targets.shape, generator=generator) < cfg.scheduled_sampling
+        inputs = torch.where(swap.to(targets.device), own, targets)
+    logits = mm.logits(ctx, inputs)  # (B, n, K)
+    ce = F.cross_entropy(logits.flatten(0, 1), targets.flatten())
+    parts = {"map_ce": ce.item()}
+    total = ce
+    if cfg.pixel_loss_weight > 0:
+        expected = F.normalize(logits.softmax(-1) @ tok.quantizer.codebook, dim=-1)
+        pixel, _ = tok.planes_loss(tok.decode_planes(expected), bev)
+        total = total + cfg.pixel_loss_weight * pixel
+        parts["map_pixel"] = pixel.item()
+    return total, parts
 
 
 def policy_loss(
-    model: MapDreamModel, ctx: StepContext, batch: dict, map_tokens: torch.Tensor | None
+    model: MapDreamModel, ctx: StepContext, labels: torch.Tensor, map_tokens: torch.Tensor | None
 ) -> torch.Tensor:
     """L_Action: cross-entropy over the expert's N actions + <END>; frame encoder frozen."""
     codes = None if map_tokens is None else model.bev_tokenizer.embed_codes(map_tokens)
-    chunk = torch.tensor([model.actions.encode(a) for a in batch["labels"].tolist()])
+    chunk = torch.tensor([model.actions.encode(a) for a in labels.tolist()])
     return model.policy.loss(ctx, codes, chunk.to(ctx.current.device))
 
 
@@ -273,50 +196,79 @@ class StageLoss(nn.Module):
         self,
         model: MapDreamModel,
         stage: str,
-        variant: str,
-        features: FrameFeatures | None = None,
+        cfg: SPTConfig,
+        table: SampleTable,
+        features: TrunkFeatures | None = None,
         maps: torch.Tensor | None = None,
+        gt_tokens: torch.Tensor | None = None,
+        heads: nn.Module | None = None,
     ) -> None:
         super().__init__()
-        self.model, self.stage, self.variant = model, stage, variant
-        self.features, self.maps = features, maps
+        self.model, self.stage, self.cfg, self.table = model, stage, cfg, table
+        self.features, self.maps, self.gt_tokens, self.heads = features, maps, gt_tokens, heads
+        self.parts: dict[str, float] = {}
 
-    def forward(self, batch: dict) -> torch.Tensor:
-        """The stage's loss on one batch."""
-        device = next(self.model.parameters()).device
+    def forward(self, idx: torch.Tensor) -> torch.Tensor:
+        """The stage's loss on the samples `idx`."""
+        model, table = self.model, self.table
+        device = next(model.parameters()).device
         if self.stage == "tokenizer":
-            return tokenizer_loss(self.model, batch, device)
+            return tokenizer_loss(model, table.bev()[idx].to(device))
+        if self.stage == "frame":
+            size = model.config.frame.frame_size_px
+            frames = torch.from_numpy(resize_frames(table.frames(idx), size)).to(device)
+            views = torch.from_numpy(table.views(idx)).to(device)
+            from mapdream.model import frame_pretrain
+
+            loss, self.parts = frame_pretrain.pretrain_loss(
+                model.frame_encoder, self.heads, frames, views
+            )
+            return loss
         if self.stage == "map":
-            return map_loss(self.model, batch, device)
+            ctx = self.features.context(model, table, idx, device)
+            targets = self.gt_tokens[idx].to(device)
+            g = torch.Generator().manual_seed(int(idx.sum()))
+            loss, self.parts = map_loss(
+                model, ctx, targets, table.bev()[idx].to(device), self.cfg, g
+            )
+            return loss
         tokens = None
         with torch.no_grad():
-            ctx = self.features.context(self.model, batch, device)
-            if self.variant == "gt-maps":
-                tokens = self.model.bev_tokenizer.encode(batch["bev"].to(device))
-            elif self.variant == "map":
-                tokens = self.maps[self.features.sample_rows(batch)].to(device)
-        return policy_loss(self.model, ctx, batch, tokens)
+            ctx = self.features.context(model, table, idx, device)
+            if self.cfg.variant == "gt-maps":
+                tokens = self.gt_tokens[idx].to(device)
+            elif self.cfg.variant == "map":
+                tokens = self.maps[idx].to(device)
+        return policy_loss(model, ctx, table.labels[idx], tokens)
 
 
-def batches(dataset: StepSampleDataset, cfg: SPTConfig, epoch: int, skip: int):
-    """Endless (epoch, batches done in it, batch), from a position (skipping done batches)."""
-    while True:
-        dataset.set_epoch(epoch)
-        loader = DataLoader(
-            dataset, cfg.batch_size, num_workers=cfg.num_workers, generator=torch.Generator()
-        )
-        n = 0
-        for n, batch in enumerate(loader, start=1):
-            if n > skip:
-                yield epoch, n, batch
-        if n == 0:
-            raise RuntimeError(f"rank {dataset.rank}: no samples in epoch {epoch}")
-        epoch, skip = epoch + 1, 0
+@torch.no_grad()
+def gt_tokens(model: MapDreamModel, table: SampleTable, out: Path, d: tu.Dist) -> torch.Tensor:
+    """Every sample's GT-map codes under the frozen tokenizer, (N, n), cached in --out."""
+    path = out / "gt_tokens.safetensors"
+    if path.is_file():
+        return load_file(path)["tokens"]
+    bev, parts = table.bev(), []
+    for start in range(0, len(bev), 512):
+        parts.append(model.bev_tokenizer.encode(bev[start : start + 512].to(d.device)).cpu())
+    tokens = torch.cat(parts)
+    if d.is_main:
+        tmp = out / ".gt_tokens.safetensors.tmp"
+        save_file({"tokens": tokens}, tmp)
+        os.replace(tmp, path)
+    tu.barrier()
+    return tokens
 
 
 @torch.no_grad()
 def generated_maps(
-    model: MapDreamModel, cfg: SPTConfig, d: tu.Dist, metrics, features: FrameFeatures
+    model: MapDreamModel,
+    cfg: SPTConfig,
+    d: tu.Dist,
+    metrics,
+    table: SampleTable,
+    features: TrunkFeatures,
+    targets: torch.Tensor,
 ) -> torch.Tensor:
     """Every sample's map, generated once (greedy) and cached on disk: (samples, n) codes."""
     cache = Path(cfg.out) / "map_cache"
@@ -324,24 +276,19 @@ def generated_maps(
     counts, t0 = torch.zeros(3, dtype=torch.float64), time.perf_counter()
     if not mine.is_file():
         model.eval()
-        ds = StepSampleDataset(
-            cfg.data, model.config.history_frames, shuffle=False, rank=d.rank,
-            world_size=d.world, frames=False,
-        )  # fmt: skip
-        rows, tokens = [], []
-        loader = DataLoader(ds, cfg.map_cache_batch_size, num_workers=cfg.num_workers)
-        bar = tqdm(total=len(ds), desc="map cache", disable=not d.is_main, file=sys.stderr)
-        for batch in loader:
-            out = model.map_module.generate(features.context(model, batch, d.device)).tokens
-            counts[0] += (out == model.bev_tokenizer.encode(batch["bev"].to(d.device))).sum().item()
+        rows = torch.arange(d.rank, len(table), d.world)
+        tokens = []
+        bar = tqdm(total=len(rows), desc="map cache", disable=not d.is_main, file=sys.stderr)
+        for idx in rows.split(cfg.map_cache_batch_size):
+            out = model.map_module.generate(features.context(model, table, idx, d.device)).tokens
+            counts[0] += (out.cpu() == targets[idx]).sum().item()
             counts[1:] += torch.tensor([out.numel(), out.shape[0]])
-            rows.append(features.sample_rows(batch))
             tokens.append(out.cpu())
-            bar.update(out.shape[0])
+            bar.update(len(idx))
         bar.close()
         cache.mkdir(parents=True, exist_ok=True)
         tmp = cache / f".{mine.name}.tmp"
-        save_file({"rows": torch.cat(rows), "tokens": torch.cat(tokens)}, tmp)
+        save_file({"rows": rows, "tokens": torch.cat(tokens)}, tmp)
         os.replace(tmp, mine)
     stats = tu.all_reduce_sum(counts.to(d.device)).cpu()
     if stats[2]:
@@ -350,11 +297,28 @@ def generated_maps(
             "token_accuracy_vs_gt": float(stats[0] / stats[1]),
         })  # fmt: skip
     tu.barrier()
-    maps = torch.full((len(features.current), model.config.bev.n_tokens), -1, dtype=torch.long)
+    maps = torch.full((len(table), model.config.bev.n_tokens), -1, dtype=torch.long)
     for path in sorted(cache.glob(f"rank*of{d.world}.safetensors")):
         t = load_file(path)
         maps[t["rows"]] = t["tokens"]
     return maps
+
+
+TRAINABLE = {
+    "tokenizer": ["bev_tokenizer"],
+    "frame": ["frame_encoder.stages"],  # the trunk (and the target heads)
+    "map": ["frame_encoder.current", "frame_encoder.history", "map_module"],
+    "policy": ["policy"],
+}
+
+
+@dataclass
+class Data:
+    """What the stages read: the sample table, then what frozen parts make of it."""
+
+    table: SampleTable
+    features: TrunkFeatures | None = None
+    gt_tokens: torch.Tensor | None = None
 
 
 def run_stage(
@@ -366,81 +330,96 @@ def run_stage(
     state: tuple[dict, dict] | None,
     done: list[str],
     budget: int,
+    data: Data,
 ) -> tuple[bool, int]:
     """Train one stage to its end or for `budget` steps: (stage ended, steps done)."""
     i = STAGES.index(stage)
-    trainable = {"tokenizer": ["bev_tokenizer"], "map": ["frame_encoder", "map_module"]}
-    names = trainable.get(stage, ["policy"])
     model.requires_grad_(False).eval()
-    for name in names:
-        getattr(model, name).requires_grad_(True).train()
-    params = [p for p in model.parameters() if p.requires_grad]
-    features = maps = None
-    if stage == "policy":
-        features = FrameFeatures.load_or_compute(model, cfg, d)
-        if cfg.variant == "map":
-            maps = generated_maps(model, cfg, d, metrics, features)
-    for name in names:
-        getattr(model, name).train()
-    ds = StepSampleDataset(
-        cfg.data, model.config.history_frames, True, cfg.shuffle_buffer, cfg.seed, d.rank,
-        d.world, frames=stage == "map",
-    )  # fmt: skip
-    if not len(ds):
-        raise ValueError(f"{cfg.data}: rank {d.rank} of {d.world} gets no shard; use fewer ranks")
+    modules = [model.get_submodule(name) for name in TRAINABLE[stage]]
+    heads = None
+    if stage == "frame":
+        from mapdream.model import frame_pretrain
+
+        heads = frame_pretrain.FrameTargetHeads(model.config.frame.channels[-1]).to(d.device)
+        if state is not None and state[1]["stage"] == stage and "frame_heads" in state[0]:
+            heads.load_state_dict(state[0]["frame_heads"])
+        modules.append(heads)
+    for m in modules:
+        m.requires_grad_(True).train()
+    params = [p for m in modules for p in m.parameters()]
+    maps = None
+    if stage in ("map", "policy"):
+        if data.features is None:
+            dirs = [cfg.out, cfg.init_from]
+            data.features = TrunkFeatures.load_or_compute(
+                model.frame_encoder, data.table, dirs, d.device
+            )
+        if data.gt_tokens is None:
+            data.gt_tokens = gt_tokens(model, data.table, Path(cfg.out), d)
+    if stage == "policy" and cfg.variant == "map":
+        maps = generated_maps(model, cfg, d, metrics, data.table, data.features, data.gt_tokens)
+        for m in modules:
+            m.train()
+    n = len(data.table)
     total = getattr(cfg, f"{stage}_steps") or math.ceil(
-        getattr(cfg, f"{stage}_epochs") * len(ds.index) / (cfg.batch_size * d.world)
+        getattr(cfg, f"{stage}_epochs") * n / (cfg.batch_size * d.world)
     )
     base_lr, warmup = getattr(cfg, f"{stage}_lr"), min(cfg.warmup_steps, max(1, total // 5))
     opt = torch.optim.AdamW(params, lr=base_lr, weight_decay=cfg.weight_decay)
-    loss_fn: nn.Module = StageLoss(model, stage, cfg.variant, features, maps)
+    stage_loss = StageLoss(
+        model, stage, cfg, data.table, data.features, maps, data.gt_tokens, heads
+    )
+    loss_fn: nn.Module = stage_loss
     if d.world > 1:
-        # unused: history-token head when a batch has no O_t; map inputs of the no-map policy
+        # unused: the history-token head when a batch has no O_t; map inputs of no-map
         unused = stage == "map" or cfg.variant == "no-map"
         loss_fn = DistributedDataParallel(
             loss_fn, find_unused_parameters=unused, forward_sync_buffers=stage == "tokenizer"
         )
-    step, epoch, pos = 0, 0, 0
+    step = 0
     torch.manual_seed(cfg.seed * 1000 + i * 100 + d.rank)
     if state is not None and state[1]["stage"] == stage:
         files, scalars = state
         tu.load_optimizer_tensors(opt, files["optimizer.safetensors"], scalars["optimizer"])
         step = scalars["step"]
-        epoch, pos = scalars["positions"][d.rank]
         torch.set_rng_state(files["rng.safetensors"]["torch"][d.rank])
     metrics.truncate_after(stage, step)
-    data = batches(ds, cfg, epoch, pos)
     bar = tqdm(total=total, initial=step, desc=stage, disable=not d.is_main, file=sys.stderr)
     done_here, acc, t0 = 0, torch.zeros(3, dtype=torch.float64), time.perf_counter()
+    parts: dict[str, float] = {}
     while step < total and done_here < budget:
-        epoch, pos, batch = next(data)
+        idx = data.table.draw(cfg.batch_size, cfg.seed, i, step, d.rank)
         lr = tu.cosine_lr(step, total, base_lr, warmup, cfg.min_lr_frac)
         for g in opt.param_groups:
             g["lr"] = lr
-        loss = loss_fn(batch)
+        loss = loss_fn(idx)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
         step, done_here = step + 1, done_here + 1
-        n = len(batch["instruction"])
-        dagger = sum(k == "dagger" for k in batch["kind"])
-        acc += torch.tensor([loss.item() * n, n, dagger], dtype=torch.float64)
+        dagger = sum(data.table.kinds[int(data.table.rollout[j])] == "dagger" for j in idx)
+        acc += torch.tensor([loss.item() * len(idx), len(idx), dagger], dtype=torch.float64)
+        for k, v in stage_loss.parts.items():
+            parts[k] = parts.get(k, 0.0) + v
         if step % cfg.log_every == 0 or step == total:
             s = tu.all_reduce_sum(acc.to(d.device)).cpu()
             sps = float(s[1]) / (time.perf_counter() - t0)
             rec = {"stage": stage, "step": step, "loss": float(s[0] / s[1]), "lr": lr}
-            rec |= {"samples_per_s": sps, "epoch": epoch, "dagger_frac": float(s[2] / s[1])}
+            rec |= {"samples_per_s": sps, "dagger_frac": float(s[2] / s[1])}
+            batches = float(s[1]) / (cfg.batch_size * d.world)
+            rec |= {k: v / batches for k, v in parts.items()}
             metrics.write(rec)
             bar.set_postfix(loss=f"{rec['loss']:.4f}", samples_s=f"{sps:.1f}")
-            acc, t0 = torch.zeros(3, dtype=torch.float64), time.perf_counter()
+            acc, t0, parts = torch.zeros(3, dtype=torch.float64), time.perf_counter(), {}
         bar.update(1)
         if step % cfg.checkpoint_every == 0 or step == total or done_here == budget:
             if step == total:
-                for name in names:
-                    tu.broadcast_module(getattr(model, name))  # VQ buffers follow rank 0
+                for m in modules:
+                    tu.broadcast_module(m)  # VQ buffers follow rank 0
             finished = [*done, stage] if step == total else done
-            save_training(model, cfg, d, opt, finished, (stage, step, epoch, pos))
+            extra = {"frame_heads": heads.state_dict()} if heads is not None else {}
+            save_training(model, cfg, d, opt, finished, (stage, step), extra)
     bar.close()
     return step >= total, done_here
 
@@ -451,28 +430,29 @@ def save_training(
     d: tu.Dist,
     opt: torch.optim.Optimizer,
     done: list[str],
-    where: tuple[str, int, int, int],
+    where: tuple[str, int],
+    extra: dict[str, dict[str, torch.Tensor]] | None = None,
 ) -> None:
-    """Rank 0 writes the resumable state (data positions and RNG states of every rank)."""
-    stage, step, epoch, pos = where
-    positions = tu.all_gather_tensor(torch.tensor([epoch, pos]).to(d.device)).cpu().tolist()
+    """Rank 0 writes the resumable state (step, RNG states of every rank)."""
+    stage, step = where
     rng = tu.all_gather_tensor(torch.get_rng_state().to(d.device)).cpu()
     if d.is_main:
         opt_tensors, opt_meta = tu.optimizer_tensors(opt)
         scalars = {
-            "stage": stage, "step": step, "positions": positions, "done": done, "world": d.world,
+            "stage": stage, "step": step, "done": done, "world": d.world,
             "optimizer": opt_meta, "model_config": model.config.to_dict(),
         }  # fmt: skip
         files = {
             "model.safetensors": model.state_dict(),
             "optimizer.safetensors": opt_tensors,
             "rng.safetensors": {"torch": rng},
+            **(extra or {}),
         }
         tu.save_state(Path(cfg.out) / "state", files, scalars)
     tu.barrier()
 
 
-def text_tokenizer(cfg: SPTConfig, d: tu.Dist) -> TextTokenizer:
+def text_tokenizer(cfg: SPTConfig, d: tu.Dist, table: SampleTable) -> TextTokenizer:
     """The instruction tokenizer: loaded from --out (resume) or a directory, or trained once."""
     where = Path(cfg.out) / "text_tokenizer"
     if cfg.init_from:  # the source run's tokenizer, copied so that this run stands alone
@@ -486,11 +466,7 @@ def text_tokenizer(cfg: SPTConfig, d: tu.Dist) -> TextTokenizer:
         if cfg.text_tokenizer == "default":
             tok = train_default_tokenizer(cfg.text_vocab_size)
         else:
-            index = SampleShards(cfg.data, 1)
-            texts = []
-            for shard in index.shards:  # the rollouts' JSON is in each shard's header
-                with safe_open(str(shard["path"]), "numpy") as f:
-                    texts += [r["instruction"] for r in json.loads(f.metadata()["rollouts"])]
+            texts = table.instructions
             tok = TextTokenizer.train(texts, cfg.text_vocab_size)
         where.mkdir(parents=True, exist_ok=True)
         tok.save(where)
@@ -508,7 +484,7 @@ def _init_weights(run: str, config: ModelConfig) -> dict[str, torch.Tensor]:
     if state is None:
         raise FileNotFoundError(f"--init-from {run}: no training state in {run}/state")
     files, scalars = state
-    if not {"tokenizer", "map"} <= set(scalars["done"]):
+    if not {"tokenizer", "frame", "map"} <= set(scalars["done"]):
         raise ValueError(f"--init-from {run}: its map stage is not done (done: {scalars['done']})")
     theirs = {**scalars["model_config"], "use_map": config.use_map}
     if theirs != json.loads(config.to_json()):
@@ -535,9 +511,10 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
     state = tu.load_state(out / "state") if cfg.resume else None
     if not cfg.resume and ((out / "state").exists() or (out / "checkpoint").exists()):
         raise FileExistsError(f"{out} holds a run: pass --resume to continue it, or a new --out")
-    first = SampleShards(cfg.data, 1)[0]
-    mc = model_config(cfg, first["frame"].shape[0], first["bev"].shape[0])
-    model = build_model(mc, text_tokenizer(cfg, d), cfg.seed).to(d.device)
+    table = SampleTable(cfg.data, 1, progress=d.is_main)
+    mc = model_config(cfg, table.index.frame(0, 0).shape[0], table.index.bev(0, 0).shape[0])
+    table.history_frames = mc.history_frames
+    model = build_model(mc, text_tokenizer(cfg, d, table), cfg.seed).to(d.device)
     metrics = tu.MetricsLog(out / "metrics.jsonl", d.is_main)
     done: list[str] = []
     if state is not None:
@@ -556,16 +533,23 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
             )
             if any(not k.startswith("policy.") for k in missing):
                 raise ValueError(f"--init-from {cfg.init_from}: weights missing: {missing}")
-            done = ["tokenizer", "map"]
+            done = ["tokenizer", "frame", "map"]
         if d.is_main:
             metrics.write({"stage": "config", "spt": dataclasses.asdict(cfg), "world": d.world})
     budget = cfg.stop_after_steps or 1 << 62
+    data = Data(table)
     for stage in STAGES:
         if stage in done:
             continue
+        if stage == "frame" and not table.has_views:
+            # samples collected before view targets existed: the trunk keeps its init
+            print(f"warning: {cfg.data} has no view targets (collect again): no frame stage",
+                  file=sys.stderr)  # fmt: skip
+            done.append(stage)
+            continue
         if budget <= 0:  # --stop-after-steps ran out at a stage's end
             return None
-        ended, used = run_stage(stage, model, cfg, d, metrics, state, done, budget)
+        ended, used = run_stage(stage, model, cfg, d, metrics, state, done, budget, data)
         budget -= used
         if not ended:  # stopped inside the stage: the state is saved, --resume continues
             return None

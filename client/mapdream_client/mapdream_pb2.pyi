@@ -18,15 +18,27 @@ MOVE_FORWARD: Action
 TURN_LEFT: Action
 TURN_RIGHT: Action
 
+class Odometry(_message.Message):
+    __slots__ = ("x_m", "z_m", "heading_rad")
+    X_M_FIELD_NUMBER: _ClassVar[int]
+    Z_M_FIELD_NUMBER: _ClassVar[int]
+    HEADING_RAD_FIELD_NUMBER: _ClassVar[int]
+    x_m: float
+    z_m: float
+    heading_rad: float
+    def __init__(self, x_m: _Optional[float] = ..., z_m: _Optional[float] = ..., heading_rad: _Optional[float] = ...) -> None: ...
+
 class Frame(_message.Message):
-    __slots__ = ("image", "sequence", "capture_time_us")
+    __slots__ = ("image", "sequence", "capture_time_us", "odometry")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     CAPTURE_TIME_US_FIELD_NUMBER: _ClassVar[int]
+    ODOMETRY_FIELD_NUMBER: _ClassVar[int]
     image: bytes
     sequence: int
     capture_time_us: int
-    def __init__(self, image: _Optional[bytes] = ..., sequence: _Optional[int] = ..., capture_time_us: _Optional[int] = ...) -> None: ...
+    odometry: Odometry
+    def __init__(self, image: _Optional[bytes] = ..., sequence: _Optional[int] = ..., capture_time_us: _Optional[int] = ..., odometry: _Optional[_Union[Odometry, _Mapping]] = ...) -> None: ...
 
 class Sampling(_message.Message):
     __slots__ = ("sample", "temperature", "top_k", "seed")

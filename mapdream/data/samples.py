@@ -287,6 +287,16 @@ class SampleShards:
         k, r = self._locate_rollout(rollout)
         return self.shard(k).rollout(r)
 
+    def frame(self, rollout: int, t: int) -> np.ndarray:
+        """RGB frame (S, S, 3) uint8 at state t of the global rollout index `rollout`."""
+        k, r = self._locate_rollout(rollout)
+        return self.shard(k).frame(r, t)
+
+    def bev(self, rollout: int, t: int) -> np.ndarray:
+        """GT BEV map (B, B, 3) uint8 at state t of the global rollout index `rollout`."""
+        k, r = self._locate_rollout(rollout)
+        return self.shard(k).bev(r, t)
+
     def sample(self, rollout: int, t: int) -> dict:
         """The sample at state t of the global rollout index `rollout`."""
         k, r = self._locate_rollout(rollout)

@@ -288,15 +288,30 @@ class BEVTokenizer(nn.Module):
     @torch.no_grad()
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         """Token ids (B, n_tokens) -> uint8 BEV (B, S, S, 3) in the GT code space."""
+        return planes_to_bev(self.decode_planes(self.embed_codes(tokens)))
+
+    def decode_planes(self, codes: torch.Tensor) -> torch.Tensor:
+        """Code vectors (B, n_tokens, code_dim) -> output planes (B, 6, S, S), differentiable.
+
+        The map stage's pixel-space loss decodes the expected code vector under the map
+        module's token distribution, so that near-identical codes count as near-right.
+        """
         g = self.config.grid
-        codes = self.embed_codes(tokens)  # (B, n, D)
-        z_q = codes.reshape(-1, g, g, codes.shape[-1]).permute(0, 3, 1, 2)  # (B, D, g, g)
-        return planes_to_bev(self.decoder(z_q))
+        return self.decoder(codes.reshape(-1, g, g, codes.shape[-1]).permute(0, 3, 1, 2))
 
     def loss(self, bev: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss on uint8 (B, S, S, 3): total, and its parts as floats."""
         bev = self.keep_channels(bev)  # a left-out channel is learned as its constant
         out, _, commit = self(bev)
+        total, parts = self.planes_loss(out, bev)
+        total = total + self.config.commitment_beta * commit
+        return total, {**parts, "commit": commit.item()}
+
+    def planes_loss(
+        self, out: torch.Tensor, bev: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Pixel-space loss of output planes (B, 6, S, S) against uint8 maps (B, S, S, 3)."""
+        bev = self.keep_channels(bev)
         occ_t = bev_occupancy_class(bev)  # (B, S, S) in {0, 1, 2}
         dist_t = bev[..., 1].float()  # (B, S, S)
         trav_t = (dist_t > 0).float()
@@ -321,21 +336,13 @@ class BEVTokenizer(nn.Module):
         if lm_t.sum() == 0:  # nothing to overlap: Dice would only repeat BCE, much slower
             dice = dice * 0
         w = self.config
-        total = (
-            occ
-            + trav
-            + w.distance_weight * dist
-            + lm_bce
-            + w.dice_weight * dice
-            + w.commitment_beta * commit
-        )
+        total = occ + trav + w.distance_weight * dist + lm_bce + w.dice_weight * dice
         parts = {
             "occupancy": occ.item(),
             "traversable": trav.item(),
             "distance": dist.item(),
             "landmark_bce": lm_bce.item(),
             "landmark_dice": dice.item(),
-            "commit": commit.item(),
         }
         return total, parts
 

@@ -23,8 +23,10 @@ class FrameEncoderConfig:
 
     frame_size_px: int = 96
     channels: tuple[int, ...] = (32, 64, 96, 128)  # one stride-2 stage each: 96 -> 6x6
-    current_grid: int = 3  # current frame -> 3x3 = 9 tokens
-    history_grid: int = 1  # each history frame -> 1 token
+    # the current frame keeps the trunk's whole 6x6 grid and each history frame 3x3: one
+    # pooled token per history frame carried almost nothing (issue 17's probe)
+    current_grid: int = 6
+    history_grid: int = 3
 
 
 @dataclass(frozen=True)
@@ -32,7 +34,9 @@ class BEVTokenizerConfig:
     """VQ autoencoder over the 3-channel BEV image."""
 
     bev_size_px: int = 96
-    codebook_size: int = 1024
+    # 256, not 1024: at 1024 most codes were near-duplicates (median cosine 0.90 to the
+    # nearest other), so cross-entropy punished choices the decoder could barely tell apart
+    codebook_size: int = 256
     code_dim: int = 32
     channels: tuple[int, ...] = (32, 64, 96, 128)  # 4 stride-2 stages: 16x downsampling
     commitment_beta: float = 0.25
@@ -62,7 +66,7 @@ class TransformerConfig:
     n_heads: int = 4
     mlp_ratio: int = 4
     dropout: float = 0.0
-    max_len: int = 160
+    max_len: int = 200
 
 
 @dataclass(frozen=True)
@@ -72,7 +76,7 @@ class ModelConfig:
     frame: FrameEncoderConfig = field(default_factory=FrameEncoderConfig)
     bev: BEVTokenizerConfig = field(default_factory=BEVTokenizerConfig)
     map_module: TransformerConfig = field(default_factory=TransformerConfig)
-    policy: TransformerConfig = field(default_factory=lambda: TransformerConfig(max_len=128))
+    policy: TransformerConfig = field(default_factory=TransformerConfig)
     history_frames: int = 8  # O_t: frames sampled uniformly from the episode so far
     instruction_max_tokens: int = 48
     text_vocab_size: int = 2048
@@ -81,6 +85,10 @@ class ModelConfig:
     # the BEV channels the map tokens carry (the paper's channel ablation); a left-out
     # channel is set to its "nothing here" value in every map the BEV tokenizer sees
     bev_channels: tuple[str, ...] = ("occupancy", "distance", "landmark")
+    # each history frame's pose relative to the current frame, and its age, added to its
+    # tokens (odometry from the robot, else dead-reckoned); False: RGB alone, as the paper.
+    # Off by default so that configs written before it existed load as what they were.
+    use_poses: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists)."""

@@ -20,6 +20,9 @@ class StepContext:
     history: torch.Tensor  # (B, Hs, C) history-frame tokens (Hs = frames x tokens each)
     history_mask: torch.Tensor  # (B, Hs) bool
     current: torch.Tensor  # (B, K, C) tokens of the current frame
+    # (B, Hs, 5) each history token's frame pose seen from the current frame, and its age
+    # (mapdream.model.poses); None: the model reads no poses
+    history_pose: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -33,4 +36,5 @@ class StepContext:
             self.history[index],
             self.history_mask[index],
             self.current[index],
+            None if self.history_pose is None else self.history_pose[index],
         )

@@ -115,9 +115,27 @@ def teacher_forced_logprobs(
     temperature: float = 1.0,
 ) -> torch.Tensor:
     """log p(tokens | prefix) per token, (B, n), differentiable; one full forward pass."""
-    b, n = tokens.shape
-    x = torch.cat([prefix, bos.expand(b, 1, -1), embed(tokens[:, :-1])], dim=1)
+    logits = teacher_forced_logits(net, prefix, prefix_mask, bos, embed, head, tokens)
+    logp = F.log_softmax(logits / temperature, dim=-1)
+    return logp.gather(-1, tokens[..., None]).squeeze(-1)
+
+
+def teacher_forced_logits(
+    net: Transformer,
+    prefix: torch.Tensor,
+    prefix_mask: torch.Tensor,
+    bos: torch.Tensor,
+    embed: Embed,
+    head: Head,
+    inputs: torch.Tensor,
+) -> torch.Tensor:
+    """Logits (B, n, V) of each of n positions given `inputs` (B, n) before it.
+
+    Position i reads inputs[:, :i]; the last input is never read. Usually inputs are the
+    targets (teacher forcing); scheduled sampling feeds some of the model's own predictions.
+    """
+    b, n = inputs.shape
+    x = torch.cat([prefix, bos.expand(b, 1, -1), embed(inputs[:, :-1])], dim=1)
     mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, n)], dim=1)
     h = net(x, mask)[:, prefix.shape[1] :]  # (B, n, C): position P + i predicts token i
-    logp = F.log_softmax(head(h) / temperature, dim=-1)
-    return logp.gather(-1, tokens[..., None]).squeeze(-1)
+    return head(h)

@@ -18,8 +18,10 @@ from mapdream.model.decoding import (
     Generated,
     SamplingConfig,
     generate,
+    teacher_forced_logits,
     teacher_forced_logprobs,
 )
+from mapdream.model.poses import PoseEmbedding
 from mapdream.model.transformer import PrefixKV, Transformer, init_weights
 
 
@@ -33,6 +35,7 @@ class MapModule(nn.Module):
         self.text = nn.Embedding(cfg.text_vocab_size, tc.d_model)
         self.codes = nn.Embedding(cfg.bev.codebook_size, tc.d_model)
         self.bos = nn.Parameter(torch.zeros(1, 1, tc.d_model))
+        self.pose = PoseEmbedding(tc.d_model) if cfg.use_poses else None
         self.net = Transformer(tc)
         init_weights(self)
         needed = cfg.instruction_max_tokens + _frame_slots(cfg) + self.n_tokens
@@ -44,7 +47,7 @@ class MapModule(nn.Module):
     def _prefix(
         self, ctx: StepContext, with_instruction: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        parts = [ctx.history, ctx.current]
+        parts = [with_poses(ctx.history, ctx, self.pose), ctx.current]
         current_mask = ctx.instr_mask.new_ones(ctx.current.shape[:2])
         masks = [ctx.history_mask, current_mask]
         if with_instruction:
@@ -94,9 +97,25 @@ class MapModule(nn.Module):
             self.net, prefix, mask, self.bos, self.codes, self._head, tokens, temperature
         )
 
+    def logits(self, ctx: StepContext, inputs: torch.Tensor) -> torch.Tensor:
+        """Logits (B, n, codebook) of every map position given `inputs` (B, n) before it."""
+        prefix, mask = self._prefix(ctx)
+        return teacher_forced_logits(
+            self.net, prefix, mask, self.bos, self.codes, self._head, inputs
+        )
+
     def loss(self, ctx: StepContext, tokens: torch.Tensor) -> torch.Tensor:
         """L_Map: mean cross-entropy over the GT BEV tokens."""
         return -self.logprobs(ctx, tokens).mean()
+
+
+def with_poses(history: torch.Tensor, ctx: StepContext, pose: PoseEmbedding | None) -> torch.Tensor:
+    """History tokens plus their frames' pose embeddings, when the module reads poses."""
+    if pose is None:
+        return history
+    if ctx.history_pose is None:
+        raise ValueError("this model reads poses: the context needs history_pose (B, Hs, 5)")
+    return history + pose(ctx.history_pose)
 
 
 def _frame_slots(cfg: ModelConfig) -> int:

@@ -23,6 +23,8 @@ from mapdream.model.decoding import (
     generate,
     teacher_forced_logprobs,
 )
+from mapdream.model.map_module import with_poses
+from mapdream.model.poses import PoseEmbedding
 from mapdream.model.transformer import PrefixKV, Transformer, init_weights
 
 
@@ -81,6 +83,7 @@ class Policy(nn.Module):
         self.map_proj = nn.Linear(d_code, tc.d_model)
         self.map_pos = nn.Parameter(torch.zeros(1, cfg.bev.n_tokens, tc.d_model))
         self.bos = nn.Parameter(torch.zeros(1, 1, tc.d_model))
+        self.pose = PoseEmbedding(tc.d_model) if cfg.use_poses else None
         self.net = Transformer(tc)
         init_weights(self)
         frames = cfg.history_frames * cfg.frame.history_grid**2 + cfg.frame.current_grid**2
@@ -91,7 +94,8 @@ class Policy(nn.Module):
     def _prefix(
         self, ctx: StepContext, map_codes: torch.Tensor | None, with_instruction: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        parts = [self.frame_proj(ctx.history), self.frame_proj(ctx.current)]
+        history = with_poses(self.frame_proj(ctx.history), ctx, self.pose)
+        parts = [history, self.frame_proj(ctx.current)]
         masks = [ctx.history_mask, ctx.instr_mask.new_ones(ctx.current.shape[:2])]
         if with_instruction:
             parts.insert(0, self.text(ctx.instr_ids))

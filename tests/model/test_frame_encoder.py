@@ -25,10 +25,12 @@ def encoder() -> FrameEncoder:
 
 def test_shapes(encoder):
     current, history = encoder(frames(5))
-    assert current.shape == (5, 9, D_MODEL) and history.shape == (5, 1, D_MODEL)
-    assert encoder.n_current_tokens == 9 and encoder.n_history_tokens == 1
+    assert current.shape == (5, 36, D_MODEL) and history.shape == (5, 9, D_MODEL)
+    assert encoder.n_current_tokens == 36 and encoder.n_history_tokens == 9
     torch.manual_seed(0)
-    cfg = FrameEncoderConfig(frame_size_px=64, channels=(8, 8, 16, 16), current_grid=4)
+    cfg = FrameEncoderConfig(
+        frame_size_px=64, channels=(8, 8, 16, 16), current_grid=4, history_grid=1
+    )
     current, history = FrameEncoder(cfg, 32)(frames(2, 64))
     assert current.shape == (2, 16, 32) and history.shape == (2, 1, 32)
 
@@ -36,7 +38,7 @@ def test_shapes(encoder):
 def test_position_embeddings_differ_per_cell(encoder):
     flat = torch.full((1, 96, 96, 3), 128, dtype=torch.uint8)  # every cell sees the same
     current, _ = encoder(flat)
-    assert torch.cdist(current[0], current[0]).add(torch.eye(9)).min() > 1e-3
+    assert torch.cdist(current[0], current[0]).add(torch.eye(36)).min() > 1e-3
 
 
 def test_batch_one_equals_batch_n(encoder):

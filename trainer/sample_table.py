@@ -1,0 +1,194 @@
+"""Every collected sample's small fields in memory, and batches drawn at random across them.
+
+Why: the streaming shuffle put about 7 houses in a batch of 32 (issue 17); once the frame
+encoder's trunk is frozen and its features cached (`TrunkFeatures`), a sample is a handful
+of indices, so every batch can be drawn uniformly from all samples of all houses. Batches
+come from a per-step seed, so a resumed run draws what an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+from tqdm import tqdm
+
+from mapdream.data.samples import SampleShards
+from mapdream.model.context import StepContext
+from mapdream.model.frame_encoder import FrameEncoder, resize_frames
+from mapdream.model.mapdream_model import MapDreamModel
+from mapdream.pipeline import history_slots, pack_history, pack_poses
+
+
+class SampleTable:
+    """Per sample: rollout, state index, pose, expert labels; per rollout: instruction, kind.
+
+    Sample i is the i-th of `SampleShards` order, so `rollout_first[r] + t` is its row.
+    """
+
+    def __init__(self, data: str, history_frames: int, progress: bool = True) -> None:
+        self.index = SampleShards(data, history_frames)
+        self.history_frames = history_frames
+        self.rollout_first = torch.from_numpy(self.index.rollout_rows())
+        metas, poses, labels = [], [], []
+        for k in range(len(self.index.shards)):
+            shard = self.index.shard(k)
+            metas += shard.rollouts
+            poses.append(shard._t["poses"])
+            labels.append(shard._t["labels"])
+        self.metas = metas
+        self.instructions = [m["instruction"] for m in metas]
+        self.kinds = [m["kind"] for m in metas]
+        n_states = torch.tensor([m["n_states"] for m in metas])
+        self.rollout = torch.repeat_interleave(torch.arange(len(metas)), n_states)
+        self.t = torch.arange(len(self.rollout)) - self.rollout_first[self.rollout]
+        self.poses = [tuple(map(float, p)) for p in np.concatenate(poses)]
+        self.labels = torch.from_numpy(np.concatenate(labels).astype(np.int64))
+        self.progress = progress
+        self._bev: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return len(self.rollout)
+
+    def draw(self, batch_size: int, seed: int, stage: int, step: int, rank: int) -> torch.Tensor:
+        """Sample indices of one batch, uniform over all samples (a seed per step)."""
+        g = torch.Generator().manual_seed(hash_seed(seed, stage, step, rank))
+        return torch.randint(len(self), (batch_size,), generator=g)
+
+    def bev(self) -> torch.Tensor:
+        """Every sample's GT BEV map, (N, S, S, 3) uint8, decoded once."""
+        if self._bev is None:
+            first = self.index.bev(0, 0)
+            out = torch.empty((len(self), *first.shape), dtype=torch.uint8)
+            bar = tqdm(range(len(self)), desc="GT maps", disable=not self.progress, file=sys.stderr)
+            for i in bar:
+                out[i] = torch.from_numpy(self.index.bev(int(self.rollout[i]), int(self.t[i])))
+            self._bev = out
+        return self._bev
+
+    @property
+    def has_views(self) -> bool:
+        """Whether every shard holds the frame encoder's view targets (samples format 2)."""
+        shards = range(len(self.index.shards))
+        return all(getattr(self.index.shard(k), "has_view", False) for k in shards)
+
+    def views(self, idx: torch.Tensor) -> np.ndarray:
+        """The view targets of samples `idx`, (B, S, S, 3) uint8 (`ViewTargets`)."""
+        return np.stack([self._view(int(self.rollout[i]), int(self.t[i])) for i in idx])
+
+    def _view(self, rollout: int, t: int) -> np.ndarray:
+        k = int(np.searchsorted(self.index._rollout_starts, rollout, side="right")) - 1
+        shard = self.index.shard(k)
+        return shard.view(rollout - shard.first_rollout, t)
+
+    def frames(self, idx: torch.Tensor) -> np.ndarray:
+        """The RGB frames of samples `idx`, (B, S, S, 3) uint8."""
+        return np.stack([self.index.frame(int(self.rollout[i]), int(self.t[i])) for i in idx])
+
+    def history_rows(self, i: int) -> list[int]:
+        """Rows of the frames O_t shows for sample i (`pipeline.history_slots`)."""
+        first, t = int(self.rollout_first[self.rollout[i]]), int(self.t[i])
+        return [first + j for j in history_slots(t, self.history_frames)]
+
+    def past_poses(self, i: int) -> list[tuple[float, float, float]]:
+        """Poses of every frame before sample i in its rollout."""
+        first = int(self.rollout_first[self.rollout[i]])
+        return self.poses[first:i]
+
+
+def hash_seed(*parts: int) -> int:
+    """A 63-bit seed from integers (stable across runs and machines)."""
+    digest = hashlib.sha256(",".join(map(str, parts)).encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+class TrunkFeatures:
+    """The frozen frame encoder trunk's feature map of every collected frame, (N, C, g, g)
+    fp16, cached on disk under a digest of the trunk's weights and the samples."""
+
+    FILE = "trunk_features.safetensors"
+
+    def __init__(self, features: torch.Tensor) -> None:
+        self.features = features
+
+    @classmethod
+    def load_or_compute(
+        cls, encoder: FrameEncoder, table: SampleTable, dirs: list[str], device: torch.device
+    ) -> TrunkFeatures:
+        """From the first of `dirs` that holds features of this trunk on these samples."""
+        key = features_key(encoder, table)
+        for where in filter(None, dirs):
+            path = Path(where) / cls.FILE
+            if path.is_file():
+                with safe_open(str(path), "pt") as f:
+                    if (f.metadata() or {}).get("key") == key:
+                        return cls(f.get_tensor("features"))
+        features = cls.compute(encoder, table, device)
+        out = Path(dirs[0])
+        tmp = out / f".{cls.FILE}.tmp"
+        save_file({"features": features.features}, tmp, metadata={"key": key})
+        os.replace(tmp, out / cls.FILE)
+        return features
+
+    @classmethod
+    @torch.inference_mode()
+    def compute(cls, encoder: FrameEncoder, table: SampleTable, device: torch.device):
+        """Every frame through the trunk once, shard by shard, in batches of 256."""
+        index, size = table.index, encoder.config.frame_size_px
+        parts = []
+        bar = tqdm(total=len(table), desc="trunk features", disable=not table.progress)
+        was_training = encoder.training
+        encoder.eval()
+        for k in range(len(index.shards)):
+            shard = index.shard(k)
+            frames = np.concatenate([shard.frames(r) for r in range(len(shard.rollouts))])
+            for chunk in np.array_split(frames, max(1, len(frames) // 256)):
+                batch = torch.from_numpy(resize_frames(chunk, size)).to(device)
+                parts.append(encoder.trunk(batch).half().cpu())
+            bar.update(len(frames))
+        bar.close()
+        encoder.train(was_training)
+        return cls(torch.cat(parts))
+
+    def context(
+        self, model: MapDreamModel, table: SampleTable, idx: torch.Tensor, device: torch.device
+    ) -> StepContext:
+        """The StepContext of samples `idx`, laid out as `pipeline.step` builds it; the frame
+        encoder's token heads run here (differentiable), its trunk does not."""
+        cfg, enc = model.config, model.frame_encoder
+        idx_list = idx.tolist()
+        current = enc.current(self.features[idx].to(device).float())
+        rows = [table.history_rows(i) for i in idx_list]
+        flat = [r for rs in rows for r in rs]
+        past = enc.history(self.features[flat].to(device).float()) if flat else None
+        per_frame = cfg.frame.history_grid**2
+        histories, k = [], 0
+        for rs in rows:
+            histories.append(list(past[k : k + len(rs)]) if rs else [])
+            k += len(rs)
+        history, mask = pack_history(
+            histories, cfg.history_frames, per_frame, current.shape[-1], device
+        )
+        pose = None
+        if cfg.use_poses:
+            past_poses = [table.past_poses(i) for i in idx_list]
+            now = [table.poses[i] for i in idx_list]
+            pose = pack_poses(past_poses, now, cfg.history_frames, per_frame, device)
+        instructions = [table.instructions[int(table.rollout[i])] for i in idx_list]
+        ids, imask = model.tokenizer.encode_batch(instructions, cfg.instruction_max_tokens)
+        return StepContext(ids.to(device), imask.to(device), history, mask, current, pose)
+
+
+def features_key(encoder: FrameEncoder, table: SampleTable) -> str:
+    """Digest of the trunk's weights and the samples' manifests."""
+    h = hashlib.sha256(table.index.fingerprint().encode())
+    for name, t in sorted(encoder.stages.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
