@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -26,11 +27,12 @@ class StepContext:
         return self.instr_ids.shape[0]
 
     def select(self, index: torch.Tensor) -> StepContext:
-        """Rows `index` (e.g. repeat each context G times for a GRPO group)."""
-        return StepContext(
-            self.instr_ids[index],
-            self.instr_mask[index],
-            self.history[index],
-            self.history_mask[index],
-            self.current[index],
-        )
+        """Rows `index` (e.g. repeat each context G times for a GRPO group); every field."""
+        rows = {f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)}
+        return dataclasses.replace(self, **rows)
+
+    @classmethod
+    def cat(cls, parts: list[StepContext]) -> StepContext:
+        """One batch of the rows of `parts`, in order; every field."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        return cls(**{n: torch.cat([getattr(p, n) for p in parts]) for n in names})

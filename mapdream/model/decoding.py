@@ -104,6 +104,24 @@ def generate(
     return Generated(torch.stack(tokens, 1), torch.stack(logprobs, 1))
 
 
+def teacher_forced_log_softmax(
+    net: Transformer,
+    prefix: torch.Tensor,
+    prefix_mask: torch.Tensor,
+    bos: torch.Tensor,
+    embed: Embed,
+    head: Head,
+    tokens: torch.Tensor,
+    temperature: float = 1.0,
+) -> torch.Tensor:
+    """log p(. | tokens before it, prefix) at every position, (B, n, V); one forward pass."""
+    b, n = tokens.shape
+    x = torch.cat([prefix, bos.expand(b, 1, -1), embed(tokens[:, :-1])], dim=1)
+    mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, n)], dim=1)
+    h = net(x, mask)[:, prefix.shape[1] :]  # (B, n, C): position P + i predicts token i
+    return F.log_softmax(head(h) / temperature, dim=-1)
+
+
 def teacher_forced_logprobs(
     net: Transformer,
     prefix: torch.Tensor,
@@ -115,9 +133,7 @@ def teacher_forced_logprobs(
     temperature: float = 1.0,
 ) -> torch.Tensor:
     """log p(tokens | prefix) per token, (B, n), differentiable; one full forward pass."""
-    b, n = tokens.shape
-    x = torch.cat([prefix, bos.expand(b, 1, -1), embed(tokens[:, :-1])], dim=1)
-    mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, n)], dim=1)
-    h = net(x, mask)[:, prefix.shape[1] :]  # (B, n, C): position P + i predicts token i
-    logp = F.log_softmax(head(h) / temperature, dim=-1)
+    logp = teacher_forced_log_softmax(
+        net, prefix, prefix_mask, bos, embed, head, tokens, temperature
+    )
     return logp.gather(-1, tokens[..., None]).squeeze(-1)

@@ -18,7 +18,7 @@ from mapdream.model.decoding import (
     Generated,
     SamplingConfig,
     generate,
-    teacher_forced_logprobs,
+    teacher_forced_log_softmax,
 )
 from mapdream.model.transformer import PrefixKV, Transformer, init_weights
 
@@ -85,14 +85,22 @@ class MapModule(nn.Module):
             instruction_kv,
         )
 
+    def log_softmax(
+        self, ctx: StepContext, tokens: torch.Tensor, temperature: float = 1.0
+    ) -> torch.Tensor:
+        """Teacher-forced log-distribution over the codes at each of tokens' positions,
+        (B, n, codebook_size), differentiable (its argmax is the teacher-forced guess)."""
+        prefix, mask = self._prefix(ctx)
+        return teacher_forced_log_softmax(
+            self.net, prefix, mask, self.bos, self.codes, self._head, tokens, temperature
+        )
+
     def logprobs(
         self, ctx: StepContext, tokens: torch.Tensor, temperature: float = 1.0
     ) -> torch.Tensor:
         """Teacher-forced log p(tokens), (B, n), differentiable."""
-        prefix, mask = self._prefix(ctx)
-        return teacher_forced_logprobs(
-            self.net, prefix, mask, self.bos, self.codes, self._head, tokens, temperature
-        )
+        logp = self.log_softmax(ctx, tokens, temperature)
+        return logp.gather(-1, tokens[..., None]).squeeze(-1)
 
     def loss(self, ctx: StepContext, tokens: torch.Tensor) -> torch.Tensor:
         """L_Map: mean cross-entropy over the GT BEV tokens."""

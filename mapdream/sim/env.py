@@ -160,6 +160,17 @@ class MiniWorldSimulator:
             raise RuntimeError("construct the simulator with bev_spec to get ground-truth BEV maps")
         return self.bev.render(self._pose)
 
+    def current_view_bev(self) -> np.ndarray:
+        """The GT BEV at the current pose as if only this pose had been seen (needs
+        `bev_spec`): its observed pixels (occupancy != 128) are the current view's."""
+        if self.bev is None or self.scene is None or self.episode is None:
+            raise RuntimeError("construct the simulator with bev_spec and reset it first")
+        view = BEVBuilder(
+            self.scene, self.grid, self.goal_field, self.episode.landmark_object_ids, self.bev.spec
+        )
+        view.observe(self._pose)
+        return view.render(self._pose)
+
     def close(self) -> None:
         """Release the GL context."""
         if self._renderer is not None:
