@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from mapdream.sim.splits import SPLITS
-from mapdream_trainer import collect, evaluate, push, rft, spt
+from mapdream_trainer import collect, evaluate, probe, push, rft, spt
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,6 +82,20 @@ def build_parser() -> argparse.ArgumentParser:
             "--out/episodes.jsonl and --out/summary.json (docs/evaluation-format.md).",
         )
     )
+    probe.add_arguments(
+        sub.add_parser(
+            "probe",
+            help="diagnose a checkpoint on oracle states: input sensitivity, map quality, "
+            "goal direction, tokens, first-action agreement (probe.json, probe.md)",
+            description="Replay a split's episodes' GT actions and serve the model through the "
+            "pipeline's step at every K-th state; report what each module reads (loss changes "
+            "when an input is another episode's or removed), how good the generated map is "
+            "against trivial baselines, and whether the policy uses it. Prints a markdown "
+            "table (or the JSON with --json); --out also writes probe.json and probe.md.",
+            epilog=probe.FIGURES_HELP,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+    )
     rft.add_arguments(
         sub.add_parser(
             "rft",
@@ -118,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         return spt.run_cli(args)
     if args.command == "eval":
         return evaluate.run_cli(args)
+    if args.command == "probe":
+        return probe.run_cli(args)
     from mapdream_trainer import data
 
     spec = data.resolve_split(args.split, args.scenes, args.episodes_per_scene)

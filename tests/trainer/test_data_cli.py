@@ -67,7 +67,7 @@ def test_bad_arguments_fail_clearly(written, tmp_path):
         )
 
 
-@pytest.mark.parametrize("command", ["data", "collect", "spt", "eval", "rft", "push"])
+@pytest.mark.parametrize("command", ["data", "collect", "spt", "eval", "probe", "rft", "push"])
 def test_every_command_explains_itself(command, capsys):
     with pytest.raises(SystemExit) as done:
         main([command, "--help"])

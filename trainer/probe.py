@@ -1,0 +1,513 @@
+"""`mapdream-trainer probe`: measure why the agent does not navigate (issue 17, part 1).
+
+Why: the shipped model fed GT maps succeeds far more often than with its own maps, so the
+probe asks, on the states of oracle rollouts, what each module reads and how good the
+generated map is. Each episode's GT actions are replayed in the simulator; at every K-th
+state (state 0 first) the model is served through `pipeline.step` with the frames since the
+last probed state, exactly as the evaluator serves it (every frame joins the history), and
+`pipeline.step_context` gives back the StepContext it conditioned on. The GT BEV is the
+simulator's `ground_truth_bev()`; the expert's chunk is the collection's label
+(`ExpertLabeler.chunk`). The figures (definitions in `probe_metrics`):
+
+1. sensitivity: mean NLL of the GT map's tokens under the map module (L_Map, teacher
+   forced) and of the expert's chunk under the policy (L_Action, given the GT map's codes),
+   and its change when the instruction, the current frame or the history comes from another
+   episode's state (a seeded derangement never pairing two states of one episode; fields
+   swap by name prefix) or the history is removed (all masked);
+2. pixels: the greedily generated map as decoded by the BEV tokenizer, per pixel set
+   (in the current view, seen only in history, observed = both, unobserved): occupancy
+   accuracy (blocked <= 64, unobserved 65..191, free >= 192), distance-channel MAE in [0, 1]
+   where GT is traversable, landmark IoU (>= 128); beside the GT map's own tokens decoded
+   (the tokenizer's ceiling), a constant map (the per-pixel median of the probe's GT maps)
+   and the per-position most frequent GT code, decoded;
+3. goal direction: the share of states whose map puts the goal within 45 deg of where the
+   GT map puts it, the direction being from the agent (image centre, facing up) to the
+   centroid of the traversable pixels within 2.5 m whose distance value is in the top 5%;
+   states where the GT map has no such pixel are skipped (and counted); "straight ahead"
+   is a baseline too;
+4. tokens: greedy token accuracy against the GT map's codes, teacher forced (argmax of the
+   teacher-forced distribution) and free running (the generated tokens: exposure bias),
+   the most-frequent-code baseline, codes in use among the GT maps and the median cosine
+   of each codebook entry to its nearest other entry;
+5. first-action agreement of the policy with the expert's first action given the generated
+   map (as served), the GT map's tokens, another state's generated map (shuffled) and the
+   most-frequent-code map (constant).
+
+A no-map checkpoint (config.use_map False) skips the map figures and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mapdream.model.context import StepContext
+from mapdream.model.mapdream_model import MapDreamModel
+from mapdream.pipeline import new_session, step, step_context
+from mapdream.sim.bev import BEVSpec
+from mapdream.sim.episode import Action, Episode, EpisodeGT
+from mapdream.sim.expert import ShortestPathExpert
+from mapdream.sim.splits import SPLITS
+from mapdream_trainer.collect_rollouts import ExpertLabeler, RolloutConfig, make_sim
+from mapdream_trainer.evaluate import (
+    DEFAULT_CHECKPOINT,
+    EpisodeRun,
+    EvalConfig,
+    load_episodes,
+    load_model,
+)
+from mapdream_trainer.probe_metrics import (
+    donor_rows,
+    goal_direction_hits,
+    input_variants,
+    median_map,
+    most_frequent_codes,
+    nearest_code_cosine,
+    pixel_metrics,
+    pixel_sets,
+    straight_ahead_hits,
+)
+
+FIGURES_HELP = """figures (see docs/training.md, "The probe"):
+  sensitivity   mean NLL of the GT map's tokens (map module, teacher forced) and of the
+                expert's chunk (policy, given the GT map's codes), and its change when the
+                instruction, current frame or history is another episode's, or no history
+  pixels        the generated map decoded, per pixel set (current view, seen only in
+                history, observed, unobserved): occupancy accuracy, distance MAE in [0, 1]
+                where GT is traversable, landmark IoU; also for the GT tokens decoded, a
+                constant map (per-pixel median of the GT maps) and the most frequent code
+  goal          share of states whose map puts the goal within 45 deg of the GT map's
+                direction (centroid of the top 5% distance values within 2.5 m); also for
+                "straight ahead"
+  tokens        token accuracy vs the GT codes, teacher forced and free running; the most
+                frequent code's; codes in use and median cosine to the nearest other code
+  first action  the policy's agreement with the expert's first action given generated,
+                GT, shuffled (another state's generated) and constant maps
+"""
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """One probe run."""
+
+    checkpoint: Path | None = None  # None: the shipped default (DEFAULT_CHECKPOINT)
+    split: str = "val_unseen"
+    episodes: int = 40  # the split's first N episodes
+    every: int = 4  # probe every K-th state of each oracle replay (state 0 first)
+    data_dir: Path | None = None  # read SPLIT.json.gz from here when present
+    out: Path | None = None  # also write probe.json and probe.md here
+    seed: int = 0  # the donor derangement of the input swaps
+    batch: int = 32  # episodes served in lock-step, and states per analysis batch
+    max_steps: int = 500
+
+    def __post_init__(self) -> None:
+        if self.every < 1 or self.batch < 1:
+            raise ValueError(f"--every and --batch must be >= 1, got {self.every}, {self.batch}")
+        self.eval_config()  # validates the split, episodes and max_steps
+
+    def eval_config(self) -> EvalConfig:
+        """The evaluator's view of the run (its episodes, checkpoint and checks)."""
+        return EvalConfig(
+            split=self.split,
+            checkpoint=self.checkpoint,
+            episodes=self.episodes,
+            data_dir=self.data_dir,
+            max_steps=self.max_steps,
+        )
+
+
+@dataclass
+class ProbeState:
+    """One probed state of an oracle replay."""
+
+    episode_id: int
+    instruction: str
+    frames: list[np.ndarray]  # RGB frames since the previous probed state, newest last
+    gt_bev: np.ndarray  # (S, S, 3) uint8, the simulator's GT map
+    view_bev: np.ndarray  # (S, S, 3) uint8, the GT map of the current pose's view alone
+    expert_chunk: tuple[int, ...]  # the expert's next N actions (the training label)
+
+
+@dataclass
+class Served:
+    """What the pipeline served at a probed state."""
+
+    ctx: StepContext  # batch 1: what both modules conditioned on
+    bev: np.ndarray | None  # (S, S, 3) decoded generated map (None without a map)
+    tokens: np.ndarray | None  # (n,) generated map tokens
+    first_action: int
+
+
+def replay(sim, episode: Episode, gt: EpisodeGT, every: int, chunk: int) -> list[ProbeState]:
+    """Every `every`-th state of the episode's GT actions replayed by the evaluator's run."""
+    run = EpisodeRun(sim, episode, gt)
+    gx, _, gz = episode.goal_position
+    expert = ShortestPathExpert.toward(sim.grid, gx, gz, motion=sim.motion)
+    labeler = ExpertLabeler(expert, sim.grid, sim.motion)
+    states, t = [], 0
+    while not run.done:
+        label = tuple(int(a) for a in labeler.chunk(sim.pose, chunk))
+        frames = [o.rgb for o in run.pending]
+        bev, view = sim.ground_truth_bev(), sim.current_view_bev()
+        states.append(
+            ProbeState(episode.episode_id, episode.instruction_text, frames, bev, view, label)
+        )
+        run.execute(list(gt.actions[t : t + every]))  # an empty chunk is STOP
+        t += every
+    return states
+
+
+def first_action(actions: tuple[int, ...]) -> int:
+    """The action executed first: an empty (malformed) chunk is STOP, as in the evaluator."""
+    return int(actions[0]) if actions else int(Action.STOP)
+
+
+def serve(model: MapDreamModel, states: list[ProbeState]) -> list[Served]:
+    """Serve each episode's probed states in order, episodes in lock-step (batched steps)."""
+    rows_of: dict[int, list[int]] = defaultdict(list)
+    for i, s in enumerate(states):
+        rows_of[s.episode_id].append(i)
+    sessions = {e: new_session(model, states[rows[0]].instruction) for e, rows in rows_of.items()}
+    served: list[Served | None] = [None] * len(states)
+    for r in range(max(len(rows) for rows in rows_of.values())):
+        rows = [v[r] for v in rows_of.values() if r < len(v)]
+        batch = [sessions[states[i].episode_id] for i in rows]
+        frames = [states[i].frames for i in rows]
+        results = step(model, batch, frames, return_bev=model.config.use_map)
+        ctx = step_context(model, batch)
+        for j, (i, res) in enumerate(zip(rows, results, strict=True)):
+            one = ctx.select(torch.tensor([j]))
+            served[i] = Served(one, res.bev, res.bev_tokens, first_action(res.actions))
+    return served  # type: ignore[return-value]
+
+
+def collect(
+    cfg: ProbeConfig, model: MapDreamModel, progress: bool
+) -> tuple[list[ProbeState], list[Served]]:
+    """Replay and serve the run's episodes, `batch` episodes at a time."""
+    from tqdm import tqdm
+
+    pairs = load_episodes(cfg.eval_config())
+    if not pairs:
+        raise ValueError(f"split {cfg.split!r} has no episodes")
+    mc = model.config
+    sim = make_sim(
+        RolloutConfig(
+            frame_size_px=mc.frame.frame_size_px,
+            bev_size_px=mc.bev.bev_size_px,
+            max_steps=cfg.max_steps,
+        )
+    )
+    bar = tqdm(
+        total=len(pairs),
+        desc=f"probe {cfg.split}",
+        unit="ep",
+        file=sys.stderr,
+        disable=not progress,
+    )
+    states: list[ProbeState] = []
+    served: list[Served] = []
+    try:
+        for lo in range(0, len(pairs), cfg.batch):
+            group: list[ProbeState] = []
+            for episode, gt in pairs[lo : lo + cfg.batch]:
+                group += replay(sim, episode, gt, cfg.every, mc.chunk_actions)
+                bar.update(1)
+            served += serve(model, group)
+            for s in group:
+                s.frames = []  # served: the analysis needs no frames (memory)
+            states += group
+    finally:
+        sim.close()
+        bar.close()
+    return states, served
+
+
+def _batches(n: int, size: int) -> list[slice]:
+    return [slice(lo, min(n, lo + size)) for lo in range(0, n, size)]
+
+
+@torch.inference_mode()
+def model_figures(
+    model: MapDreamModel,
+    states: list[ProbeState],
+    served: list[Served],
+    gt_tokens: torch.Tensor | None,
+    donors: np.ndarray,
+    batch: int,
+) -> dict[str, np.ndarray]:
+    """Per state: the NLLs under each input variant, teacher-forced token hits, and the
+    policy's first action given each kind of map (keys "policy_nll/as_served", ...)."""
+    use_map = model.config.use_map
+    expert = torch.tensor([model.actions.encode(s.expert_chunk) for s in states])
+    per: dict[str, list[torch.Tensor]] = defaultdict(list)
+    embed = model.bev_tokenizer.embed_codes
+    if use_map:
+        generated = torch.from_numpy(np.stack([s.tokens for s in served]))
+        constant = most_frequent_codes(gt_tokens)
+    for rows in _batches(len(states), batch):
+        ctx = StepContext.cat([s.ctx for s in served[rows]])
+        donor_index = donors[rows]
+        variants = input_variants(ctx, StepContext.cat([served[i].ctx for i in donor_index]))
+        gt = gt_tokens[rows] if use_map else None
+        codes = embed(gt) if use_map else None
+        for name, v in variants.items():
+            per[f"policy_nll/{name}"].append(-model.policy.logprobs(v, codes, expert[rows]).mean(1))
+        if not use_map:
+            continue
+        logp = model.map_module.log_softmax(ctx, gt)  # (B, n, K), as served
+        per["map_nll/as_served"].append(-logp.gather(-1, gt[..., None]).squeeze(-1).mean(1))
+        per["teacher_forced_hits"].append((logp.argmax(-1) == gt).float().mean(1))
+        for name, v in variants.items():
+            if name != "as_served":
+                per[f"map_nll/{name}"].append(-model.map_module.logprobs(v, gt).mean(1))
+        maps = {"gt": gt, "shuffled": generated[donor_index], "constant": constant.expand_as(gt)}
+        for kind, tokens in maps.items():
+            out = model.policy.generate(ctx, embed(tokens)).tokens.tolist()
+            chosen = [first_action(model.actions.parse(t).actions) for t in out]
+            per[f"first_action/{kind}"].append(torch.tensor(chosen))
+    return {k: torch.cat(v).numpy() for k, v in per.items()}
+
+
+def sensitivity(per: dict[str, np.ndarray], module: str) -> dict:
+    """A module's mean NLL as served and its change under each input variant."""
+    base = float(per[f"{module}_nll/as_served"].mean())
+    names = [k.split("/")[1] for k in per if k.startswith(f"{module}_nll/")]
+    delta = {n: float(per[f"{module}_nll/{n}"].mean()) - base for n in names if n != "as_served"}
+    return {"nll": base, "delta": delta}
+
+
+def map_figures(
+    model: MapDreamModel,
+    states: list[ProbeState],
+    served: list[Served],
+    gt_tokens: torch.Tensor,
+    per: dict[str, np.ndarray],
+    batch: int,
+) -> dict:
+    """Pixel-space quality, goal direction and token figures of the generated maps."""
+    tok = model.bev_tokenizer
+    gt = np.stack([s.gt_bev for s in states])
+    sets = pixel_sets(gt, np.stack([s.view_bev for s in states]))
+    generated = torch.from_numpy(np.stack([s.tokens for s in served]))
+    frequent = most_frequent_codes(gt_tokens)
+    preds = {
+        "generated": np.stack([s.bev for s in served]),
+        "gt_tokens": np.concatenate(
+            [tok.decode(gt_tokens[r]).numpy() for r in _batches(len(gt), batch)]
+        ),
+        "constant": median_map(gt),
+        "most_frequent_code": tok.decode(frequent).numpy(),
+    }
+    pixels = {k: {n: pixel_metrics(p, gt, w) for n, w in sets.items()} for k, p in preds.items()}
+    m_per_px = BEVSpec(size_px=gt.shape[1]).m_per_px
+    accuracy, skipped = {}, 0
+    for kind, pred in preds.items():
+        hits, skipped = goal_direction_hits(pred[..., 1], gt[..., 1], m_per_px)
+        accuracy[kind] = float(np.mean(hits)) if hits else None
+    ahead = straight_ahead_hits(gt[..., 1], m_per_px)
+    accuracy["straight_ahead"] = float(np.mean(ahead)) if ahead else None
+    tokens = {
+        "teacher_forced_accuracy": float(per["teacher_forced_hits"].mean()),
+        "free_running_accuracy": float((generated == gt_tokens).float().mean()),
+        "most_frequent_code_accuracy": float((frequent == gt_tokens).float().mean()),
+        "codes_in_use": int(torch.unique(gt_tokens).numel()),
+        "codebook_size": tok.config.codebook_size,
+        "median_nearest_code_cosine": float(nearest_code_cosine(tok.quantizer.codebook).median()),
+    }
+    goal = {"within_deg": 45.0, "states": len(gt) - skipped, "skipped": skipped}
+    return {"pixels": pixels, "goal_direction": goal | {"accuracy": accuracy}, "tokens": tokens}
+
+
+def analyse(
+    cfg: ProbeConfig, model: MapDreamModel, states: list[ProbeState], served: list[Served]
+) -> dict:
+    """The report (the JSON document) from the probed states."""
+    use_map = model.config.use_map
+    gt_tokens = None
+    if use_map:
+        maps = torch.from_numpy(np.stack([s.gt_bev for s in states]))
+        gt_tokens = torch.cat(
+            [model.bev_tokenizer.encode(maps[r]) for r in _batches(len(maps), cfg.batch)]
+        )
+    donors = donor_rows([s.episode_id for s in states], cfg.seed)
+    per = model_figures(model, states, served, gt_tokens, donors, cfg.batch)
+    expert_first = np.array([s.expert_chunk[0] for s in states])
+    served_first = np.array([s.first_action for s in served])
+    agree = {"generated": float(np.mean(served_first == expert_first))}
+    report = {
+        "split": cfg.split,
+        "episodes": len({s.episode_id for s in states}),
+        "every": cfg.every,
+        "states": len(states),
+        "seed": cfg.seed,
+        "use_map": use_map,
+        "policy_map_codes": "gt" if use_map else None,
+        "sensitivity": {
+            "map": sensitivity(per, "map") if use_map else None,
+            "policy": sensitivity(per, "policy"),
+        },
+        "pixels": None,
+        "goal_direction": None,
+        "tokens": None,
+        "first_action_agreement": agree,
+        "skipped": [],
+    }
+    if not use_map:
+        agree["no_map"] = agree.pop("generated")
+        report["skipped"].append(
+            "map figures (map sensitivity, pixels, goal direction, tokens, first action by map "
+            "kind): this checkpoint's policy reads no map (config.use_map False)"
+        )
+        return report
+    for kind in ("gt", "shuffled", "constant"):
+        agree[kind] = float(np.mean(per[f"first_action/{kind}"] == expert_first))
+    return report | map_figures(model, states, served, gt_tokens, per, cfg.batch)
+
+
+def probe(cfg: ProbeConfig, progress: bool = True) -> dict:
+    """Run the probe; writes OUT/probe.json and OUT/probe.md when `out` is set."""
+    ecfg = cfg.eval_config()
+    model = load_model(ecfg)  # fails before any rendering
+    torch.manual_seed(cfg.seed)
+    t0 = time.perf_counter()
+    states, served = collect(cfg, model, progress)
+    head = {"checkpoint": str(ecfg.checkpoint_path()), "model_version": model.version}
+    report = head | analyse(cfg, model, states, served)
+    report["wall_s"] = round(time.perf_counter() - t0, 1)
+    if cfg.out is not None:
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        (cfg.out / "probe.json").write_text(json.dumps(report, indent=2) + "\n")
+        (cfg.out / "probe.md").write_text(format_markdown(report) + "\n")
+    return report
+
+
+def _f(x: float | None, digits: int = 3, signed: bool = False) -> str:
+    if x is None:
+        return "-"
+    return f"{x:+.{digits}f}" if signed else f"{x:.{digits}f}"
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}%"
+
+
+def format_markdown(r: dict) -> str:
+    """The report as markdown tables."""
+    out = [
+        f"probe of {r['model_version']} on {r['split']}: {r['states']} states of "
+        f"{r['episodes']} oracle replays (every {r['every']}th), {r['wall_s']} s",
+        "",
+        "| NLL (nats) | as served | instruction swapped | current swapped | history swapped "
+        "| no history |",
+        "|---|---|---|---|---|---|",
+    ]
+    variants = ("instruction", "current", "history", "no_history")
+    for module, what in (("map", "map module, GT map tokens"), ("policy", "policy, expert chunk")):
+        s = r["sensitivity"][module]
+        if s is not None:
+            cells = [_f(s["delta"][v], signed=True) for v in variants]
+            out.append(f"| {what} | {_f(s['nll'])} | " + " | ".join(cells) + " |")
+    codes = {"gt": "given the GT map's codes", None: "no map"}[r["policy_map_codes"]]
+    out += ["", f"(changes when the input is another episode's or removed; policy {codes})"]
+    if r["pixels"] is not None:
+        out += [
+            "",
+            "| map | pixels | share | occupancy acc | distance MAE | landmark IoU |",
+            "|---|---|---|---|---|---|",
+        ]
+        for kind, sets in r["pixels"].items():
+            total = sets["observed"]["pixels"] + sets["unobserved"]["pixels"]
+            for name, m in sets.items():
+                share = m["pixels"] / total if total else None
+                out.append(
+                    f"| {kind} | {name} | {_pct(share)} | {_pct(m['occupancy_accuracy'])} | "
+                    f"{_f(m['distance_mae'])} | {_f(m['landmark_iou'])} |"
+                )
+        g = r["goal_direction"]
+        kinds = list(g["accuracy"])
+        out += [
+            "",
+            f"goal direction within {g['within_deg']:.0f} deg ({g['states']} states, "
+            f"{g['skipped']} skipped: no GT direction)",
+            "",
+            "| " + " | ".join(kinds) + " |",
+            "|" + "---|" * len(kinds),
+            "| " + " | ".join(_pct(g["accuracy"][k]) for k in kinds) + " |",
+        ]
+        t = r["tokens"]
+        out += [
+            "",
+            "| token accuracy teacher forced | free running | most frequent code | "
+            "codes in use | median cos to nearest code |",
+            "|---|---|---|---|---|",
+            f"| {_pct(t['teacher_forced_accuracy'])} | {_pct(t['free_running_accuracy'])} | "
+            f"{_pct(t['most_frequent_code_accuracy'])} | {t['codes_in_use']} of "
+            f"{t['codebook_size']} | {_f(t['median_nearest_code_cosine'])} |",
+        ]
+    a = r["first_action_agreement"]
+    out += [
+        "",
+        "| first-action agreement | " + " | ".join(a) + " |",
+        "|---|" + "---|" * len(a),
+        "| with the expert | " + " | ".join(_f(v) for v in a.values()) + " |",
+    ]
+    out += [f"\nskipped: {s}" for s in r["skipped"]]
+    return "\n".join(out)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The `probe` flags."""
+    d = ProbeConfig()
+    p.add_argument("--checkpoint", type=Path, help=f"checkpoint dir (default {DEFAULT_CHECKPOINT})")
+    p.add_argument(
+        "--split", default=d.split, help=f"one of {', '.join(SPLITS)} (default {d.split})"
+    )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=d.episodes,
+        help=f"the split's first N episodes (default {d.episodes})",
+    )
+    p.add_argument(
+        "--every",
+        type=int,
+        default=d.every,
+        metavar="K",
+        help=f"probe every K-th state of each oracle replay (default {d.every})",
+    )
+    p.add_argument("--data-dir", type=Path, help="read the split's json.gz from here if written")
+    p.add_argument("--out", type=Path, help="also write probe.json and probe.md here")
+    p.add_argument(
+        "--seed", type=int, default=d.seed, help="seed of the input swaps' donors (default 0)"
+    )
+    p.add_argument(
+        "--batch",
+        type=int,
+        default=d.batch,
+        help=f"episodes served in lock-step (default {d.batch})",
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print the JSON report instead of the tables"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """Entry point of `mapdream-trainer probe`."""
+    try:
+        names = [f.name for f in fields(ProbeConfig) if hasattr(args, f.name)]
+        cfg = ProbeConfig(**{name: getattr(args, name) for name in names})
+        report = probe(cfg, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"error: {err}") from None
+    print(json.dumps(report, indent=2) if args.json else format_markdown(report))
+    return 0
