@@ -154,7 +154,7 @@ class ModelAgent:
             gt = self.sim.ground_truth_bev()
         if self.gt_maps:
             override = self.model.bev_tokenizer.encode(torch.from_numpy(gt)[None])
-        poses = [(o.pose.x, o.pose.z, o.pose.heading_rad) for o in observations]
+        poses = [o.pose.odometry() for o in observations]
         return [o.rgb for o in observations], override, gt, poses
 
     def take(self, result, observations: list[Observations], gt) -> list[int]:

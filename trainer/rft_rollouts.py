@@ -185,11 +185,6 @@ def _roll_in(
     return seen
 
 
-def _odometry(observations: list) -> list[tuple[float, float, float]]:
-    """The simulator's poses of observations, as a robot's odometry."""
-    return [(o.pose.x, o.pose.z, o.pose.heading_rad) for o in observations]
-
-
 def sample_group(
     model: MapDreamModel,
     sim,
@@ -214,7 +209,9 @@ def sample_group(
     g_size, n_act = cfg.group_size, model.config.chunk_actions
     session = new_session(model, episode.instruction_text)
     if len(seen) > 1:
-        observe(model, [session], [[o.rgb for o in seen[:-1]]], [_odometry(seen[:-1])])
+        observe(
+            model, [session], [[o.rgb for o in seen[:-1]]], [[o.pose.odometry() for o in seen[:-1]]]
+        )
     sessions = [session.fork() for _ in range(g_size)]
     snaps = [sim.snapshot()] * g_size
     pending = [[seen[-1]] for _ in range(g_size)]
@@ -232,7 +229,7 @@ def sample_group(
         results = step(
             model, live, [[o.rgb for o in pending[g]] for g in idx], policy_sampling, generator,
             return_bev=False, map_sampling=map_sampling,
-            new_poses=[_odometry(pending[g]) for g in idx],
+            new_poses=[[o.pose.odometry() for o in pending[g]] for g in idx],
         )  # fmt: skip
         ctx = step_context(model, live)
         guided = rng.random() < cfg.expert_in_group

@@ -104,6 +104,21 @@ def generate(
     return Generated(torch.stack(tokens, 1), torch.stack(logprobs, 1))
 
 
+def teacher_forced_log_softmax(
+    net: Transformer,
+    prefix: torch.Tensor,
+    prefix_mask: torch.Tensor,
+    bos: torch.Tensor,
+    embed: Embed,
+    head: Head,
+    tokens: torch.Tensor,
+    temperature: float = 1.0,
+) -> torch.Tensor:
+    """log p(. | tokens before it, prefix) at every position, (B, n, V); one forward pass."""
+    logits = teacher_forced_logits(net, prefix, prefix_mask, bos, embed, head, tokens)
+    return F.log_softmax(logits / temperature, dim=-1)
+
+
 def teacher_forced_logprobs(
     net: Transformer,
     prefix: torch.Tensor,
@@ -115,8 +130,9 @@ def teacher_forced_logprobs(
     temperature: float = 1.0,
 ) -> torch.Tensor:
     """log p(tokens | prefix) per token, (B, n), differentiable; one full forward pass."""
-    logits = teacher_forced_logits(net, prefix, prefix_mask, bos, embed, head, tokens)
-    logp = F.log_softmax(logits / temperature, dim=-1)
+    logp = teacher_forced_log_softmax(
+        net, prefix, prefix_mask, bos, embed, head, tokens, temperature
+    )
     return logp.gather(-1, tokens[..., None]).squeeze(-1)
 
 

@@ -18,8 +18,8 @@ from mapdream.model.decoding import (
     Generated,
     SamplingConfig,
     generate,
+    teacher_forced_log_softmax,
     teacher_forced_logits,
-    teacher_forced_logprobs,
 )
 from mapdream.model.poses import PoseEmbedding
 from mapdream.model.transformer import PrefixKV, Transformer, init_weights
@@ -88,14 +88,22 @@ class MapModule(nn.Module):
             instruction_kv,
         )
 
+    def log_softmax(
+        self, ctx: StepContext, tokens: torch.Tensor, temperature: float = 1.0
+    ) -> torch.Tensor:
+        """Teacher-forced log-distribution over the codes at each of tokens' positions,
+        (B, n, codebook_size), differentiable (its argmax is the teacher-forced guess)."""
+        prefix, mask = self._prefix(ctx)
+        return teacher_forced_log_softmax(
+            self.net, prefix, mask, self.bos, self.codes, self._head, tokens, temperature
+        )
+
     def logprobs(
         self, ctx: StepContext, tokens: torch.Tensor, temperature: float = 1.0
     ) -> torch.Tensor:
         """Teacher-forced log p(tokens), (B, n), differentiable."""
-        prefix, mask = self._prefix(ctx)
-        return teacher_forced_logprobs(
-            self.net, prefix, mask, self.bos, self.codes, self._head, tokens, temperature
-        )
+        logp = self.log_softmax(ctx, tokens, temperature)
+        return logp.gather(-1, tokens[..., None]).squeeze(-1)
 
     def logits(self, ctx: StepContext, inputs: torch.Tensor) -> torch.Tensor:
         """Logits (B, n, codebook) of every map position given `inputs` (B, n) before it."""

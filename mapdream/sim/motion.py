@@ -34,6 +34,10 @@ class Pose:
         """[x, y, z] with the floor at y = 0, as episode files store positions."""
         return [self.x, 0.0, self.z]
 
+    def odometry(self) -> tuple[float, float, float]:
+        """(x, z, heading_rad): what a robot's odometry reports (`mapdream.model.poses`)."""
+        return (self.x, self.z, self.heading_rad)
+
 
 @dataclass(frozen=True)
 class MotionConfig:
