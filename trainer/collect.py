@@ -7,7 +7,9 @@ the expert's next N = 3 actions at each step, so every visited state is labelled
 shortest-path expert rolled forward N steps from its pose. Oracle rollouts replay the
 ground-truth actions; DAgger rollouts run a policy (a noisy expert for now, any
 `(pose, obs) -> action` callable later). Shards are written atomically and listed in a
-manifest, so a rerun resumes. See docs/samples-format.md.
+manifest, so a rerun resumes. Each state also stores the current view's dense targets
+(`sim.bev.ViewTargets`), on which the frame encoder is pretrained (issue 17). See
+docs/samples-format.md.
 """
 
 from __future__ import annotations

@@ -215,10 +215,13 @@ def make_sim(cfg: RolloutConfig):
 
 
 def run_rollout(sim, job: Job, cfg: RolloutConfig) -> Rollout:
-    """Roll one job out in `sim`: every state's frame, GT BEV, pose, label chunk and action."""
+    """Roll one job out in `sim`: every state's frame, GT BEV, view targets, pose, label chunk
+    and action."""
     from mapdream.data.samples import Rollout
+    from mapdream.sim.bev import ViewTargets
 
     obs = sim.reset(job.episode)
+    views = ViewTargets(sim.scene, sim.grid, sim.bev_spec)  # the frame encoder's targets
     gx, _, gz = job.episode.goal_position
     expert = ShortestPathExpert.toward(sim.grid, gx, gz, motion=sim.motion)
     labeler = ExpertLabeler(expert, sim.grid, sim.motion)
@@ -226,11 +229,12 @@ def run_rollout(sim, job: Job, cfg: RolloutConfig) -> Rollout:
         policy: Policy = ReplayPolicy(list(job.gt.actions))
     else:
         policy = DAGGER_POLICIES[cfg.dagger_policy](job, labeler, cfg)
-    frames, bevs, poses, labels, actions = [], [], [], [], []
+    frames, bevs, view, poses, labels, actions = [], [], [], [], [], []
     while True:
         pose = sim.pose
         frames.append(obs.rgb)
         bevs.append(sim.ground_truth_bev())
+        view.append(views.render(pose))
         poses.append((pose.x, pose.z, pose.heading_rad))
         labels.append(labeler.chunk(pose, cfg.chunk_actions))
         actions.append(int(policy(pose, obs)))
@@ -254,6 +258,7 @@ def run_rollout(sim, job: Job, cfg: RolloutConfig) -> Rollout:
         np.array(actions, np.int8),
         np.array(poses, np.float32),
         meta,
+        np.stack(view),
     )
 
 

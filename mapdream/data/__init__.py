@@ -3,6 +3,7 @@
 from mapdream.data.samples import (
     FORMAT,
     MANIFEST,
+    READABLE_FORMATS,
     Rollout,
     SampleShards,
     Shard,
@@ -14,6 +15,7 @@ from mapdream.data.samples import (
 __all__ = [
     "FORMAT",
     "MANIFEST",
+    "READABLE_FORMATS",
     "Rollout",
     "SampleShards",
     "Shard",

@@ -7,6 +7,9 @@ rollouts keeps every frame once, and the history O_t of sample t is chosen at re
 `pipeline.history_slots`, the function the served model uses. Shards are safetensors files
 (no pickle) holding per-frame PNGs (lossless, ~3x on frames and ~6x on BEV maps, decodable
 one frame at a time) concatenated with offsets, plus the rollouts' JSON in the header.
+Format 2 adds an optional per-state `view` PNG (the current view's dense targets,
+`mapdream.sim.bev.ViewTargets`: the frame encoder's pretraining targets, issue 17); format 1
+shards, which have none, still read.
 Shards are memory-mapped, so random access reads only the PNGs a sample needs. This module
 needs no GL, so DataLoader workers stay light. See docs/samples-format.md.
 """
@@ -28,7 +31,8 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from mapdream.pipeline import history_slots
 
-FORMAT = "mapdream-samples/1"
+FORMAT = "mapdream-samples/2"
+READABLE_FORMATS = ("mapdream-samples/1", FORMAT)  # 1: no view targets
 MANIFEST = "manifest.json"
 KINDS = ("oracle", "dagger")
 
@@ -43,6 +47,7 @@ class Rollout:
     actions: np.ndarray  # (n,) int8: the action executed at state t
     poses: np.ndarray  # (n, 3) float32: x, z, heading_rad
     meta: dict  # episode_id, scene_id, instruction, kind, ... (JSON-serializable)
+    view: np.ndarray | None = None  # (n, B, B, 3) uint8 view targets at state t (ViewTargets)
 
 
 def _encode(images: np.ndarray, level: int) -> list[bytes]:
@@ -66,7 +71,7 @@ class ShardWriter:
 
     def __init__(self, png_level: int = 1) -> None:
         self.png_level = png_level
-        self._png: dict[str, list[bytes]] = {"frames": [], "bev": []}
+        self._png: dict[str, list[bytes]] = {"frames": [], "bev": [], "view": []}
         self._arrays: dict[str, list[np.ndarray]] = {"labels": [], "actions": [], "poses": []}
         self.metas: list[dict] = []
 
@@ -78,8 +83,15 @@ class ShardWriter:
             raise ValueError(f"a rollout needs n >= 1 states in every array, got {shapes}, {n}")
         if rollout.meta.get("kind") not in KINDS:
             raise ValueError(f"rollout kind must be one of {KINDS}, got {rollout.meta.get('kind')}")
+        has_view = rollout.view is not None
+        if self.metas and has_view != bool(self._png["view"]):
+            raise ValueError("a shard's rollouts must all have view targets, or none")
+        if has_view and rollout.view.shape != rollout.bev.shape:
+            raise ValueError(f"view {rollout.view.shape}: expected the BEV's {rollout.bev.shape}")
         self._png["frames"] += _encode(rollout.frames, self.png_level)
         self._png["bev"] += _encode(rollout.bev, self.png_level)
+        if has_view:
+            self._png["view"] += _encode(rollout.view, self.png_level)
         self._arrays["labels"].append(rollout.labels.astype(np.int8))
         self._arrays["actions"].append(rollout.actions.astype(np.int8))
         self._arrays["poses"].append(rollout.poses.astype(np.float32))
@@ -96,6 +108,8 @@ class ShardWriter:
             **{k: np.concatenate(v) for k, v in self._arrays.items()},
         }
         for name, blobs in self._png.items():
+            if not blobs:  # no view targets: the shard reads as one without them
+                continue
             lengths = [len(b) for b in blobs]
             tensors[f"{name}_png"] = np.frombuffer(b"".join(blobs), np.uint8)
             tensors[f"{name}_offsets"] = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -114,17 +128,23 @@ class Shard:
         self.path, self.first_rollout = Path(path), first_rollout
         f = self._file()
         header = f.metadata() or {}
-        if header.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a {FORMAT} shard (format {header.get('format')!r})")
+        if header.get("format") not in READABLE_FORMATS:
+            raise ValueError(
+                f"{path}: not a shard of {READABLE_FORMATS} (format {header.get('format')!r})"
+            )
         self.rollouts: list[dict] = json.loads(header["rollouts"])
-        self._t = {k: f.get_tensor(k) for k in self._SMALL}
+        self.has_view = "view_png" in set(f.keys())  # format 2 with view targets
+        small = self._SMALL + (("view_offsets",) if self.has_view else ())
+        self._t = {k: f.get_tensor(k) for k in small}
         self.offsets = self._t["rollout_offsets"]
 
     def _file(self):
         """The open safetensors file (reopened after a pickle, e.g. in a spawned worker)."""
         if getattr(self, "_f", None) is None:
             self._f = safe_open(str(self.path), framework="numpy")
-            self._png = {k: self._f.get_slice(f"{k}_png") for k in ("frames", "bev")}
+            keys = set(self._f.keys())
+            names = [k for k in ("frames", "bev", "view") if f"{k}_png" in keys]
+            self._png = {k: self._f.get_slice(f"{k}_png") for k in names}
         return self._f
 
     def __getstate__(self) -> dict:
@@ -153,9 +173,17 @@ class Shard:
         """GT BEV map (B, B, 3) uint8 of rollout r at state t."""
         return self._image("bev", r, t)
 
+    def view(self, r: int, t: int) -> np.ndarray:
+        """View targets (B, B, 3) uint8 of rollout r at state t (ValueError if the shard has
+        none: format 1, or written without them)."""
+        if not self.has_view:
+            raise ValueError(f"{self.path}: no view targets (collected before format 2)")
+        return self._image("view", r, t)
+
     def rollout(self, r: int) -> Rollout:
-        """Every state of rollout r, decoded."""
+        """Every state of rollout r, decoded (`view` None where the shard has none)."""
         n, a = self.rollouts[r]["n_states"], int(self.offsets[r])
+        view = np.stack([self.view(r, t) for t in range(n)]) if self.has_view else None
         return Rollout(
             frames=self.frames(r),
             bev=np.stack([self.bev(r, t) for t in range(n)]),
@@ -163,6 +191,7 @@ class Shard:
             actions=self._t["actions"][a : a + n].copy(),
             poses=self._t["poses"][a : a + n].copy(),
             meta=dict(self.rollouts[r]),
+            view=view,
         )
 
     def frames(self, r: int) -> np.ndarray:
@@ -173,7 +202,8 @@ class Shard:
         """The training sample (rollout r, state t) as a dict of tensors (plus strings).
 
         frames=False leaves out the images of o_t and O_t ("frame", "history"), for readers
-        that look frame features up by (rollout, t) instead of decoding them.
+        that look frame features up by (rollout, t) instead of decoding them. "view" (the
+        view targets) is there only if the shard has them (`has_view`).
         """
         i = self._row(r, t)
         slots = history_slots(t, history_frames)
@@ -187,6 +217,8 @@ class Shard:
             for k, j in enumerate(slots):
                 history[k] = self.frame(r, j)
             images = {"frame": torch.from_numpy(current), "history": torch.from_numpy(history)}
+        if self.has_view:
+            images["view"] = torch.from_numpy(self.view(r, t))
         return {
             **images,
             "history_mask": torch.from_numpy(index >= 0),
@@ -211,8 +243,8 @@ def read_manifest(directory: str | os.PathLike) -> dict:
             f"{directory}: no {MANIFEST}; collect samples with `mapdream-trainer collect`"
         )
     manifest = json.loads(path.read_text())
-    if manifest.get("format") != FORMAT:
-        raise ValueError(f"{path}: format {manifest.get('format')!r}, expected {FORMAT!r}")
+    if manifest.get("format") not in READABLE_FORMATS:
+        raise ValueError(f"{path}: format {manifest.get('format')!r}, expected {READABLE_FORMATS}")
     return manifest
 
 
@@ -262,6 +294,11 @@ class SampleShards:
     @property
     def n_rollouts(self) -> int:
         return int(self._rollout_starts[-1])
+
+    @property
+    def has_view(self) -> bool:
+        """Whether every shard has view targets (every sample then has a "view")."""
+        return all(self.shard(k).has_view for k in range(len(self.shards)))
 
     def rollout_rows(self) -> np.ndarray:
         """Sample index of state 0 of every global rollout: sample (rollout, t) is row + t."""

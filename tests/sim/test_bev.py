@@ -7,7 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from mapdream.sim.bev import OBSERVED_BLOCKED, OBSERVED_FREE, UNOBSERVED, BEVBuilder, BEVSpec
+from mapdream.sim.bev import (
+    OBSERVED_BLOCKED,
+    OBSERVED_FREE,
+    UNOBSERVED,
+    VIEW_CATEGORIES,
+    VIEW_ROOM_TYPES,
+    BEVBuilder,
+    BEVSpec,
+    ViewTargets,
+    view_targets,
+)
 from mapdream.sim.motion import Pose
 
 
@@ -72,3 +82,51 @@ def test_landmarks_mark_their_footprints(builder):
 def test_size_must_be_a_multiple_of_16():
     with pytest.raises(ValueError, match="multiple of 16"):
         BEVSpec(size_px=100)
+
+
+def _poses(grid, n, seed=0):
+    """n random navigable poses."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.nonzero(grid.navigable)
+    pick = rng.integers(len(rows), size=n)
+    xs = grid.origin_x + (cols[pick] + 0.5) * grid.res_m
+    zs = grid.origin_z + (rows[pick] + 0.5) * grid.res_m
+    headings = rng.uniform(-3, 3, n)
+    return [Pose(float(x), float(z), float(h)) for x, z, h in zip(xs, zs, headings, strict=True)]
+
+
+@pytest.mark.parametrize("size", [96, 192])
+def test_view_occupancy_is_a_one_pose_builders(builder, size):
+    scene, grid, field, _ = builder
+    spec = BEVSpec(size_px=size)
+    views = ViewTargets(scene, grid, spec)
+    for pose in _poses(grid, 12):
+        one = BEVBuilder(scene, grid, field, [], spec)
+        one.observe(pose)
+        view = views.render(pose)
+        assert view.shape == (size, size, 3) and view.dtype == np.uint8
+        np.testing.assert_array_equal(view[..., 0], one.render(pose)[..., 0])
+        # ids only on the cells this view sees, and in their tables' ranges
+        unseen = view[..., 0] == UNOBSERVED
+        assert not view[..., 1:][unseen].any()
+        assert view[..., 1].max() <= len(VIEW_CATEGORIES)
+        assert view[..., 2].max() <= len(VIEW_ROOM_TYPES)
+    np.testing.assert_array_equal(view_targets(scene, grid, pose, spec), view)
+
+
+def test_view_ids_name_the_object_and_room_in_sight(builder):
+    scene, grid, _, _ = builder
+    views = ViewTargets(scene, grid)
+    obj = next(o for o in scene.objects if o.height_m < 1.0)  # low: its whole top is seen
+    cx, cz = obj.center
+    room = next(r for r in scene.rooms if r.room_id == obj.room_id)
+    # from the far side of its room, facing it: the object ahead, the floor ahead of it
+    dz = 1.0 if cz < room.rect.center[1] else -1.0
+    x, z = grid.nearest_navigable(cx, cz + dz * 1.5)
+    heading = math.atan2(-(cx - x), -(cz - z))
+    view = views.render(Pose(x, z, heading))
+    s, mpp = view.shape[0], views.spec.m_per_px
+    d_m = math.hypot(cx - x, cz - z)
+    assert view[round(s / 2 - d_m / mpp), s // 2, 1] == 1 + VIEW_CATEGORIES.index(obj.category)
+    assert view[s // 2 - 3, s // 2, 2] == 1 + VIEW_ROOM_TYPES.index(room.room_type)
+    assert not view[s // 2 + 6 :, s // 2, 1:].any()  # behind the agent: unseen, no ids

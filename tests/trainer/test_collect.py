@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -11,11 +12,12 @@ from collections import Counter
 import numpy as np
 import pytest
 import torch
-from safetensors.numpy import load_file
+from safetensors.numpy import load_file, save_file
 from torch.utils.data import DataLoader
 
-from mapdream.data.samples import MANIFEST, SampleShards, Shard, StepSampleDataset
+from mapdream.data.samples import MANIFEST, SampleShards, Shard, ShardWriter, StepSampleDataset
 from mapdream.pipeline import history_slots
+from mapdream.sim.bev import UNOBSERVED, BEVSpec, ViewTargets
 from mapdream.sim.bev_maps import episode_bev_maps
 from mapdream.sim.episode import Action
 from mapdream.sim.expert import ShortestPathExpert
@@ -88,6 +90,7 @@ def test_smoke_collection_writes_consistent_shards_and_manifest(collected, shard
     r = shards.rollout(0)
     assert r.frames.shape[1:] == (96, 96, 3) and r.bev.shape[1:] == (96, 96, 3)
     assert r.frames.dtype == np.uint8 and r.labels.shape[1] == 3
+    assert shards.has_view and r.view.shape == r.bev.shape and r.view.dtype == np.uint8
 
 
 def test_oracle_rollouts_replay_gt_and_are_labelled_with_its_next_3_actions(shards, episodes):
@@ -135,6 +138,66 @@ def test_dagger_rollouts_leave_the_path_and_are_labelled_by_the_expert(shards, e
         max_offsets.append(max(off))
         assert len(r.actions) != len(gt.actions) or r.actions.tolist() != gt.actions
     assert max(max_offsets) > 0.5, max_offsets
+
+
+def test_view_targets_are_each_states_own_view(shards, episodes):
+    for i in (0, 1):  # an oracle and a DAgger rollout
+        r = shards.rollout(i)
+        episode, _ = episodes[r.meta["episode_id"]]
+        scene = load_scene(episode.scene_id)
+        views = ViewTargets(scene, NavGrid.from_scene(scene), BEVSpec())
+        pose = _start(episode)
+        for t, a in enumerate(r.actions):  # replay in float64: the exact poses of the views
+            np.testing.assert_array_equal(r.view[t], views.render(pose))
+            pose, _ = apply_action(views.grid, pose, Action(int(a)))
+        # ids only where this view sees; the BEV's occupancy holds at least what the view sees
+        seen = r.view[..., 0] != UNOBSERVED
+        assert not r.view[..., 1:][~seen].any() and r.view[..., 2][seen].any()
+        assert (r.bev[..., 0][seen] == r.view[..., 0][seen]).all()
+        s = shards.sample(i, 1)
+        np.testing.assert_array_equal(s["view"].numpy(), r.view[1])
+
+
+def _as_format_1(src, dst):
+    """A copy of a collected folder as the format-1 code wrote it: no view targets."""
+    dst.mkdir()
+    shutil.copytree(src / "episodes", dst / "episodes")
+    m = json.loads((src / MANIFEST).read_text())
+    for entry in m["shards"]:
+        t = load_file(str(src / entry["file"]))
+        t = {k: v for k, v in t.items() if not k.startswith("view_")}
+        header = {
+            "format": "mapdream-samples/1",
+            "rollouts": json.dumps(Shard(src / entry["file"]).rollouts),
+        }
+        save_file(t, str(dst / entry["file"]), metadata=header)
+    (dst / MANIFEST).write_text(json.dumps({**m, "format": "mapdream-samples/1"}))
+
+
+def test_format_1_shards_still_read_without_view_targets(collected, shards, tmp_path):
+    old_dir = tmp_path / "v1"
+    _as_format_1(collected, old_dir)
+    old = SampleShards(old_dir)
+    assert len(old) == len(shards) and not old.has_view
+    a, b = old.sample(1, 2), shards.sample(1, 2)
+    assert "view" not in a and set(b) - set(a) == {"view"}
+    assert all(torch.equal(a[k], b[k]) for k in a if isinstance(a[k], torch.Tensor))
+    r = old.rollout(1)
+    assert r.view is None and np.array_equal(r.frames, shards.rollout(1).frames)
+    with pytest.raises(ValueError, match="no view targets"):
+        old.shard(0).view(0, 0)
+    with pytest.raises(SystemExit, match="format"):  # a format-1 folder is not resumed
+        collect(CONFIG, old_dir, workers=1, progress=False)
+
+
+def test_a_shard_holds_view_targets_for_all_its_rollouts_or_none(shards):
+    r = shards.rollout(0)
+    writer = ShardWriter()
+    writer.add(r)
+    with pytest.raises(ValueError, match="all have view targets, or none"):
+        writer.add(dataclasses.replace(r, view=None))
+    with pytest.raises(ValueError, match="expected the BEV's"):
+        ShardWriter().add(dataclasses.replace(r, view=r.view[:, :48]))
 
 
 def test_history_indices_are_the_pipelines(shards):
