@@ -74,18 +74,12 @@ class SampleTable:
 
     @property
     def has_views(self) -> bool:
-        """Whether every shard holds the frame encoder's view targets (samples format 2)."""
-        shards = range(len(self.index.shards))
-        return all(getattr(self.index.shard(k), "has_view", False) for k in shards)
+        """Whether the samples hold the frame encoder's view targets (samples format 2)."""
+        return self.index.has_views
 
     def views(self, idx: torch.Tensor) -> np.ndarray:
         """The view targets of samples `idx`, (B, S, S, 3) uint8 (`ViewTargets`)."""
-        return np.stack([self._view(int(self.rollout[i]), int(self.t[i])) for i in idx])
-
-    def _view(self, rollout: int, t: int) -> np.ndarray:
-        k = int(np.searchsorted(self.index._rollout_starts, rollout, side="right")) - 1
-        shard = self.index.shard(k)
-        return shard.view(rollout - shard.first_rollout, t)
+        return np.stack([self.index.view(int(self.rollout[i]), int(self.t[i])) for i in idx])
 
     def frames(self, idx: torch.Tensor) -> np.ndarray:
         """The RGB frames of samples `idx`, (B, S, S, 3) uint8."""

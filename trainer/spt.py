@@ -51,6 +51,7 @@ from mapdream.model.config import (
 )
 from mapdream.model.context import StepContext
 from mapdream.model.frame_encoder import resize_frames
+from mapdream.model.frame_pretrain import FrameTargetHeads, pretrain_loss
 from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.model.text_tokenizer import TextTokenizer, train_default_tokenizer
 from mapdream_trainer import train_utils as tu
@@ -218,11 +219,8 @@ class StageLoss(nn.Module):
             size = model.config.frame.frame_size_px
             frames = torch.from_numpy(resize_frames(table.frames(idx), size)).to(device)
             views = torch.from_numpy(table.views(idx)).to(device)
-            from mapdream.model import frame_pretrain
-
-            loss, self.parts = frame_pretrain.pretrain_loss(
-                model.frame_encoder, self.heads, frames, views
-            )
+            loss, parts = pretrain_loss(model.frame_encoder, self.heads, frames, views)
+            self.parts = {f"frame_{k}": v.item() for k, v in parts.items() if k != "total"}
             return loss
         if self.stage == "map":
             ctx = self.features.context(model, table, idx, device)
@@ -338,9 +336,7 @@ def run_stage(
     modules = [model.get_submodule(name) for name in TRAINABLE[stage]]
     heads = None
     if stage == "frame":
-        from mapdream.model import frame_pretrain
-
-        heads = frame_pretrain.FrameTargetHeads(model.config.frame.channels[-1]).to(d.device)
+        heads = FrameTargetHeads.for_encoder(model.frame_encoder).to(d.device)
         if state is not None and state[1]["stage"] == stage and "frame_heads" in state[0]:
             heads.load_state_dict(state[0]["frame_heads"])
         modules.append(heads)

@@ -334,6 +334,16 @@ class SampleShards:
         k, r = self._locate_rollout(rollout)
         return self.shard(k).bev(r, t)
 
+    def view(self, rollout: int, t: int) -> np.ndarray:
+        """View targets (B, B, 3) uint8 at state t of the global rollout index `rollout`."""
+        k, r = self._locate_rollout(rollout)
+        return self.shard(k).view(r, t)
+
+    @property
+    def has_views(self) -> bool:
+        """Whether every shard holds view targets (the frame encoder's pretraining)."""
+        return all(self.shard(k).has_view for k in range(len(self.shards)))
+
     def sample(self, rollout: int, t: int) -> dict:
         """The sample at state t of the global rollout index `rollout`."""
         k, r = self._locate_rollout(rollout)

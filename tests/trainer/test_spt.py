@@ -12,30 +12,13 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 from safetensors.torch import load_file, save_file
-from torch.utils.data import DataLoader, default_collate
 
-from mapdream.data.samples import (
-    FORMAT,
-    MANIFEST,
-    Rollout,
-    SampleShards,
-    ShardWriter,
-    StepSampleDataset,
-)
+from mapdream.data.samples import FORMAT, MANIFEST, Rollout, SampleShards, ShardWriter
 from mapdream.model.mapdream_model import MapDreamModel, build_model
-from mapdream.pipeline import new_session, step
+from mapdream.pipeline import new_session, step, step_context
 from mapdream_trainer.cli import main
-from mapdream_trainer.spt import (
-    SMOKE,
-    STAGES,
-    FrameFeatures,
-    SPTConfig,
-    map_loss,
-    model_config,
-    run_spt,
-    step_context,
-)
-from mapdream_trainer.train_utils import setup_distributed
+from mapdream_trainer.sample_table import SampleTable, TrunkFeatures
+from mapdream_trainer.spt import SMOKE, STAGES, SPTConfig, map_loss, model_config, run_spt
 from tests.tiny_models import CORPUS
 
 
@@ -54,12 +37,15 @@ def write_samples(out: Path, shards: int = 2, rollouts: int = 2, states: int = 6
             lm = np.zeros_like(occ)
             lm[:, 40:48, 40:48] = 255 * (r % 2)
             frames = rng.integers(0, 256, (n, 6, 6, 3), dtype=np.uint8).repeat(16, 1).repeat(16, 2)
+            # view targets: this view's occupancy, object category and room type ids
+            view = np.stack([occ, rng.integers(0, 3, occ.shape), (occ == 255) * 2], -1)
+            poses = np.cumsum(rng.normal(0, 0.3, (n, 3)), 0).astype(np.float32)
             i = k * rollouts + r
             meta = {"episode_id": i + 1, "scene_id": "s", "instruction": CORPUS[i % 3],
                     "kind": "oracle" if r % 2 == 0 else "dagger"}  # fmt: skip
             writer.add(Rollout(
                 frames, np.stack([occ, dist, lm], -1), rng.integers(0, 4, (n, 3)).astype(np.int8),
-                rng.integers(0, 4, n).astype(np.int8), np.zeros((n, 3), np.float32), meta,
+                rng.integers(0, 4, n).astype(np.int8), poses, meta, view.astype(np.uint8),
             ))  # fmt: skip
         name = f"shard-{k:05d}.safetensors"
         writer.write(out / name)
@@ -69,7 +55,10 @@ def write_samples(out: Path, shards: int = 2, rollouts: int = 2, states: int = 6
     return out
 
 
-SHORT = {"tokenizer_steps": 12, "map_steps": 12, "policy_steps": 12, "checkpoint_every": 6}
+SHORT = {
+    "tokenizer_steps": 12, "frame_steps": 12, "map_steps": 12, "policy_steps": 12,
+    "checkpoint_every": 6,
+}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +69,7 @@ def samples(tmp_path_factory) -> Path:
 def smoke(samples: Path, out: Path, **overrides) -> SPTConfig:
     """The --smoke settings on the tiny sample set (one thread: bitwise-repeatable)."""
     paths = {"data": str(samples), "out": str(out)}
-    return SPTConfig(**{**SMOKE, **SHORT, **paths, "shuffle_buffer": 64, **overrides})
+    return SPTConfig(**{**SMOKE, **SHORT, **paths, **overrides})
 
 
 def weights(model) -> dict[str, torch.Tensor]:
@@ -91,7 +80,7 @@ def weights(model) -> dict[str, torch.Tensor]:
 def full_run(samples, tmp_path_factory):
     """One uninterrupted smoke run through the CLI."""
     out = tmp_path_factory.mktemp("spt") / "run"
-    argv = ["spt", "--smoke", "--data", str(samples), "--out", str(out), "--shuffle-buffer", "64"]
+    argv = ["spt", "--smoke", "--data", str(samples), "--out", str(out)]
     argv += [f"--{k.replace('_', '-')}={v}" for k, v in SHORT.items()]
     assert main(argv) == 0
     return out
@@ -117,48 +106,66 @@ def test_smoke_run_writes_a_checkpoint_that_steps(full_run, samples):
 
 
 def test_training_context_matches_the_served_step(samples, tokenizer):
-    """The map module sees in training exactly what `pipeline.step` gives it (O_t sampled)."""
+    """The map module sees in training exactly what `pipeline.step` gives it: O_t sampled,
+    the frames' poses from odometry, the frame tokens from the cached trunk features."""
     cfg = model_config(smoke(samples, Path("unused")), 96, 96)
+    assert cfg.use_poses
     model = build_model(cfg, tokenizer, seed=0).eval()
-    shards = SampleShards(samples, cfg.history_frames)
-    rollout = shards.rollout(1)
+    table = SampleTable(str(samples), cfg.history_frames, progress=False)
+    rollout = table.index.rollout(1)
     session = new_session(model, rollout.meta["instruction"])
-    served = [step(model, [session], [[f]])[0] for f in rollout.frames]
-    batch = default_collate([shards.sample(1, t) for t in range(len(rollout.frames))])
-    assert batch["history_mask"][-1].all()  # the last states sample O_t from more frames
-    features = FrameFeatures.compute(model, smoke(samples, Path("unused")), setup_distributed())
+    contexts = []
+    for frame, pose in zip(rollout.frames, rollout.poses, strict=True):
+        step(model, [session], [[frame]], new_poses=[[tuple(pose)]])
+        contexts.append(step_context(model, [session]))
+    features = TrunkFeatures.compute(model.frame_encoder, table, torch.device("cpu"))
+    first = int(table.rollout_first[1])
+    idx = torch.arange(first, first + len(rollout.frames))
     with torch.no_grad():
-        ctx = step_context(model, batch, torch.device("cpu"))
-        cached = features.context(model, batch, torch.device("cpu"))
-        gen = model.map_module.generate(ctx)
-    assert torch.equal(gen.tokens, torch.from_numpy(np.stack([r.bev_tokens for r in served])))
-    lp = torch.from_numpy(np.stack([r.map_logprobs for r in served]))
-    torch.testing.assert_close(gen.logprobs, lp, atol=1e-4, rtol=1e-4)
-    for name in ("history", "history_mask", "current", "instr_ids"):  # cached frames: same input
-        torch.testing.assert_close(getattr(cached, name), getattr(ctx, name), atol=1e-5, rtol=0)
+        cached = features.context(model, table, idx, torch.device("cpu"))
+    assert cached.history_mask[-1].all()  # the last states sample O_t from more frames
+    for name in ("history", "history_mask", "current", "instr_ids", "history_pose"):
+        served = torch.cat([getattr(c, name) for c in contexts])
+        # fp16 features: the tokens agree to about 1e-2; everything else exactly
+        tol = 3e-2 if name in ("history", "current") else 1e-5
+        torch.testing.assert_close(getattr(cached, name), served, atol=tol, rtol=0)
 
 
 def test_map_loss_falls_on_a_tiny_batch(samples, tokenizer):
-    cfg = model_config(smoke(samples, Path("unused")), 96, 96)
-    model = build_model(cfg, tokenizer, seed=0)
-    batch = next(iter(DataLoader(StepSampleDataset(samples, cfg.history_frames), 8)))
+    cfg = smoke(samples, Path("unused"))
+    model = build_model(model_config(cfg, 96, 96), tokenizer, seed=0)
+    table = SampleTable(str(samples), model.config.history_frames, progress=False)
+    features = TrunkFeatures.compute(model.frame_encoder, table, torch.device("cpu"))
+    idx = torch.arange(8)
+    targets = model.bev_tokenizer.encode(table.bev()[idx])
     params = [*model.frame_encoder.parameters(), *model.map_module.parameters()]
     opt = torch.optim.AdamW(params, lr=3e-3)
     losses = []
     for _ in range(30):
-        loss = map_loss(model, batch, torch.device("cpu"))
+        ctx = features.context(model, table, idx, torch.device("cpu"))
+        loss, parts = map_loss(model, ctx, targets, table.bev()[idx], cfg)
+        assert set(parts) == {"map_ce", "map_pixel"}
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(loss.item())
+        losses.append(parts["map_ce"])
     assert losses[-1] < 0.6 * losses[0], losses
+
+
+def test_batches_are_drawn_across_all_rollouts_and_repeat_by_step(samples):
+    table = SampleTable(str(samples), 4, progress=False)
+    draws = [table.draw(8, seed=0, stage=2, step=s, rank=0) for s in range(20)]
+    assert torch.equal(draws[3], table.draw(8, seed=0, stage=2, step=3, rank=0))
+    assert not torch.equal(draws[3], table.draw(8, seed=0, stage=2, step=3, rank=1))
+    seen = torch.unique(table.rollout[torch.cat(draws)])
+    assert len(seen) == table.index.n_rollouts  # 160 draws reach every rollout
 
 
 def test_resume_continues_and_matches_an_uninterrupted_run(samples, full_run, tmp_path):
     out = tmp_path / "run"
-    assert run_spt(smoke(samples, out, stop_after_steps=15)) is None  # 12 tokenizer + 3 map
+    assert run_spt(smoke(samples, out, stop_after_steps=27)) is None  # 12 + 12 frame + 3 map
     state = json.loads((out / "state" / "state.json").read_text())
-    assert (state["stage"], state["step"], state["done"]) == ("map", 3, ["tokenizer"])
+    assert (state["stage"], state["step"], state["done"]) == ("map", 3, ["tokenizer", "frame"])
     with pytest.raises(FileExistsError):
         run_spt(smoke(samples, out))  # a run is there: refuse to start over silently
     resumed = run_spt(smoke(samples, out, resume=True))
@@ -172,7 +179,9 @@ def test_resume_continues_and_matches_an_uninterrupted_run(samples, full_run, tm
 def _ddp_worker(rank: int, port: int, samples: str, out: str) -> None:
     env = {"RANK": str(rank), "WORLD_SIZE": "2", "LOCAL_RANK": str(rank)}
     os.environ.update({**env, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
-    cfg = smoke(Path(samples), Path(out), tokenizer_steps=4, map_steps=3, policy_steps=3)
+    cfg = smoke(
+        Path(samples), Path(out), tokenizer_steps=4, frame_steps=3, map_steps=3, policy_steps=3
+    )
     model = run_spt(cfg)
     save_file(weights(model), Path(out) / f"weights{rank}.safetensors")
 
@@ -192,7 +201,8 @@ def test_ddp_two_cpu_ranks_keep_identical_parameters(samples, tmp_path):
 
 @pytest.mark.parametrize("variant", ["no-map", "gt-maps"])
 def test_policy_variants(samples, tmp_path, variant):
-    cfg = smoke(samples, tmp_path, tokenizer_steps=3, map_steps=2, policy_steps=3, variant=variant)
+    steps = {"tokenizer_steps": 3, "frame_steps": 2, "map_steps": 2, "policy_steps": 3}
+    cfg = smoke(samples, tmp_path, **steps, variant=variant)
     run_spt(cfg)
     model = MapDreamModel.load(tmp_path / "checkpoint")
     assert model.config.use_map == (variant != "no-map")
@@ -203,8 +213,8 @@ def test_policy_variants(samples, tmp_path, variant):
 def test_stop_at_a_stage_end_leaves_the_next_stage_untouched(samples, tmp_path):
     assert run_spt(smoke(samples, tmp_path, stop_after_steps=24)) is None  # 12 + 12
     state = json.loads((tmp_path / "state" / "state.json").read_text())
-    assert state["done"] == ["tokenizer", "map"]
-    assert not (tmp_path / FrameFeatures.FILE).exists()  # the policy stage did not start
+    assert state["done"] == ["tokenizer", "frame"]
+    assert not (tmp_path / TrunkFeatures.FILE).exists()  # the map stage did not start
 
 
 def test_init_from_trains_only_a_fresh_policy_on_the_shared_map_module(full_run, samples, tmp_path):
@@ -220,7 +230,7 @@ def test_init_from_trains_only_a_fresh_policy_on_the_shared_map_module(full_run,
             assert torch.equal(value, source[name]), name
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert {r["stage"] for r in records} == {"config", "policy"}
-    assert not (tmp_path / FrameFeatures.FILE).exists()  # the source run's features were reused
+    assert not (tmp_path / TrunkFeatures.FILE).exists()  # the source run's features were reused
     assert not (tmp_path / "map_cache").exists()
 
 
