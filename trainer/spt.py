@@ -60,6 +60,7 @@ from mapdream_trainer.sample_table import SampleTable, TrunkFeatures
 _f = tu.flag  # a config field with its --help text
 STAGES = ("tokenizer", "frame", "map", "policy")
 VARIANTS = ("map", "no-map", "gt-maps")
+GT_TOKENS = "gt_tokens.safetensors"
 
 
 @dataclass(frozen=True)
@@ -241,19 +242,23 @@ class StageLoss(nn.Module):
 
 
 @torch.no_grad()
-def gt_tokens(model: MapDreamModel, table: SampleTable, out: Path, d: tu.Dist) -> torch.Tensor:
-    """Every sample's GT-map codes under the frozen tokenizer, (N, n), cached in --out."""
-    path = out / "gt_tokens.safetensors"
-    if path.is_file():
-        return load_file(path)["tokens"]
+def gt_tokens(model: MapDreamModel, table: SampleTable, cfg: SPTConfig, d: tu.Dist) -> torch.Tensor:
+    """Every sample's GT-map codes under the frozen tokenizer, (N, n), cached in --out (or
+    read from --init-from, whose tokenizer this run shares)."""
+    for where in filter(None, (cfg.out, cfg.init_from)):
+        if (Path(where) / GT_TOKENS).is_file():
+            return load_file(Path(where) / GT_TOKENS)["tokens"]
     bev, parts = table.bev(), []
+    bar = tqdm(total=len(bev), desc="GT tokens", disable=not d.is_main, file=sys.stderr)
     for start in range(0, len(bev), 512):
         parts.append(model.bev_tokenizer.encode(bev[start : start + 512].to(d.device)).cpu())
+        bar.update(len(parts[-1]))
+    bar.close()
     tokens = torch.cat(parts)
     if d.is_main:
-        tmp = out / ".gt_tokens.safetensors.tmp"
+        tmp = Path(cfg.out) / f".{GT_TOKENS}.tmp"
         save_file({"tokens": tokens}, tmp)
-        os.replace(tmp, path)
+        os.replace(tmp, Path(cfg.out) / GT_TOKENS)
     tu.barrier()
     return tokens
 
@@ -350,8 +355,8 @@ def run_stage(
             data.features = TrunkFeatures.load_or_compute(
                 model.frame_encoder, data.table, dirs, d.device
             )
-        if data.gt_tokens is None:
-            data.gt_tokens = gt_tokens(model, data.table, Path(cfg.out), d)
+        if data.gt_tokens is None and (stage == "map" or cfg.variant != "no-map"):
+            data.gt_tokens = gt_tokens(model, data.table, cfg, d)
     if stage == "policy" and cfg.variant == "map":
         maps = generated_maps(model, cfg, d, metrics, data.table, data.features, data.gt_tokens)
         for m in modules:

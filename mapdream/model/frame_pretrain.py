@@ -52,8 +52,9 @@ class FrameTargetConfig:
     room_weight: float = 1.0
     # a foreground cell's weight in each cross-entropy, relative to 1 for the rest (seen
     # cells for occupancy, objects / rooms for the others): ~90% of a view's cells are unseen
-    # and ~99% hold no object, so plain cross-entropy (1.0) first learns "nothing there"
-    foreground_weight: float = 1.0
+    # and ~99% hold no object, so plain cross-entropy (1.0) first learns "nothing there";
+    # 5 learned room types on seen cells where 1.0 did not yet (150 steps of 3 houses)
+    foreground_weight: float = 5.0
 
     def __post_init__(self) -> None:
         if self.hidden < 1 or self.upsample_stages < 0 or self.foreground_weight <= 0:
