@@ -66,6 +66,7 @@ from mapdream_trainer.evaluate import (
 )
 from mapdream_trainer.probe_metrics import (
     donor_rows,
+    free_everywhere,
     goal_direction_hits,
     input_variants,
     median_map,
@@ -311,6 +312,8 @@ def map_figures(
         ),
         "constant": median_map(gt),
         "most_frequent_code": tok.decode(frequent).numpy(),
+        # observed pixels are mostly floor: "free everywhere" is the trivial map to beat there
+        "free_everywhere": free_everywhere(median_map(gt)),
     }
     pixels = {k: {n: pixel_metrics(p, gt, w) for n, w in sets.items()} for k, p in preds.items()}
     m_per_px = BEVSpec(size_px=gt.shape[1]).m_per_px

@@ -17,6 +17,7 @@ import torch
 
 from mapdream.model.bev_tokenizer import bev_occupancy_class
 from mapdream.model.context import StepContext
+from mapdream.sim.bev_codes import OBSERVED_FREE
 
 # StepContext fields by input, by name prefix: a new field (e.g. `history_pose`) joins its
 # input without a change here
@@ -188,6 +189,13 @@ def nearest_code_cosine(codebook: torch.Tensor) -> torch.Tensor:
     sim = unit @ unit.T
     sim.fill_diagonal_(float("-inf"))
     return sim.amax(dim=1)
+
+
+def free_everywhere(constant: np.ndarray) -> np.ndarray:
+    """`constant` (1, S, S, 3) with every pixel's occupancy set to observed free."""
+    out = constant.copy()
+    out[..., 0] = OBSERVED_FREE
+    return out
 
 
 def median_map(maps: np.ndarray) -> np.ndarray:

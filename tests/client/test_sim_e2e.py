@@ -59,12 +59,14 @@ def probe_step(
     generator=None,
     return_bev=True,
     map_tokens_override=None,
+    **kwargs,
 ):
     """`pipeline.step` whose actions are a hash of the frames and the session's position."""
     seen = [s.frames_seen for s in sessions]
     results = _REAL_STEP(
-        model, sessions, new_frames, sampling, generator, return_bev, map_tokens_override
-    )
+        model, sessions, new_frames, sampling, generator, return_bev, map_tokens_override,
+        **kwargs,
+    )  # fmt: skip
     out = []
     for result, frames, before in zip(results, new_frames, seen, strict=True):
         digest = hashlib.sha256(f"{len(frames)}:{before}:".encode())

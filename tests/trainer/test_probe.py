@@ -168,6 +168,8 @@ def test_median_map_and_most_frequent_codes():
     assert (pm.median_map(maps) == 128).all() and pm.median_map(maps).shape == (1, 2, 2, 3)
     tokens = torch.tensor([[1, 5, 2], [1, 4, 2], [3, 4, 7], [3, 5, 7]])
     assert pm.most_frequent_codes(tokens).tolist() == [[1, 4, 2]]  # ties: the lowest code
+    free = pm.free_everywhere(pm.median_map(maps))
+    assert (free[..., 0] == 255).all() and (free[..., 1:] == 128).all()
 
 
 def test_nearest_code_cosine():
@@ -277,7 +279,7 @@ def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path
         s = report["sensitivity"][module]
         assert s["nll"] > 0
         assert set(s["delta"]) == {"instruction", "current", "history", "no_history"}
-    kinds = {"generated", "gt_tokens", "constant", "most_frequent_code"}
+    kinds = {"generated", "gt_tokens", "constant", "most_frequent_code", "free_everywhere"}
     assert set(report["pixels"]) == kinds
     for sets in report["pixels"].values():
         assert set(sets) == {"current", "history_only", "observed", "unobserved"}
