@@ -1,8 +1,9 @@
 """The model registry: the live model, the previous one, verified loading and hot swap.
 
 `load` reads a checkpoint directory with `MapDreamModel.load` (every file's sha256 checked
-against the manifest, the config validated), runs one warm-up step through the pipeline,
-and only then makes it live in one assignment under a lock; the model it replaces becomes
+against the manifest, the config validated, links and non-finite weights refused), runs
+one warm-up step through the pipeline (its outputs must be finite), and only then makes it
+live in one assignment under a lock; the model it replaces becomes
 `previous`. A refused checkpoint changes nothing. `rollback` makes `previous` live again and
 drops the rolled-back model (one step: there is nothing further to roll back to).
 
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from mapdream import pipeline
 from mapdream.model.checkpoint import CheckpointError
@@ -51,13 +53,34 @@ class LoadedModel:
 
 
 def warm_up(model: MapDreamModel, step_fn: StepFn = pipeline.step) -> None:
-    """One full step on a grey frame (proves the weights run on the device; fills caches)."""
+    """One full step on a grey frame (proves the weights run on the device; fills caches).
+
+    Raises:
+        CheckpointError: too many actions, or a non-finite output (frame embeddings, map or
+            action log-probabilities): finite weights can still overflow.
+    """
     state = pipeline.new_session(model, WARMUP_INSTRUCTION)
     size = model.config.frame.frame_size_px
     frame = np.full((size, size, 3), 128, np.uint8)
     (result,) = step_fn(model, [state], [[frame]], return_bev=True)
     if len(result.actions) > model.config.chunk_actions:
         raise CheckpointError(f"warm-up produced {len(result.actions)} actions")
+    outputs = {
+        "frame embeddings": [state.current, *state.history],
+        "map log-probabilities": [result.map_logprobs],
+        "action log-probabilities": [result.action_logprobs],
+    }
+    for what, arrays in outputs.items():
+        if not all(_finite(a) for a in arrays):
+            raise CheckpointError(f"the warm-up step's {what} are not finite (NaN or infinite)")
+
+
+def _finite(array: torch.Tensor | np.ndarray | None) -> bool:
+    if array is None:
+        return True
+    if isinstance(array, torch.Tensor):
+        return bool(array.isfinite().all())
+    return bool(np.isfinite(array).all())
 
 
 class ModelRegistry:
@@ -131,7 +154,8 @@ class ModelRegistry:
             model = MapDreamModel.load(path, map_location=self.device)
         except CheckpointError as err:
             raise StepError(422, errors.BAD_CHECKPOINT, f"refused: {err}") from None
-        except (OSError, RuntimeError, ValueError) as err:
+        except Exception as err:  # a foreign file may break any loader: refuse, never 500
+            log.warning("checkpoint %s does not load", path, exc_info=True)
             raise StepError(
                 422, errors.BAD_CHECKPOINT, f"refused: checkpoint {path} does not load: {err}"
             ) from None
@@ -144,6 +168,8 @@ class ModelRegistry:
             )
         try:
             warm_up(model, self._step_fn)
+        except CheckpointError as err:
+            raise StepError(422, errors.BAD_CHECKPOINT, f"refused: {err}") from None
         except Exception as err:  # any failure of a foreign checkpoint is a refusal
             log.exception("warm-up of %s failed", path)
             raise StepError(

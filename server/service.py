@@ -31,6 +31,7 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
+from pathlib import Path
 
 import mapdream
 from mapdream import pipeline
@@ -361,6 +362,32 @@ class StepService:
         if not hmac.compare_digest(token.encode(), expected.encode()):
             raise StepError(403, errors.FORBIDDEN, "the admin token is wrong")
 
+    def checkpoint_path(self, given: str) -> Path:
+        """Where an announced checkpoint is: inside `checkpoint_root` when one is set.
+
+        Raises:
+            StepError: 422 `bad_checkpoint` for no path, a NUL byte, or (with a root) a path
+                that resolves outside it (`..`, an absolute path elsewhere, a link out).
+        """
+        if not given or "\0" in given:
+            what = f"the announced path {given!r} is empty or holds a NUL byte"
+            raise StepError(422, errors.BAD_CHECKPOINT, what)
+        root = self.settings.checkpoint_root
+        if root is None:
+            return Path(given)
+        try:
+            root = root.resolve()
+            path = (root / given).resolve()  # an absolute `given` replaces the root
+        except (OSError, RuntimeError) as err:  # too long, a loop of links
+            raise StepError(422, errors.BAD_CHECKPOINT, f"refused: {given!r}: {err}") from None
+        if not path.is_relative_to(root):
+            raise StepError(
+                422,
+                errors.BAD_CHECKPOINT,
+                f"refused: {given!r} resolves to {path}, outside checkpoint_root {root}",
+            )
+        return path
+
     def announce(self, announcement: pb.CheckpointAnnouncement) -> pb.ServerInfo:
         """Load (or roll back to) a checkpoint as announced; authorized by its token.
 
@@ -374,9 +401,8 @@ class StepService:
                 self.registry.rollback()
                 self.metrics.model_loads.labels(result="rollback").inc()
             else:
-                if not announcement.path:
-                    raise StepError(422, errors.BAD_CHECKPOINT, "the announcement has no path")
-                self.registry.load(announcement.path, announcement.version)
+                path = self.checkpoint_path(announcement.path)
+                self.registry.load(path, announcement.version)
                 self.metrics.model_loads.labels(result="ok").inc()
         except StepError as err:
             log.warning("checkpoint announcement refused: %s", err.message)

@@ -55,6 +55,12 @@ class ServerSettings(BaseSettings):
         default_factory=default_checkpoint_dir,
         description="checkpoint directory loaded at start (default: the shipped model)",
     )
+    checkpoint_root: Path | None = Field(
+        None,
+        description="admin loads (HTTP and Zenoh) only from inside this directory, symbolic "
+        "links resolved; relative paths are taken from it; unset: any directory the server "
+        "can read, relative paths from its working directory",
+    )
     device: str = Field(
         "cpu", description="torch device the model runs on ('cpu', 'cuda', 'cuda:1')"
     )

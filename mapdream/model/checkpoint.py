@@ -8,8 +8,12 @@ Layout (`FORMAT_VERSION` 1):
                                 creation time, the command and git commit that made it
 No pickle anywhere: loading reads JSON and raw tensors only. Loading verifies every hash
 before touching the weights, so a truncated copy or a swapped file is refused with a clear
-message. Writing goes to a temporary sibling directory that is renamed into place, so a
-reader never sees a half-written checkpoint.
+message. A checkpoint is also someone else's file (the server loads what an admin
+announces), so every malformed one is a `CheckpointError`, never another exception: files
+must be regular files directly inside the directory (no links, no paths in the manifest),
+a safetensors header must fit its file, and every weight must be finite. Writing goes to a
+temporary sibling directory that is renamed into place, so a reader never sees a
+half-written checkpoint.
 """
 
 from __future__ import annotations
@@ -24,12 +28,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 CONFIG = "config.json"
+# the safetensors library's own limit: a larger header is a corrupt or hostile file
+MAX_SAFETENSORS_HEADER_BYTES = 100_000_000
 
 
 class CheckpointError(ValueError):
@@ -127,49 +135,95 @@ def read_manifest(directory: str | os.PathLike) -> Manifest:
     d = Path(directory)
     if not d.is_dir():
         raise CheckpointError(f"checkpoint {d} is not a directory")
+    _refuse_links(d)
     path = d / MANIFEST
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_bytes())
         manifest = Manifest(**data)
     except FileNotFoundError:
         raise CheckpointError(f"checkpoint {d} has no {MANIFEST}") from None
-    except (json.JSONDecodeError, TypeError) as err:
+    except (ValueError, TypeError) as err:  # not UTF-8, not JSON, not the manifest's keys
         raise CheckpointError(
             f"checkpoint {d}: {MANIFEST} is not a valid manifest ({err})"
         ) from None
     if manifest.format_version != FORMAT_VERSION:
         raise CheckpointError(
-            f"checkpoint {d} has format_version {manifest.format_version}; "
+            f"checkpoint {d} has format_version {manifest.format_version!r}; "
             f"this MapDream reads {FORMAT_VERSION}"
         )
+    if not isinstance(manifest.files, dict):
+        raise CheckpointError(f"checkpoint {d}: {MANIFEST} 'files' is not a name -> entry map")
     for name, entry in manifest.files.items():
-        p = d / name
-        if not p.is_file():
-            raise CheckpointError(
-                f"checkpoint {d} is incomplete: {name} is listed in the manifest but missing"
-            )
-        size = p.stat().st_size
-        if size != entry["bytes"]:
-            raise CheckpointError(
-                f"checkpoint {d}: {name} has {size} bytes, the manifest says "
-                f"{entry['bytes']} (truncated copy?)"
-            )
-        if sha256_of(p) != entry["sha256"]:
-            raise CheckpointError(
-                f"checkpoint {d}: {name} does not match its sha256 in the manifest (corrupt file)"
-            )
+        _verify_file(d, name, entry)
     if CONFIG not in manifest.files:
         raise CheckpointError(f"checkpoint {d}: the manifest lists no {CONFIG}")
     return manifest
 
 
+def _refuse_links(d: Path) -> None:
+    """Refuse a checkpoint holding symbolic links: what they point to is outside its hashes."""
+    links = sorted(p.name for p in d.iterdir() if p.is_symlink())
+    if links:
+        raise CheckpointError(
+            f"checkpoint {d}: {', '.join(links)} is a symbolic link; a checkpoint holds "
+            "regular files only"
+        )
+
+
+def _verify_file(d: Path, name: object, entry: object) -> None:
+    """One manifest entry: a plain file name in `d`, its size and sha256 as recorded."""
+    if not isinstance(name, str) or name in ("", ".", "..") or Path(name).name != name:
+        raise CheckpointError(
+            f"checkpoint {d}: the manifest lists {name!r}; expected file names inside the "
+            "checkpoint (no paths)"
+        )
+    if not (
+        isinstance(entry, dict)
+        and isinstance(entry.get("sha256"), str)
+        and isinstance(entry.get("bytes"), int)
+    ):
+        raise CheckpointError(
+            f"checkpoint {d}: the manifest entry of {name} is {entry!r}; expected "
+            '{"sha256": hex, "bytes": size}'
+        )
+    p = d / name
+    if p.is_symlink() or not p.is_file():
+        raise CheckpointError(
+            f"checkpoint {d} is incomplete: {name} is listed in the manifest but missing"
+        )
+    size = p.stat().st_size
+    if size != entry["bytes"]:
+        raise CheckpointError(
+            f"checkpoint {d}: {name} has {size} bytes, the manifest says "
+            f"{entry['bytes']} (truncated copy?)"
+        )
+    if sha256_of(p) != entry["sha256"]:
+        raise CheckpointError(
+            f"checkpoint {d}: {name} does not match its sha256 in the manifest (corrupt file)"
+        )
+
+
 def load_component(directory: Path, name: str, module: nn.Module) -> None:
-    """Load `<name>.safetensors` into `module`, strictly (shapes and keys must match)."""
+    """Load `<name>.safetensors` into `module`, strictly (shapes and keys must match).
+
+    Raises:
+        CheckpointError: the file is missing, a link, not valid safetensors (a header that
+            lies about its size, JSON that does not parse, offsets outside the file), has a
+            non-finite weight, or does not fit the module.
+    """
     path = directory / f"{name}.safetensors"
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {directory} has no {path.name}")
+    if path.is_symlink() or not path.is_file():
+        raise CheckpointError(f"checkpoint {directory} has no {path.name} (a regular file)")
+    _check_header_length(path)
     try:
-        module.load_state_dict(load_file(path), strict=True)
+        tensors = load_file(path)
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointError(
+            f"checkpoint {directory}: {path.name} is not a valid safetensors file: {err}"
+        ) from None
+    _check_finite(directory, path.name, tensors)
+    try:
+        module.load_state_dict(tensors, strict=True)
     except RuntimeError as err:
         details = [line.strip() for line in str(err).splitlines()[1:] if line.strip()]
         more = f" (and {len(details) - 2} more)" if len(details) > 2 else ""
@@ -178,3 +232,28 @@ def load_component(directory: Path, name: str, module: nn.Module) -> None:
             + "; ".join(details[:2])
             + more
         ) from None
+
+
+def _check_header_length(path: Path) -> None:
+    """The safetensors header length (first 8 bytes, little-endian) must fit the file."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+    length = int.from_bytes(head, "little") if len(head) == 8 else -1
+    if not 0 < length <= min(size - 8, MAX_SAFETENSORS_HEADER_BYTES):
+        raise CheckpointError(
+            f"checkpoint {path.parent}: {path.name} is not a valid safetensors file: its "
+            f"header length is {length} bytes, the file has {size}"
+        )
+
+
+def _check_finite(directory: Path, file_name: str, tensors: dict[str, torch.Tensor]) -> None:
+    """Refuse NaN or infinite weights: such a model answers nothing useful, yet would run."""
+    bad = [k for k, t in tensors.items() if t.is_floating_point() and not t.isfinite().all()]
+    if bad:
+        more = f" (and {len(bad) - 3} more)" if len(bad) > 3 else ""
+        raise CheckpointError(
+            f"checkpoint {directory}: {file_name} has non-finite (NaN or infinite) weights in "
+            + ", ".join(bad[:3])
+            + more
+        )
