@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import struct
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -23,6 +24,7 @@ from mapdream_client import mapdream_pb2 as pb
 from mapdream_server import errors, schemas
 from mapdream_server.errors import StepError
 
+M = TypeVar("M", bound=BaseModel)
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SOI = b"\xff\xd8"
 MIN_IMAGE_SIDE_PX = 8
@@ -86,17 +88,26 @@ def _summarize(err: ValidationError) -> str:
     return "; ".join(parts) + more
 
 
-def parse_json_request(body: bytes) -> pb.StepRequest:
-    """A JSON `StepRequest` body -> the proto message (400: not JSON; 422: wrong fields)."""
+def parse_json(model_type: type[M], body: bytes) -> M:
+    """A JSON body as `model_type`, strictly: no coercion (`"0"` is not 0, `"yes"` not true).
+
+    Raises:
+        StepError: 400 `malformed_body` when the body is not JSON (not UTF-8, empty, cut
+            short), 422 `invalid_request` when a field is missing, unknown or mistyped.
+    """
     try:
-        model = schemas.StepRequest.model_validate_json(body)
+        return model_type.model_validate_json(body, strict=True)
     except ValidationError as err:
-        if any(e["type"] == "json_invalid" for e in err.errors()):
+        if any(e["type"] in ("json_invalid", "json_type") for e in err.errors()):
             raise StepError(
                 400, errors.MALFORMED_BODY, f"the body is not JSON: {err.errors()[0]['msg']}"
             ) from None
         raise StepError(422, errors.INVALID_REQUEST, _summarize(err)) from None
-    return from_schema(model)
+
+
+def parse_json_request(body: bytes) -> pb.StepRequest:
+    """A JSON `StepRequest` body -> the proto message (400: not JSON; 422: wrong fields)."""
+    return from_schema(parse_json(schemas.StepRequest, body))
 
 
 def parse_protobuf_request(body: bytes) -> pb.StepRequest:

@@ -63,7 +63,7 @@ def _load_in_background(service: StepService, path: str) -> None:
 
 
 def _openapi(app: FastAPI) -> Callable[[], dict]:
-    """The generated schema plus the StepRequest models (the /step body is read by hand)."""
+    """The generated schema plus the models of the bodies read by hand (/step, admin)."""
 
     def build() -> dict:
         if app.openapi_schema is None:
@@ -79,6 +79,7 @@ def _openapi(app: FastAPI) -> Callable[[], dict]:
             )
             components.update(body.pop("$defs", {}))
             components["StepRequest"] = body
+            components["CheckpointLoad"] = schemas.CheckpointLoad.model_json_schema()
             app.openapi_schema = spec
         return app.openapi_schema
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import threading
 
+import pytest
 from fastapi.testclient import TestClient
 
 from mapdream_server.http_app import create_app
@@ -144,3 +145,47 @@ def test_the_app_loads_its_checkpoint_at_start(checkpoints, tmp_path):
         )
         assert client.get("/readyz").status_code == 503
         assert client.get("/healthz").status_code == 200
+
+
+ODD_BODIES = [
+    (b"{bad", {"content-type": "application/json"}),
+    (b"\xff\xfe\x00garbage", {"content-type": "application/json"}),
+    (b"hello", {"content-type": "text/plain"}),
+    (b"", {}),
+    (b'{"path": 7}', {"content-type": "application/json"}),
+]
+
+
+@pytest.mark.parametrize(("content", "headers"), ODD_BODIES)
+def test_admin_checks_the_token_before_reading_the_body(serve, content, headers):
+    client, _ = serve()
+    for route in ("/v1/admin/checkpoint", "/v1/admin/rollback"):
+        none = client.post(route, content=content, headers=headers)
+        assert none.status_code == 401 and none.json()["code"] == "unauthorized", none.text
+        wrong = {**headers, "authorization": "Bearer nope"}
+        r = client.post(route, content=content, headers=wrong)
+        assert r.status_code == 403 and r.json()["code"] == "forbidden", r.text
+        basic = {**headers, "authorization": "Basic dXNlcjpwYXNz"}
+        assert client.post(route, content=content, headers=basic).status_code == 401
+
+
+@pytest.mark.parametrize(
+    ("content", "content_type", "status", "code"),
+    [
+        (b"{bad", "application/json", 400, "malformed_body"),
+        (b"\xff\xfe\x00garbage", "application/json", 400, "malformed_body"),
+        (b"", "application/json", 400, "malformed_body"),
+        (b"hello", "text/plain", 415, "unsupported_media_type"),
+        (b'{"path": 7}', "application/json", 422, "invalid_request"),
+        (b'{"path": "/x", "version": 2}', "application/json", 422, "invalid_request"),
+        (b'{"path": "/x", "colour": "red"}', "application/json", 422, "invalid_request"),
+        (b"[]", "application/json", 422, "invalid_request"),
+    ],
+)
+def test_admin_bodies_get_the_same_error_shapes_as_step(serve, content, content_type, status, code):
+    client, _ = serve()
+    headers = {**AUTH, "content-type": content_type}
+    r = client.post("/v1/admin/checkpoint", content=content, headers=headers)
+    assert r.status_code == status, r.text
+    assert r.json()["code"] == code and r.json()["status"] == status
+    assert client.get("/v1/info").json()["model_version"] == "v1"
