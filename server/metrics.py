@@ -39,6 +39,10 @@ class ServerMetrics:
         self.steps = Counter(
             "mapdream_steps", "steps served by model version", ["model_version"], registry=r
         )
+        self.replays = Counter(
+            "mapdream_step_replays", "resent steps answered with their committed answer",
+            registry=r,
+        )  # fmt: skip
         self.step_errors = Counter(
             "mapdream_step_errors", "refused steps by error code", ["code"], registry=r
         )

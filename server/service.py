@@ -42,7 +42,7 @@ from mapdream_server.batcher import Batcher, StepJob
 from mapdream_server.errors import StepError
 from mapdream_server.metrics import ServerMetrics
 from mapdream_server.registry import LoadedModel, ModelRegistry, StepFn
-from mapdream_server.sessions import Session, SessionStore
+from mapdream_server.sessions import Committed, Session, SessionStore, step_digest
 from mapdream_server.settings import ServerSettings
 from mapdream_server.validation import validate_request
 
@@ -53,21 +53,24 @@ NOT_READY_RETRY_AFTER_S = 2.0
 
 @dataclass
 class PendingStep:
-    """A step handed to the model worker; `StepService.finish` turns it into the answer."""
+    """A step handed to the model worker; `StepService.finish` turns it into the answer.
+
+    A resend of a session's latest step (`replay`) holds no checkout and no job of its own:
+    it waits on the original step's future and answers what that step committed.
+    """
 
     request: pb.StepRequest
     session: Session
-    loaded: LoadedModel
-    state: SessionState
-    new_episode: bool
-    job: StepJob
+    future: Future  # done when the worker has run (or failed) the step
     t0: float  # the request reached the service
     t_decode: float  # its images were decoded and checked
+    job: StepJob | None = None  # None: a replay
+    digest: bytes = b""
 
     @property
-    def future(self) -> Future:
-        """Done when the worker has run (or failed) the step."""
-        return self.job.future
+    def replay(self) -> bool:
+        """Whether this answers a resend of an earlier step (the session is not checked out)."""
+        return self.job is None
 
 
 class StepService:
@@ -164,11 +167,13 @@ class StepService:
         Raises:
             StepError: 503 `timeout`, or the worker's failure; the session is unchanged.
         """
+        owner = not pending.replay
         try:
             result = pending.future.result(timeout=timeout_s)
         except FutureTimeout:
             # the worker still owns the state: release the session when it is done
-            pending.future.add_done_callback(lambda _: self.sessions.release(pending.session))
+            if owner:
+                pending.future.add_done_callback(lambda _: self.sessions.release(pending.session))
             timeout = StepError(
                 503,
                 errors.TIMEOUT,
@@ -177,10 +182,13 @@ class StepService:
             )
             raise self._counted(timeout, pending.request) from None
         except StepError as err:
-            self.sessions.release(pending.session)
+            if owner:
+                self.sessions.release(pending.session)
             raise self._counted(err, pending.request) from None
-        self.sessions.release(pending.session)
-        return self._response(pending, result)
+        committed = pending.session.committed  # read while the step still holds the session
+        if owner:
+            self.sessions.release(pending.session)
+        return self._response(pending, result, committed)
 
     def _counted(self, err: StepError, request: pb.StepRequest) -> StepError:
         err.session_id = err.session_id or request.session_id
@@ -190,6 +198,12 @@ class StepService:
     def _submit(self, request: pb.StepRequest, t0: float) -> PendingStep:
         frames, sampling, seed = validate_request(request, self.settings)
         t_decode = time.perf_counter()
+        digest = step_digest(request)
+        replayed = self.sessions.replay(request.session_id, digest)
+        if replayed is not None:  # a resend of the latest step: its answer, not a 409/429
+            self.metrics.replays.inc()
+            session, future = replayed
+            return PendingStep(request, session, future, t0, t_decode, digest=digest)
         live = self.registry.live
         if live is None:
             raise StepError(
@@ -206,14 +220,17 @@ class StepService:
                 sampling,
                 seed,
                 request.options.return_bev,
-                commit=lambda result: self._commit(session, request, loaded, state, new_episode),
+                commit=lambda result: self._commit(
+                    session, request, loaded, state, new_episode, digest, result
+                ),
                 session_id=request.session_id,
             )
             self.batcher.submit(job)
+            session.inflight_digest, session.inflight = digest, job.future
         except BaseException:
             self.sessions.release(session)
             raise
-        return PendingStep(request, session, loaded, state, new_episode, job, t0, t_decode)
+        return PendingStep(request, session, job.future, t0, t_decode, job, digest)
 
     def _plan(
         self, session: Session, request: pb.StepRequest, live: LoadedModel
@@ -268,6 +285,8 @@ class StepService:
         loaded: LoadedModel,
         state: SessionState,
         new_episode: bool,
+        digest: bytes,
+        result: StepResult,
     ) -> None:
         """Session bookkeeping after a successful step (runs on the model worker)."""
         if new_episode:
@@ -276,26 +295,40 @@ class StepService:
             session.model_version = loaded.version
             session.robot_id = request.robot_id
         session.last_sequence = request.frames[-1].sequence
+        session.committed = Committed(
+            digest, result, loaded.version, state.steps - 1, session.last_sequence
+        )
 
-    def _response(self, pending: PendingStep, result: StepResult) -> pb.StepResponse:
+    def _response(
+        self, pending: PendingStep, result: StepResult, committed: Committed | None
+    ) -> pb.StepResponse:
+        """The answer of a step, or of a replay: what the session committed for that step."""
         request = pending.request
+        if committed is None or committed.digest != pending.digest:
+            # a replay whose step another one (reset, delete + restart) has overtaken since
+            raise StepError(
+                409,
+                errors.SEQUENCE_OUT_OF_ORDER,
+                f"session {request.session_id!r} moved on since this step; its answer is gone",
+            )
         bev_png = b""
         if request.options.return_bev and result.bev is not None:
             bev_png = codec.encode_png(result.bev)
-        timings = dict(result.timings_ms)
+        timings = {} if pending.replay else dict(result.timings_ms)
         timings["decode_ms"] = (pending.t_decode - pending.t0) * 1e3
-        timings["queue_ms"] = pending.job.queue_ms
+        timings["queue_ms"] = pending.job.queue_ms if pending.job is not None else 0.0
         timings["total_ms"] = (time.perf_counter() - pending.t0) * 1e3
-        self.metrics.observe_stages(timings)
-        self.metrics.steps.labels(model_version=pending.loaded.version).inc()
+        if not pending.replay:
+            self.metrics.observe_stages(timings)
+            self.metrics.steps.labels(model_version=committed.model_version).inc()
         return pb.StepResponse(
             session_id=request.session_id,
             actions=list(result.actions),
             valid=result.valid,
             bev_png=bev_png,
-            model_version=pending.loaded.version,
-            step_index=pending.state.steps - 1,
-            last_sequence=request.frames[-1].sequence,
+            model_version=committed.model_version,
+            step_index=committed.step_index,
+            last_sequence=committed.last_sequence,
             timings=pb.StageTimings(**{k: v for k, v in timings.items() if k.endswith("_ms")}),
         )
 

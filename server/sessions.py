@@ -6,20 +6,48 @@ when it was last used. One step of a session runs at a time: `checkout` marks th
 busy (a second concurrent step gets 429 `session_busy`), so steps of one session can never
 be reordered. Sessions idle longer than the TTL are dropped lazily; when the table is full
 the least recently used idle session is evicted; busy sessions are never evicted.
+
+Idempotent retries: a session remembers the digest of its step in flight and the answer
+of its latest committed step, so a resend of that step (a client that timed out, or lost
+its connection, cannot know whether it ran) gets the same answer (`replay`) instead of
+429 `session_busy` or 409 `sequence_out_of_order`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
 
-from mapdream.pipeline import SessionState
+from mapdream.pipeline import SessionState, StepResult
 from mapdream_client import mapdream_pb2 as pb
 from mapdream_server import errors
 from mapdream_server.errors import StepError
+
+
+def step_digest(request: pb.StepRequest) -> bytes:
+    """What makes two step requests the same step: reset, instruction, frame numbers, images."""
+    h = hashlib.sha256()
+    instruction = request.instruction.encode()
+    h.update(b"%d:%d:" % (request.reset, len(instruction)) + instruction)
+    for frame in request.frames:
+        h.update(b"%d:%d:" % (frame.sequence, len(frame.image)) + frame.image)
+    return h.digest()
+
+
+@dataclass(frozen=True)
+class Committed:
+    """A session's latest successful step: enough to answer a resend of it again."""
+
+    digest: bytes
+    result: StepResult
+    model_version: str
+    step_index: int
+    last_sequence: int
 
 
 @dataclass
@@ -34,6 +62,9 @@ class Session:
     last_sequence: int = -1  # -1: no frame yet
     last_used_s: float = 0.0
     busy: bool = False
+    committed: Committed | None = None  # the latest step's answer (idempotent retries)
+    inflight_digest: bytes = b""  # the step in flight (while busy) and its worker future
+    inflight: Future | None = None
 
     def to_proto(self, now_s: float, ttl_s: float) -> pb.SessionInfo:
         """The wire form (`mapdream.v1.SessionInfo`)."""
@@ -111,6 +142,25 @@ class SessionStore:
             self._sessions.move_to_end(session_id)
             return s
 
+    def replay(self, session_id: str, digest: bytes) -> tuple[Session, Future] | None:
+        """(session, the answer's future) for a resend of the session's latest step, or None.
+
+        The future is the worker's own while that step is still in flight (the resend waits
+        for it), else a done one; either way `session.committed` then holds the answer.
+        """
+        with self._lock:
+            s = self._sessions.get(session_id)
+            if s is None:
+                return None
+            if s.busy:
+                same = s.inflight is not None and s.inflight_digest == digest
+                return (s, s.inflight) if same else None
+            if s.committed is None or s.committed.digest != digest:
+                return None
+            done: Future = Future()
+            done.set_result(s.committed.result)
+            return s, done
+
     def _evict_lru(self, session_id: str) -> None:
         for sid, s in self._sessions.items():
             if not s.busy:
@@ -129,6 +179,7 @@ class SessionStore:
         """End a step: the session is idle again (dropped if it never started)."""
         with self._lock:
             session.busy = False
+            session.inflight, session.inflight_digest = None, b""
             session.last_used_s = self._clock()
             if session.state is None and self._sessions.get(session.session_id) is session:
                 del self._sessions[session.session_id]

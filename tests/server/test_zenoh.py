@@ -320,6 +320,27 @@ def test_a_step_query_the_model_does_not_finish_in_time_gets_503(start_server, c
     assert again.WhichOneof("result") == "response" and again.response.last_sequence == 1
 
 
+def test_a_resent_step_query_after_a_timeout_gets_the_committed_answer(start_server, connect):
+    held = threading.Event()
+    counting = CountingStep()
+    counting.hold = held
+    served = start_server(step_fn=counting, request_timeout_s=0.2)
+    robot = connect(served.endpoint)
+    request = step_request("retry", frames(1, 3), 0, INSTRUCTION)
+    try:
+        reply = query_step(robot, request)
+    finally:
+        held.set()
+    assert reply.error.code == "timeout"
+    again = query_step(robot, request)  # in flight or committed: the same step's answer
+    assert again.WhichOneof("result") == "response", again.error
+    assert (again.response.step_index, again.response.last_sequence) == (0, 0)
+    wait_until(lambda: served.service.sessions.get("retry") is not None, "the step committed")
+    once_more = query_step(robot, request)
+    assert list(once_more.response.actions) == list(again.response.actions)
+    assert counting.batch_sizes == [1]  # one model step for three requests
+
+
 # --- info, admin, liveliness -----------------------------------------------------------------
 
 
