@@ -132,25 +132,35 @@ def image_header(data: bytes) -> tuple[str, int, int]:
         width, height = struct.unpack(">II", data[16:24])
         return "png", width, height
     if data.startswith(JPEG_SOI):
-        i = 2
-        while i + 4 <= len(data):
-            if data[i] != 0xFF:
-                break
-            marker = data[i + 1]
-            if marker == 0xFF:  # fill byte
-                i += 1
-                continue
-            if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length field
-                i += 2
-                continue
-            (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-            if marker in _JPEG_SOF and i + 9 <= len(data):
-                height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-                return "jpeg", width, height
-            i += 2 + length
-        raise StepError(422, errors.BAD_IMAGE, "a JPEG without a readable frame header")
+        width, height, _ = jpeg_frame_header(data)
+        return "jpeg", width, height
     head = data[:8].hex() if data else "nothing"
     raise StepError(422, errors.BAD_IMAGE, f"expected a JPEG or PNG image, got bytes {head}...")
+
+
+def jpeg_frame_header(data: bytes) -> tuple[int, int, int]:
+    """(width, height, colour components) from a JPEG's start-of-frame header.
+
+    Raises:
+        StepError: 422 `bad_image` when no frame header can be read.
+    """
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            break
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length field
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if marker in _JPEG_SOF and i + 10 <= len(data):
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return width, height, data[i + 9]
+        i += 2 + length
+    raise StepError(422, errors.BAD_IMAGE, "a JPEG without a readable frame header")
 
 
 def decode_frame(data: bytes, max_side_px: int) -> np.ndarray:
@@ -159,7 +169,7 @@ def decode_frame(data: bytes, max_side_px: int) -> np.ndarray:
     Raises:
         StepError: 422 with `bad_image` (not JPEG/PNG, or it does not decode),
             `bad_image_size` (a side over `max_side_px` or under 8 px) or `bad_channels`
-            (not 8-bit with 3 colour channels).
+            (not 8-bit with 3 colour channels: grey, RGBA, 16-bit, a CMYK JPEG).
     """
     fmt, width, height = image_header(data)
     if max(width, height) > max_side_px:
@@ -173,6 +183,11 @@ def decode_frame(data: bytes, max_side_px: int) -> np.ndarray:
             422,
             errors.BAD_IMAGE_SIZE,
             f"the image is {width}x{height} px; each side must be at least {MIN_IMAGE_SIDE_PX} px",
+        )
+    if fmt == "jpeg" and jpeg_frame_header(data)[2] == 4:
+        # the decoder would turn CMYK into RGB by a naive formula: refused, like RGBA
+        raise StepError(
+            422, errors.BAD_CHANNELS, "a CMYK (or YCCK) JPEG: expected 8-bit RGB (3 channels)"
         )
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)

@@ -20,6 +20,7 @@ from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import mapdream
@@ -34,6 +35,7 @@ from mapdream_server.settings import ServerSettings, get_settings
 from mapdream_server.zenoh_bridge import ZenohBridge
 
 log = logging.getLogger(__name__)
+CLIENT_CLOSED_REQUEST = 499  # the metrics' status label of a client gone mid-request
 DESCRIPTION = """MapDream's inference service: a robot sends its newest camera frame(s) and
 the instruction, the server keeps the episode's history and answers the next 3 actions (and,
 if asked, the generated BEV map). Bodies are `mapdream.v1` protos (protos/mapdream/v1) as
@@ -153,19 +155,33 @@ def _add_handlers(app: FastAPI, service: StepService) -> None:
         code = {404: "not_found", 405: "method_not_allowed"}.get(err.status_code, "http_error")
         return error_reply(request, StepError(err.status_code, code, str(err.detail)))
 
+    @app.exception_handler(ClientDisconnect)
+    async def on_disconnect(request: Request, err: ClientDisconnect) -> Response:
+        # the client went away mid-upload: not a server error, nobody reads the answer
+        log.debug("client disconnected during %s %s", request.method, request.url.path)
+        return Response(status_code=CLIENT_CLOSED_REQUEST)
+
     @app.exception_handler(Exception)
     async def on_bug(request: Request, err: Exception) -> Response:
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return error_reply(request, StepError(500, errors.INTERNAL, "internal error (logged)"))
+        return _internal_error(request)  # what RequestMetrics did not catch (itself)
 
     app.add_middleware(RequestMetrics, metrics=service.metrics)
 
 
+def _internal_error(request: Request) -> Response:
+    log.exception("unhandled error on %s %s", request.method, request.url.path)
+    return error_reply(request, StepError(500, errors.INTERNAL, "internal error (logged)"))
+
+
 class RequestMetrics:
-    """Counts and times every HTTP request by route and status.
+    """Counts and times every HTTP request by route and status; answers a bug with a 500.
 
     A plain ASGI middleware rather than `@app.middleware("http")`, whose per-request task
     and streams cost about 0.2 ms of every step on a 2-core machine (mapdream-bench serve).
+    It also turns an unhandled exception into the 500 `internal` reply itself: Starlette's
+    outer error middleware re-raises after replying, and uvicorn then closes the keep-alive
+    connection, so the client's next request would meet a reset. A client that disconnects
+    mid-upload is counted under status 499 (nginx's "client closed request"), not as 500.
     """
 
     def __init__(self, app: ASGIApp, metrics: ServerMetrics) -> None:
@@ -178,14 +194,20 @@ class RequestMetrics:
         t0 = time.perf_counter()
         status = 500  # what the outer error middleware answers if the app raises
 
+        started = False
+
         async def send_and_note(message: Message) -> None:
-            nonlocal status
+            nonlocal status, started
             if message["type"] == "http.response.start":
-                status = message["status"]
+                status, started = message["status"], True
             await send(message)
 
         try:
             await self.app(scope, receive, send_and_note)
+        except Exception:
+            if started:  # too late for an error reply: let the server close the connection
+                raise
+            await _internal_error(Request(scope))(scope, receive, send_and_note)
         finally:
             label = getattr(scope.get("route"), "path", "unmatched")
             self.metrics.requests.labels(route=label, status=str(status)).inc()

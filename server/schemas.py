@@ -33,6 +33,8 @@ Base64Bytes = Annotated[
     WithJsonSchema({"type": "string", "format": "byte", "contentEncoding": "base64"}),
 ]
 ActionName = Literal["STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"]
+SESSION_ID_PATTERN = r"^[A-Za-z0-9._:@-]{1,128}$"  # validation.py checks protobuf bodies too
+UINT32_MAX, UINT64_MAX, INT64_MAX = 2**32 - 1, 2**64 - 1, 2**63 - 1
 
 
 class _Wire(BaseModel):
@@ -43,8 +45,12 @@ class Frame(_Wire):
     """One camera frame."""
 
     image: Base64Bytes = Field(description="JPEG or PNG of an RGB image, base64")
-    sequence: int = Field(0, ge=0, description="the frame's number in its episode: 0, 1, 2, ...")
-    capture_time_us: int = Field(0, description="capture time, microseconds since the epoch")
+    sequence: int = Field(
+        0, ge=0, le=UINT64_MAX, description="the frame's number in its episode: 0, 1, 2, ..."
+    )
+    capture_time_us: int = Field(
+        0, ge=-INT64_MAX - 1, le=INT64_MAX, description="capture time, microseconds since the epoch"
+    )
 
 
 class Sampling(_Wire):
@@ -52,8 +58,10 @@ class Sampling(_Wire):
 
     sample: bool = Field(False, description="false: greedy decoding (the evaluated behaviour)")
     temperature: float = Field(0.0, description="> 0 when sampling; 0 means 1.0")
-    top_k: int = Field(0, ge=0, description="sample among the k likeliest; 0: no restriction")
-    seed: int = Field(0, ge=0, description="seed of the sampler; 0: unseeded")
+    top_k: int = Field(
+        0, ge=0, le=UINT32_MAX, description="sample among the k likeliest; 0: no restriction"
+    )
+    seed: int = Field(0, ge=0, le=UINT64_MAX, description="seed of the sampler; 0: unseeded")
 
 
 class StepOptions(_Wire):
@@ -66,8 +74,15 @@ class StepOptions(_Wire):
 class StepRequest(_Wire):
     """A robot's step: its newest frame(s) of the session's episode."""
 
-    session_id: str = Field(description="the episode's id, chosen by the client")
-    robot_id: str = Field("", description="who is asking (metrics, Zenoh key expressions)")
+    session_id: str = Field(
+        pattern=SESSION_ID_PATTERN,
+        description="the episode's id, chosen by the client: 1-128 letters, digits and . _ : @ -",
+    )
+    robot_id: str = Field(
+        "",
+        description="who is asking (metrics, Zenoh key expressions): empty, or 1-128 letters, "
+        "digits and . _ : - but not 'server' or 'admin' (one rule for HTTP and Zenoh)",
+    )
     instruction: str = Field("", description="required to start a session or with reset")
     frames: list[Frame] = Field(default_factory=list, description="new frames, oldest first")
     reset: bool = Field(False, description="start a new episode under this session id")

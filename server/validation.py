@@ -15,6 +15,7 @@ import numpy as np
 from mapdream.model.decoding import GREEDY, SamplingConfig
 from mapdream_client import mapdream_pb2 as pb
 from mapdream_server import codec, errors
+from mapdream_server import zenoh_keys as keys
 from mapdream_server.errors import StepError
 from mapdream_server.settings import ServerSettings
 
@@ -44,12 +45,12 @@ def validate_request(
             f"session_id {request.session_id[:40]!r} must be 1-128 characters of "
             "letters, digits and . _ : @ -",
         )
-    if request.robot_id and not ID_PATTERN.match(request.robot_id):
+    if request.robot_id and not keys.valid_robot_id(request.robot_id):
         raise StepError(
             422,
             errors.INVALID_REQUEST,
-            f"robot_id {request.robot_id[:40]!r} must be 1-128 characters of "
-            "letters, digits and . _ : @ - (or empty)",
+            f"robot_id {request.robot_id[:40]!r}: expected {keys.ROBOT_ID_RULE}, or empty "
+            "(the rule of Zenoh's key chunk, on every transport)",
         )
     if len(request.instruction) > s.max_instruction_chars:
         raise StepError(

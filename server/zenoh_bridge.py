@@ -372,8 +372,7 @@ class ZenohBridge:
             raise StepError(
                 422,
                 errors.INVALID_REQUEST,
-                f"robot {robot[:40]!r} in the key: expected 1-128 letters, digits and . _ : - "
-                f"(not {' or '.join(keys.RESERVED_CHUNKS)})",
+                f"robot {robot[:40]!r} in the key: expected {keys.ROBOT_ID_RULE}",
             )
         try:
             request = pb.StepRequest.FromString(payload)

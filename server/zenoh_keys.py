@@ -30,12 +30,17 @@ ADMIN_CHECKPOINT_RESULT = f"{ROOT}/admin/checkpoint/result"  # CheckpointResult
 SERVER_TOKENS = f"{ROOT}/server/*"  # liveliness: every server's token
 RESERVED_CHUNKS = ("server", "admin")  # second chunks that are not robots
 ROBOT_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
+ROBOT_ID_RULE = "1-128 letters, digits and . _ : - (not server or admin)"  # for messages
 PROTOBUF_ENCODING = "application/protobuf"
 PNG_ENCODING = "image/png"
 
 
 def valid_robot_id(robot_id: str) -> bool:
-    """Whether `robot_id` can stand as the robot chunk of a MapDream key expression."""
+    """Whether `robot_id` can stand as the robot chunk of a MapDream key expression.
+
+    The one robot-id rule of both transports: HTTP requests' `robot_id` obeys it too, so a
+    robot can move between HTTP and Zenoh under the same id.
+    """
     return bool(ROBOT_ID_PATTERN.match(robot_id)) and robot_id not in RESERVED_CHUNKS
 
 

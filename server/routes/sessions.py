@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from typing import Annotated
+
+from fastapi import APIRouter, Path, Request, Response
 
 from mapdream_server import schemas
 from mapdream_server.routes.common import (
@@ -14,6 +16,10 @@ from mapdream_server.routes.common import (
 )
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
+# a malformed id can name no session: 422 invalid_request (as in a step), not 404
+SessionId = Annotated[
+    str, Path(pattern=schemas.SESSION_ID_PATTERN, description="1-128 letters, digits, . _ : @ -")
+]
 
 
 @router.get(
@@ -22,10 +28,10 @@ router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
     response_model=schemas.SessionInfo,
     responses={
         200: {"description": "the session", "content": {PROTOBUF: BINARY_SCHEMA}},
-        **error_responses(404),
+        **error_responses(404, 422),
     },
 )
-def get_session(session_id: str, request: Request, service: ServiceDep) -> Response:
+def get_session(session_id: SessionId, request: Request, service: ServiceDep) -> Response:
     """The session's `SessionInfo`."""
     return reply(request, service.session_info(session_id))
 
@@ -34,9 +40,9 @@ def get_session(session_id: str, request: Request, service: ServiceDep) -> Respo
     "/{session_id}",
     summary="Forget a session (its next step must start a new episode)",
     status_code=204,
-    responses={204: {"description": "the session is gone"}, **error_responses(404)},
+    responses={204: {"description": "the session is gone"}, **error_responses(404, 422)},
 )
-def delete_session(session_id: str, service: ServiceDep) -> Response:
+def delete_session(session_id: SessionId, service: ServiceDep) -> Response:
     """Drop the session; a step of it in flight still finishes."""
     service.delete_session(session_id)
     return Response(status_code=204)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import base64
+import socket
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -10,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import uvicorn
 from fastapi.testclient import TestClient
 
 from mapdream import pipeline
@@ -141,3 +144,30 @@ def wait_until(condition: Callable[[], bool], what: str, polls: int = 3000) -> N
             return
         time.sleep(0.01)
     raise AssertionError(f"never happened: {what}")
+
+
+def free_port() -> int:
+    """A TCP port free on loopback right now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture()
+def live_http(checkpoints) -> Iterator[tuple[str, StepService]]:
+    """A real uvicorn server (v1 live, admin on) on a free loopback port: (base URL, service)."""
+    settings = make_settings(checkpoints["v1"])
+    registry = ModelRegistry()
+    registry.load(checkpoints["v1"])
+    service = StepService(settings, registry)
+    app = create_app(service=service)
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_until(lambda: server.started, "uvicorn starts")
+    try:
+        yield f"http://127.0.0.1:{port}", service
+    finally:
+        server.should_exit = True
+        thread.join(30)

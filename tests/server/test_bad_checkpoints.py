@@ -3,36 +3,27 @@
 The variants (tests/server/corrupt.py) keep the manifest consistent with the broken files,
 so the loader's own checks must catch them: safetensors headers that lie, links, paths in
 the manifest, non-finite weights, a warm-up whose outputs overflow. One test runs a real
-uvicorn server on loopback to check that a refusal leaves the keep-alive connection usable.
+uvicorn server on loopback (`live_http`): a refusal leaves the keep-alive connection usable.
 """
 
 from __future__ import annotations
 
 import shutil
-import threading
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 
 from mapdream_client import mapdream_pb2 as pb
 from mapdream_server.errors import StepError
-from mapdream_server.http_app import create_app
-from mapdream_server.registry import ModelRegistry
-from mapdream_server.service import StepService
 from tests.server.conftest import (
     INSTRUCTION,
     TOKEN,
     frames,
     json_step,
-    make_settings,
     png_b64,
-    wait_until,
 )
 from tests.server.corrupt import VARIANTS, corrupt_copy
-from tests.server.test_zenoh import free_port
 
 AUTH = {"authorization": f"Bearer {TOKEN}"}
 
@@ -83,28 +74,10 @@ def test_checkpoint_root_confines_admin_loads(serve, checkpoints, tmp_path):
     assert _load(client, "x\x00y").status_code == 422
 
 
-@pytest.fixture()
-def live_http(checkpoints) -> Iterator[str]:
-    """A real uvicorn server (v1 live, admin on) on a free loopback port; its base URL."""
-    settings = make_settings(checkpoints["v1"])
-    registry = ModelRegistry()
-    registry.load(checkpoints["v1"])
-    app = create_app(service=StepService(settings, registry))
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    wait_until(lambda: server.started, "uvicorn starts")
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(30)
-
-
 def test_a_refusal_keeps_the_keep_alive_connection_usable(live_http, checkpoints, tmp_path):
+    url, _ = live_http
     transport = httpx.HTTPTransport()
-    with httpx.Client(base_url=live_http, transport=transport, timeout=30) as client:
+    with httpx.Client(base_url=url, transport=transport, timeout=30) as client:
         for variant in ("truncated", "header_2_62", "header_not_json", "symlink_outside"):
             bad = corrupt_copy(checkpoints["v2"], tmp_path / variant, variant)
             assert _load(client, bad).status_code == 422

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import io
 import json
 
 import cv2
@@ -37,6 +38,14 @@ def _body(images: list[str], first: int = 1, **fields) -> dict:
     }
     body.update(fields)
     return body
+
+
+def _cmyk_jpeg() -> bytes:
+    from PIL import Image  # matplotlib's dependency: cv2 cannot write CMYK
+
+    out = io.BytesIO()
+    Image.new("CMYK", (32, 32), (10, 20, 30, 40)).save(out, "JPEG")
+    return out.getvalue()
 
 
 GOOD = png_b64(frames(1, 9)[0])
@@ -89,6 +98,22 @@ CASES = {
     ),
     "unknown field": (_body([GOOD], colour="red"), 422, "invalid_request"),
     "wrong type": (_body([GOOD], frames="x"), 422, "invalid_request"),
+    "reset as a string": (_body([GOOD], reset="yes"), 422, "invalid_request"),
+    "return_bev as a string": (_body([GOOD], options={"return_bev": "on"}), 422, "invalid_request"),
+    "sequence as a string": (
+        {"session_id": "s", "frames": [{"image": GOOD, "sequence": "1"}]},
+        422,
+        "invalid_request",
+    ),
+    "sequence as a float": (
+        {"session_id": "s", "frames": [{"image": GOOD, "sequence": 1.0}]},
+        422,
+        "invalid_request",
+    ),
+    "session id as a number": (_body([GOOD], session_id=5), 422, "invalid_request"),
+    "robot id reserved": (_body([GOOD], robot_id="server"), 422, "invalid_request"),
+    "robot id with @": (_body([GOOD], robot_id="rob@x"), 422, "invalid_request"),
+    "cmyk jpeg": (_body([_b64(_cmyk_jpeg())]), 422, "bad_channels"),
     "number out of range": (
         _body([GOOD], options={"sampling": {"sample": True, "seed": 2**70}}),
         422,
@@ -184,3 +209,30 @@ def test_unknown_routes_answer_json_errors(client):
     assert r.status_code == 404 and r.json()["code"] == "not_found"
     r = client.get("/step")
     assert r.status_code == 405
+
+
+@pytest.mark.parametrize("session_id", ["x" * 200, "a b", "semi;colon", "rob%23x"])
+def test_a_session_id_no_session_can_have_is_422_on_get_and_delete(client, session_id):
+    for method in ("GET", "DELETE"):
+        r = client.request(method, f"/v1/sessions/{session_id}")
+        assert r.status_code == 422 and r.json()["code"] == "invalid_request", r.text
+    assert client.get("/v1/sessions/unknown-but-valid").status_code == 404
+    _unchanged(client)
+
+
+def test_the_robot_id_rule_is_zenohs_on_http_too(client):
+    for robot_id in ("robot-7", "r.1:a_b", ""):
+        body = {
+            "session_id": f"rid-{len(robot_id)}",
+            "robot_id": robot_id,
+            "instruction": INSTRUCTION,
+            "frames": [{"image": GOOD, "sequence": 0}],
+        }
+        r = client.post("/step", json=body)
+        assert r.status_code == 200, (robot_id, r.text)
+    request = pb.StepRequest(
+        session_id="s", robot_id="admin", frames=[pb.Frame(image=b"x", sequence=1)]
+    )
+    r = client.post("/step", content=request.SerializeToString(), headers=PROTOBUF)
+    assert r.status_code == 422 and "not server or admin" in pb.Error.FromString(r.content).message
+    _unchanged(client)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -27,7 +26,14 @@ from mapdream_server.registry import ModelRegistry
 from mapdream_server.service import StepService
 from mapdream_server.settings import ServerSettings
 from mapdream_server.zenoh_bridge import ZenohBridge
-from tests.server.conftest import INSTRUCTION, TOKEN, CountingStep, frames, make_settings
+from tests.server.conftest import (
+    INSTRUCTION,
+    TOKEN,
+    CountingStep,
+    frames,
+    free_port,
+    make_settings,
+)
 from tests.server.conftest import wait_until as _wait_until
 
 ROBOT = "robot-7"
@@ -38,13 +44,6 @@ WAIT_S = 30.0  # bounded waits: generous, the machine may be busy
 def wait_until(condition: Callable[[], bool], what: str) -> None:
     """Poll `condition` for at most WAIT_S seconds."""
     _wait_until(condition, what, polls=int(WAIT_S * 100))
-
-
-def free_port() -> int:
-    """A TCP port free on loopback right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def peer_config(connect: list[str]) -> zenoh.Config:
