@@ -70,7 +70,21 @@ def build_parser() -> argparse.ArgumentParser:
     enc.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality 1..100 (90)")
     enc.add_argument("--no-bev", action="store_true", help="do not ask for the BEV map")
     enc.add_argument("--timeout", type=float, default=10.0, help="seconds per answer (10)")
-    enc.add_argument("--retries", type=int, default=5, help="retries on 503/429/unreachable (5)")
+    enc.add_argument(
+        "--retries",
+        type=int,
+        default=None,
+        help="retries of one request at most, on 503/429/unreachable/timeout (default: no "
+        "count, --retry-deadline decides)",
+    )
+    enc.add_argument(
+        "--retry-deadline",
+        type=float,
+        default=90.0,
+        metavar="S",
+        help="keep retrying one request for S seconds after its first failure (90: outlasts "
+        "a server restart of a minute); with --retries, whichever ends first",
+    )
     sim = p.add_argument_group("simulator (--sim)")
     sim.add_argument("--split", default="val_unseen", help="split of the episodes (val_unseen)")
     sim.add_argument("--episodes", type=int, default=1, help="the split's first N episodes (1)")
@@ -89,6 +103,7 @@ def _config(args: argparse.Namespace) -> ClientConfig:
         return_bev=not args.no_bev,
         timeout_s=args.timeout,
         max_retries=args.retries,
+        retry_deadline_s=args.retry_deadline,
     )
 
 

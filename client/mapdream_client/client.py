@@ -6,11 +6,14 @@ capture timestamps, whether the next step starts an episode (`reset`), client-si
 and encoding, retries and latency statistics. Only the newest frame(s) are sent each step;
 the server keeps the history (docs/server.md, "Sessions").
 
-Retries: a request that reached no server (`unreachable`) or was turned away for load (429
-`session_busy`, 503 `overloaded` / `not_ready` / `too_many_sessions`) is sent again after
-an exponential backoff (`backoff_initial_s` doubling up to `backoff_max_s`, at least the
-server's Retry-After), at most `max_retries` times. A `timeout` is not retried (the step
-may have run on the server, and resending its frame would be out of order).
+Retries: a request that reached no server (`unreachable`), got no answer in time or lost
+its connection (`timeout`), or was turned away for load (429 `session_busy`, 503
+`overloaded` / `not_ready` / `too_many_sessions` / `timeout`) is sent again, unchanged,
+after an exponential backoff (`backoff_initial_s` doubling up to `backoff_max_s`, at least
+the server's Retry-After), until `retry_deadline_s` after its first failure (and at most
+`max_retries` times, if set). Resending a step that may have run is safe: the server
+answers a resend of a session's latest step with that step's answer (docs/server.md,
+"Sessions"). The default deadline outlasts a server restart of a minute.
 
 Automatic reset (`auto_reset`, on by default): when the server no longer holds the episode
 (409 `model_changed` after a checkpoint swap, or 404 `unknown_session` after expiry or
@@ -21,6 +24,8 @@ and `StepResult.reset` is True.
 
 from __future__ import annotations
 
+import itertools
+import math
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -52,7 +57,10 @@ class ClientConfig:
         return_bev: ask for the generated BEV map (decoded into `StepResult.bev`).
         timeout_s: longest wait for one answer, seconds.
         connect_timeout_s: longest wait to open an HTTP connection, seconds.
-        max_retries: times a retryable failure is sent again before giving up.
+        max_retries: times a retryable failure is sent again at most; None: no count, the
+            deadline alone decides.
+        retry_deadline_s: how long one request keeps being retried after its first
+            failure, seconds; None: no deadline (then `max_retries` decides).
         backoff_initial_s: first wait before a retry, seconds (doubles each retry).
         backoff_max_s: longest wait between retries, seconds.
         auto_reset: restart the episode once when the server lost it (see the module doc).
@@ -66,9 +74,10 @@ class ClientConfig:
     return_bev: bool = True
     timeout_s: float = 10.0
     connect_timeout_s: float = 3.0
-    max_retries: int = 5
+    max_retries: int | None = None
+    retry_deadline_s: float | None = 90.0  # a restart (kill to ready) of 60 s, with margin
     backoff_initial_s: float = 0.25
-    backoff_max_s: float = 8.0
+    backoff_max_s: float = 4.0
     auto_reset: bool = True
 
     def __post_init__(self) -> None:
@@ -78,8 +87,10 @@ class ClientConfig:
             raise ValueError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
         if self.max_side_px is not None and self.max_side_px < 8:
             raise ValueError(f"max_side_px must be >= 8 (or None), got {self.max_side_px}")
-        if self.max_retries < 0 or self.timeout_s <= 0 or self.backoff_initial_s < 0:
-            raise ValueError("max_retries and backoff_initial_s must be >= 0, timeout_s > 0")
+        if (self.max_retries or 0) < 0 or (self.retry_deadline_s or 0) < 0:
+            raise ValueError("max_retries and retry_deadline_s must be >= 0 (or None)")
+        if self.timeout_s <= 0 or self.backoff_initial_s < 0:
+            raise ValueError("backoff_initial_s must be >= 0, timeout_s > 0")
 
 
 class MapDreamClient:
@@ -90,6 +101,7 @@ class MapDreamClient:
         config: robot and session ids, encoding, timeouts, retries.
         sleep: how to wait between retries (tests pass a recorder).
         clock_us: capture timestamps, microseconds since the Unix epoch.
+        clock_s: monotonic seconds for the retry deadline (tests pass a fake one).
     """
 
     def __init__(
@@ -98,9 +110,10 @@ class MapDreamClient:
         config: ClientConfig = ClientConfig(),
         sleep: Callable[[float], None] = time.sleep,
         clock_us: Callable[[], int] = lambda: time.time_ns() // 1000,
+        clock_s: Callable[[], float] = time.monotonic,
     ) -> None:
         self.transport, self.config = transport, config
-        self.sleep, self.clock_us = sleep, clock_us
+        self.sleep, self.clock_us, self.clock_s = sleep, clock_us, clock_s
         self.session_id = config.session_id or f"{config.robot_id}-{uuid.uuid4().hex[:12]}"
         self.stats = LatencyStats()
         self.instruction: str | None = None
@@ -192,20 +205,26 @@ class MapDreamClient:
     def _with_retries(self, call: Callable[[], M]) -> M:
         """`call()`, sent again after a backoff while it fails in a retryable way."""
         cfg = self.config
-        delay_s = cfg.backoff_initial_s
-        for attempt in range(cfg.max_retries + 1):
+        delay_s, first_failure_s = cfg.backoff_initial_s, None
+        for attempt in itertools.count():
             try:
                 return call()
             except MapDreamClientError as err:
                 if not err.retryable:
                     raise
-                if attempt == cfg.max_retries:
+                now_s = self.clock_s()
+                first_failure_s = now_s if first_failure_s is None else first_failure_s
+                left_s = math.inf
+                if cfg.retry_deadline_s is not None:
+                    left_s = first_failure_s + cfg.retry_deadline_s - now_s
+                if left_s <= 0 or (cfg.max_retries is not None and attempt >= cfg.max_retries):
                     if attempt:
-                        err.message += f" (gave up after {attempt + 1} tries)"
-                        err.args = (f"{err.args[0]} (gave up after {attempt + 1} tries)",)
+                        waited = f"{attempt + 1} tries in {now_s - first_failure_s:.1f} s"
+                        err.message += f" (gave up after {waited})"
+                        err.args = (f"{err.args[0]} (gave up after {waited})",)
                     raise
                 self.stats.retries += 1
-                self.sleep(min(cfg.backoff_max_s, max(delay_s, err.retry_after_s)))
+                self.sleep(min(cfg.backoff_max_s, max(delay_s, err.retry_after_s), left_s))
                 delay_s = min(cfg.backoff_max_s, delay_s * 2)
         raise AssertionError("unreachable: the loop returns or raises")
 

@@ -15,7 +15,8 @@ from mapdream_client import mapdream_pb2 as pb
 
 # Client-side error codes (status 0): the request never got a server's answer.
 UNREACHABLE = "unreachable"  # connection refused / no Zenoh queryable: nothing was sent
-TIMEOUT = "timeout"  # sent, but no answer in time (not retried: the step may have run)
+TIMEOUT = "timeout"  # sent, but no answer in time or the connection broke (resent: the
+# server answers a resend of a step that did run with that step's answer)
 BAD_REPLY = "bad_reply"  # an answer that does not parse as the expected message
 NO_INSTRUCTION = "no_instruction"  # the first step of an episode needs an instruction
 BAD_FRAME = "bad_frame"  # not a uint8 (H, W, 3) array
@@ -51,8 +52,8 @@ class MapDreamClientError(Exception):
 
     @property
     def retryable(self) -> bool:
-        """Whether trying the same request again can succeed (overload, not reachable)."""
-        return self.status in (429, 503) or self.code == UNREACHABLE
+        """Whether sending the same request again can succeed (overload, unreachable, no answer)."""
+        return self.status in (429, 503) or self.code in (UNREACHABLE, TIMEOUT)
 
 
 @dataclass(frozen=True)

@@ -92,7 +92,7 @@ def test_retry_after_503_and_429_with_backoff_then_success(sleeps):
     assert client.next_sequence == 1
 
 
-def test_gives_up_after_max_retries_and_never_retries_refusals_or_timeouts(sleeps):
+def test_gives_up_after_max_retries_and_never_retries_refusals(sleeps):
     waited, sleep = sleeps
     down = [MapDreamClientError(503, "not_ready", "loading", 1.0) for _ in range(3)]
     client, transport = _client(down, sleep, max_retries=2)
@@ -101,14 +101,55 @@ def test_gives_up_after_max_retries_and_never_retries_refusals_or_timeouts(sleep
     assert err.value.status == 503 and err.value.code == "not_ready"
     assert "gave up after 3 tries" in str(err.value) and len(waited) == 2
     assert client.next_sequence == 0  # nothing was accepted
-    for failure in (
-        MapDreamClientError(422, "bad_image", "not a JPEG"),
-        MapDreamClientError(0, "timeout", "no answer"),
-    ):
-        client, transport = _client([failure, response(1)], sleep)
-        with pytest.raises(MapDreamClientError) as err:
-            client.step(frames(1, 0)[0], INSTRUCTION)
-        assert err.value is failure and len(transport.requests) == 1
+    refusal = MapDreamClientError(422, "bad_image", "not a JPEG")
+    client, transport = _client([refusal, response(1)], sleep)
+    with pytest.raises(MapDreamClientError) as err:
+        client.step(frames(1, 0)[0], INSTRUCTION)
+    assert err.value is refusal and len(transport.requests) == 1
+
+
+def test_a_timeout_is_resent_unchanged(sleeps):
+    """The server answers a resend of a step that did run with that step's answer."""
+    _, sleep = sleeps
+    lost = MapDreamClientError(0, "timeout", "no answer")
+    client, transport = _client([lost, lost, response(2)], sleep)
+    assert client.step(frames(1, 0)[0], INSTRUCTION).actions == ("TURN_LEFT",)
+    sent = [r.SerializeToString() for r in transport.requests]
+    assert len(sent) == 3 and len(set(sent)) == 1 and client.next_sequence == 1
+
+
+def test_retries_run_until_the_deadline_not_a_count():
+    """A server down for 60 s: the default config keeps trying and gets through."""
+    now = [0.0]
+    waited: list[float] = []
+
+    def sleep(seconds: float) -> None:
+        waited.append(seconds)
+        now[0] += seconds
+
+    down_until_s = 60.0
+
+    class Restarting(FakeTransport):
+        def step(self, request):
+            self.requests.append(request)
+            if now[0] < down_until_s:
+                raise MapDreamClientError(0, "unreachable", "connection refused")
+            return response(1)
+
+    transport = Restarting([])
+    client = MapDreamClient(
+        transport, ClientConfig(session_id="s"), sleep=sleep, clock_s=lambda: now[0]
+    )
+    assert client.step(frames(1, 0)[0], INSTRUCTION).actions == ("MOVE_FORWARD",)
+    assert max(waited) == 4.0 and 60.0 <= now[0] <= 64.0  # backoff capped at 4 s
+    transport = Restarting([])
+    down_until_s, now[0] = 1e9, 0.0
+    client = MapDreamClient(
+        transport, ClientConfig(session_id="t"), sleep=sleep, clock_s=lambda: now[0]
+    )
+    with pytest.raises(MapDreamClientError, match=r"gave up after \d+ tries in 90.0 s"):
+        client.step(frames(1, 0)[0], INSTRUCTION)
+    assert now[0] == 90.0  # the last try exactly at the deadline
 
 
 def test_model_changed_resets_the_episode_once_with_the_same_instruction():

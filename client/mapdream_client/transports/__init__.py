@@ -2,8 +2,8 @@
 
 A transport sends one `StepRequest` and returns the server's `StepResponse`, or raises
 `MapDreamClientError`: the server's status and code for a refusal, status 0 with
-`unreachable` when nothing reached a server (safe to send again) or `timeout` when the
-request left but no answer came (not safe: the server may have run the step).
+`unreachable` when nothing reached a server or `timeout` when the request left but no
+answer came (the server may have run the step; it answers a resend with the same answer).
 Retries, sessions and statistics live in `MapDreamClient`, above every transport.
 """
 
