@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -31,8 +32,17 @@ INSTRUCTION = (
 
 
 def _bench_tokenizer() -> TextTokenizer:
-    """A tokenizer for an untrained model: speed does not depend on what it learned."""
-    texts = reference_instructions() or [INSTRUCTION] * 50
+    """A tokenizer for an untrained model: speed does not depend on what it learned.
+
+    Trained on the real R2R-CE instructions when they are there, else on one built-in
+    instruction (a clone without ../shared): the figures do not change, one line says so.
+    """
+    try:
+        texts = reference_instructions() or [INSTRUCTION] * 50
+    except FileNotFoundError as err:  # ReferenceDataNotFoundError: no R2R-CE text here
+        note = f"note: the bench tokenizer is trained on a built-in instruction: {err}"
+        print(note, file=sys.stderr)
+        texts = [INSTRUCTION] * 50
     return TextTokenizer.train(texts, vocab_size=2048)
 
 

@@ -12,6 +12,7 @@ from tqdm import tqdm
 from mapdream.sim.episode import Episode, EpisodeGT
 from mapdream.sim.r2r_format import (
     InstructionVocab,
+    ReferenceDataNotFoundError,
     read_episodes,
     read_gt,
     read_split,
@@ -56,16 +57,18 @@ def cmd_episodes(spec: SplitSpec, out: Path) -> int:
 
 
 def cmd_stats(spec: SplitSpec, data_dir: Path | None, as_json: bool, check: bool) -> int:
-    """Compare the split's statistics with the real R2R-CE val_unseen file."""
+    """Compare the split's statistics with the real R2R-CE val_unseen file.
+
+    Without the reference files (a clone with no ../shared) it prints the split's own
+    figures and one line on how to add the reference; `--check` then has nothing to check.
+    """
+    reference, missing = _reference_stats()
     episodes, gt = load_or_generate(spec, data_dir)
     synthetic = split_stats(episodes, gt)
-    ep_path, gt_path = reference_split_paths("val_unseen")
-    ref_episodes, _ = read_episodes(ep_path)
-    reference = split_stats(ref_episodes, read_gt(gt_path))
-    if spec.style == "r2r":
+    failures = []
+    if reference is not None and spec.style == "r2r":
         failures = compare_stats(synthetic, reference)
-    else:  # RxR-like splits are longer by design; R2R-CE is shown for scale only
-        failures = []
+    elif reference is not None:  # RxR-like splits are longer by design: R2R-CE is for scale
         print(
             f"note: {spec.name} is RxR-like; the R2R-CE reference is shown for scale",
             file=sys.stderr,
@@ -74,23 +77,40 @@ def cmd_stats(spec: SplitSpec, data_dir: Path | None, as_json: bool, check: bool
         print(json.dumps({"synthetic": synthetic, "reference": reference}))
     else:
         print(_stats_table(synthetic, reference))
+    if missing:
+        print(f"note: no comparison with R2R-CE: {missing}", file=sys.stderr)
     for failure in failures:
         print(f"mismatch: {failure}", file=sys.stderr)
     return 1 if check and failures else 0
 
 
-def _stats_table(synthetic: dict, reference: dict) -> str:
+def _reference_stats() -> tuple[dict | None, str]:
+    """(the real R2R-CE val_unseen statistics, '') or (None, how to add the reference)."""
+    try:
+        ep_path, gt_path = reference_split_paths("val_unseen")
+    except ReferenceDataNotFoundError as err:
+        return None, str(err)
+    ref_episodes, _ = read_episodes(ep_path)
+    return split_stats(ref_episodes, read_gt(gt_path)), ""
+
+
+def _stats_table(synthetic: dict, reference: dict | None) -> str:
+    """Synthetic next to R2R-CE, or the synthetic column alone without the reference."""
     w = 26
-    lines = [f"{'statistic':<{w}}{'synthetic':>12}{'R2R-CE':>12}"]
+    ref = reference or {}
+    other = "R2R-CE" if reference is not None else ""
+
+    def cell(value: float | None, fmt: str) -> str:
+        return f"{value:>12{fmt}}" if value is not None else ""
+
+    lines = [f"{'statistic':<{w}}{'synthetic':>12}{other:>12}".rstrip()]
     for key in ("geodesic_m", "gt_steps", "instruction_words"):
-        lines.append(
-            f"{key + ' (mean)':<22}{synthetic[key]['mean']:>12.2f}{reference[key]['mean']:>12.2f}"
-        )
+        theirs = ref[key]["mean"] if ref else None
+        lines.append(f"{key + ' (mean)':<22}{synthetic[key]['mean']:>12.2f}{cell(theirs, '.2f')}")
     for name, frac in synthetic["action_mix"].items():
-        lines.append(
-            f"{name + ' %':<22}{100 * frac:>12.1f}{100 * reference['action_mix'][name]:>12.1f}"
-        )
-    lines.append(f"{'episodes':<22}{synthetic['episodes']:>12}{reference['episodes']:>12}")
+        theirs = 100 * ref["action_mix"][name] if ref else None
+        lines.append(f"{name + ' %':<22}{100 * frac:>12.1f}{cell(theirs, '.1f')}")
+    lines.append(f"{'episodes':<22}{synthetic['episodes']:>12}{cell(ref.get('episodes'), '')}")
     return "\n".join(lines)
 
 

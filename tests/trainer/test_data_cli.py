@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from mapdream.sim.r2r_format import read_split
+from mapdream.sim.r2r_format import REFERENCE_DIR_ENV, read_split
 from mapdream_trainer.cli import main
 
 TINY = ["--split", "val_unseen", "--scenes", "2", "--episodes-per-scene", "2"]
@@ -38,6 +38,21 @@ def test_stats_json_has_both_sides(written, capsys):
             assert set(side[key]) == {"mean", "deciles"} and len(side[key]["deciles"]) == 9
         assert set(side["action_mix"]) == {"STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"}
     assert out["reference"]["episodes"] == 1839
+
+
+def test_stats_without_the_reference_prints_its_own_figures(written, tmp_path, monkeypatch, capsys):
+    """A clone with no ../shared: the split's figures, one line on adding the reference."""
+    monkeypatch.setenv(REFERENCE_DIR_ENV, str(tmp_path / "no-reference"))
+    args = ["data", "stats", *TINY, "--data-dir", str(written)]
+    assert main([*args, "--json", "--check"]) == 0
+    captured = capsys.readouterr()
+    out = json.loads(captured.out)
+    assert out["reference"] is None and out["synthetic"]["episodes"] == 4
+    (note,) = [line for line in captured.err.splitlines() if line.startswith("note:")]
+    assert REFERENCE_DIR_ENV in note
+    assert main(args) == 0
+    table = capsys.readouterr().out
+    assert "synthetic" in table and "R2R-CE" not in table and "episodes" in table
 
 
 def test_render_writes_the_pictures(written, tmp_path, capsys):
