@@ -35,6 +35,7 @@ from tests.server.conftest import (
     make_settings,
 )
 from tests.server.conftest import wait_until as _wait_until
+from tests.server.corrupt import corrupt_copy
 
 ROBOT = "robot-7"
 SERVER_ID = "test-server"
@@ -384,6 +385,25 @@ def test_a_checkpoint_announcement_swaps_only_with_the_right_token(
     admin.put(pb.CheckpointAnnouncement(rollback=True, token=TOKEN).SerializeToString())
     (_, _, back) = (pb.CheckpointResult.FromString(r) for r in results.wait(3, "rollback"))
     assert back.info.model_version == "v1"
+
+
+def test_a_corrupt_checkpoint_announced_over_zenoh_is_422_not_500(
+    server, robot, checkpoints, tmp_path: Path
+):
+    results = subscribe(robot, keys.ADMIN_CHECKPOINT_RESULT)
+    admin = robot.declare_publisher(
+        keys.ADMIN_CHECKPOINT,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+    wait_until(lambda: admin.matching_status, "the server's admin subscriber")
+    for variant in ("truncated", "header_2_62", "nan_weights"):
+        bad = corrupt_copy(checkpoints["v2"], tmp_path / variant, variant)
+        admin.put(pb.CheckpointAnnouncement(path=str(bad), token=TOKEN).SerializeToString())
+    refused = [pb.CheckpointResult.FromString(r) for r in results.wait(3, "results")]
+    assert [(r.error.status, r.error.code) for r in refused] == [(422, "bad_checkpoint")] * 3
+    reply = query_step(robot, step_request("after-refusal", frames(1, 0), 0, INSTRUCTION))
+    assert reply.response.model_version == "v1"
 
 
 def test_announcements_are_ignored_when_admin_is_off(start_server, connect, checkpoints, caplog):
