@@ -71,4 +71,5 @@ class LatencyStats:
         return out | {"retries": self.retries, "resets": self.resets}
 
     def __str__(self) -> str:
-        return f"round trip {self.round_trip()}; server total {self.server_total()}"
+        text = f"round trip {self.round_trip()}; server total {self.server_total()}"
+        return text + f"; {self.retries} retries, {self.resets} automatic resets"
