@@ -306,11 +306,12 @@ class StepService:
         request = pending.request
         if committed is None or committed.digest != pending.digest:
             # a replay whose step another one (reset, delete + restart) has overtaken since
-            raise StepError(
+            gone = StepError(
                 409,
                 errors.SEQUENCE_OUT_OF_ORDER,
                 f"session {request.session_id!r} moved on since this step; its answer is gone",
             )
+            raise self._counted(gone, request)
         bev_png = b""
         if request.options.return_bev and result.bev is not None:
             bev_png = codec.encode_png(result.bev)
