@@ -11,6 +11,7 @@ module) so the report can say what each choice bought.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import statistics
 import sys
 import time
@@ -31,11 +32,13 @@ INSTRUCTION = (
 )
 
 
+@functools.lru_cache(maxsize=1)
 def _bench_tokenizer() -> TextTokenizer:
     """A tokenizer for an untrained model: speed does not depend on what it learned.
 
     Trained on the real R2R-CE instructions when they are there, else on one built-in
     instruction (a clone without ../shared): the figures do not change, one line says so.
+    Trained once: every model the bench builds shares it.
     """
     try:
         texts = reference_instructions() or [INSTRUCTION] * 50
