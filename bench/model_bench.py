@@ -11,7 +11,9 @@ module) so the report can say what each choice bought.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -30,9 +32,20 @@ INSTRUCTION = (
 )
 
 
+@functools.lru_cache(maxsize=1)
 def _bench_tokenizer() -> TextTokenizer:
-    """A tokenizer for an untrained model: speed does not depend on what it learned."""
-    texts = reference_instructions() or [INSTRUCTION] * 50
+    """A tokenizer for an untrained model: speed does not depend on what it learned.
+
+    Trained on the real R2R-CE instructions when they are there, else on one built-in
+    instruction (a clone without ../shared): the figures do not change, one line says so.
+    Trained once: every model the bench builds shares it.
+    """
+    try:
+        texts = reference_instructions() or [INSTRUCTION] * 50
+    except FileNotFoundError as err:  # ReferenceDataNotFoundError: no R2R-CE text here
+        note = f"note: the bench tokenizer is trained on a built-in instruction: {err}"
+        print(note, file=sys.stderr)
+        texts = [INSTRUCTION] * 50
     return TextTokenizer.train(texts, vocab_size=2048)
 
 

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import struct
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -23,6 +24,7 @@ from mapdream_client import mapdream_pb2 as pb
 from mapdream_server import errors, schemas
 from mapdream_server.errors import StepError
 
+M = TypeVar("M", bound=BaseModel)
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SOI = b"\xff\xd8"
 MIN_IMAGE_SIDE_PX = 8
@@ -86,17 +88,26 @@ def _summarize(err: ValidationError) -> str:
     return "; ".join(parts) + more
 
 
-def parse_json_request(body: bytes) -> pb.StepRequest:
-    """A JSON `StepRequest` body -> the proto message (400: not JSON; 422: wrong fields)."""
+def parse_json(model_type: type[M], body: bytes) -> M:
+    """A JSON body as `model_type`, strictly: no coercion (`"0"` is not 0, `"yes"` not true).
+
+    Raises:
+        StepError: 400 `malformed_body` when the body is not JSON (not UTF-8, empty, cut
+            short), 422 `invalid_request` when a field is missing, unknown or mistyped.
+    """
     try:
-        model = schemas.StepRequest.model_validate_json(body)
+        return model_type.model_validate_json(body, strict=True)
     except ValidationError as err:
-        if any(e["type"] == "json_invalid" for e in err.errors()):
+        if any(e["type"] in ("json_invalid", "json_type") for e in err.errors()):
             raise StepError(
                 400, errors.MALFORMED_BODY, f"the body is not JSON: {err.errors()[0]['msg']}"
             ) from None
         raise StepError(422, errors.INVALID_REQUEST, _summarize(err)) from None
-    return from_schema(model)
+
+
+def parse_json_request(body: bytes) -> pb.StepRequest:
+    """A JSON `StepRequest` body -> the proto message (400: not JSON; 422: wrong fields)."""
+    return from_schema(parse_json(schemas.StepRequest, body))
 
 
 def parse_protobuf_request(body: bytes) -> pb.StepRequest:
@@ -121,25 +132,35 @@ def image_header(data: bytes) -> tuple[str, int, int]:
         width, height = struct.unpack(">II", data[16:24])
         return "png", width, height
     if data.startswith(JPEG_SOI):
-        i = 2
-        while i + 4 <= len(data):
-            if data[i] != 0xFF:
-                break
-            marker = data[i + 1]
-            if marker == 0xFF:  # fill byte
-                i += 1
-                continue
-            if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length field
-                i += 2
-                continue
-            (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-            if marker in _JPEG_SOF and i + 9 <= len(data):
-                height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-                return "jpeg", width, height
-            i += 2 + length
-        raise StepError(422, errors.BAD_IMAGE, "a JPEG without a readable frame header")
+        width, height, _ = jpeg_frame_header(data)
+        return "jpeg", width, height
     head = data[:8].hex() if data else "nothing"
     raise StepError(422, errors.BAD_IMAGE, f"expected a JPEG or PNG image, got bytes {head}...")
+
+
+def jpeg_frame_header(data: bytes) -> tuple[int, int, int]:
+    """(width, height, colour components) from a JPEG's start-of-frame header.
+
+    Raises:
+        StepError: 422 `bad_image` when no frame header can be read.
+    """
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            break
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length field
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if marker in _JPEG_SOF and i + 10 <= len(data):
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return width, height, data[i + 9]
+        i += 2 + length
+    raise StepError(422, errors.BAD_IMAGE, "a JPEG without a readable frame header")
 
 
 def decode_frame(data: bytes, max_side_px: int) -> np.ndarray:
@@ -148,7 +169,7 @@ def decode_frame(data: bytes, max_side_px: int) -> np.ndarray:
     Raises:
         StepError: 422 with `bad_image` (not JPEG/PNG, or it does not decode),
             `bad_image_size` (a side over `max_side_px` or under 8 px) or `bad_channels`
-            (not 8-bit with 3 colour channels).
+            (not 8-bit with 3 colour channels: grey, RGBA, 16-bit, a CMYK JPEG).
     """
     fmt, width, height = image_header(data)
     if max(width, height) > max_side_px:
@@ -162,6 +183,11 @@ def decode_frame(data: bytes, max_side_px: int) -> np.ndarray:
             422,
             errors.BAD_IMAGE_SIZE,
             f"the image is {width}x{height} px; each side must be at least {MIN_IMAGE_SIDE_PX} px",
+        )
+    if fmt == "jpeg" and jpeg_frame_header(data)[2] == 4:
+        # the decoder would turn CMYK into RGB by a naive formula: refused, like RGBA
+        raise StepError(
+            422, errors.BAD_CHANNELS, "a CMYK (or YCCK) JPEG: expected 8-bit RGB (3 channels)"
         )
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)

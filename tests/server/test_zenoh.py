@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -27,8 +26,16 @@ from mapdream_server.registry import ModelRegistry
 from mapdream_server.service import StepService
 from mapdream_server.settings import ServerSettings
 from mapdream_server.zenoh_bridge import ZenohBridge
-from tests.server.conftest import INSTRUCTION, TOKEN, CountingStep, frames, make_settings
+from tests.server.conftest import (
+    INSTRUCTION,
+    TOKEN,
+    CountingStep,
+    frames,
+    free_port,
+    make_settings,
+)
 from tests.server.conftest import wait_until as _wait_until
+from tests.server.corrupt import corrupt_copy
 
 ROBOT = "robot-7"
 SERVER_ID = "test-server"
@@ -38,13 +45,6 @@ WAIT_S = 30.0  # bounded waits: generous, the machine may be busy
 def wait_until(condition: Callable[[], bool], what: str) -> None:
     """Poll `condition` for at most WAIT_S seconds."""
     _wait_until(condition, what, polls=int(WAIT_S * 100))
-
-
-def free_port() -> int:
-    """A TCP port free on loopback right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def peer_config(connect: list[str]) -> zenoh.Config:
@@ -320,6 +320,27 @@ def test_a_step_query_the_model_does_not_finish_in_time_gets_503(start_server, c
     assert again.WhichOneof("result") == "response" and again.response.last_sequence == 1
 
 
+def test_a_resent_step_query_after_a_timeout_gets_the_committed_answer(start_server, connect):
+    held = threading.Event()
+    counting = CountingStep()
+    counting.hold = held
+    served = start_server(step_fn=counting, request_timeout_s=0.2)
+    robot = connect(served.endpoint)
+    request = step_request("retry", frames(1, 3), 0, INSTRUCTION)
+    try:
+        reply = query_step(robot, request)
+    finally:
+        held.set()
+    assert reply.error.code == "timeout"
+    again = query_step(robot, request)  # in flight or committed: the same step's answer
+    assert again.WhichOneof("result") == "response", again.error
+    assert (again.response.step_index, again.response.last_sequence) == (0, 0)
+    wait_until(lambda: served.service.sessions.get("retry") is not None, "the step committed")
+    once_more = query_step(robot, request)
+    assert list(once_more.response.actions) == list(again.response.actions)
+    assert counting.batch_sizes == [1]  # one model step for three requests
+
+
 # --- info, admin, liveliness -----------------------------------------------------------------
 
 
@@ -364,6 +385,25 @@ def test_a_checkpoint_announcement_swaps_only_with_the_right_token(
     admin.put(pb.CheckpointAnnouncement(rollback=True, token=TOKEN).SerializeToString())
     (_, _, back) = (pb.CheckpointResult.FromString(r) for r in results.wait(3, "rollback"))
     assert back.info.model_version == "v1"
+
+
+def test_a_corrupt_checkpoint_announced_over_zenoh_is_422_not_500(
+    server, robot, checkpoints, tmp_path: Path
+):
+    results = subscribe(robot, keys.ADMIN_CHECKPOINT_RESULT)
+    admin = robot.declare_publisher(
+        keys.ADMIN_CHECKPOINT,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+    wait_until(lambda: admin.matching_status, "the server's admin subscriber")
+    for variant in ("truncated", "header_2_62", "nan_weights"):
+        bad = corrupt_copy(checkpoints["v2"], tmp_path / variant, variant)
+        admin.put(pb.CheckpointAnnouncement(path=str(bad), token=TOKEN).SerializeToString())
+    refused = [pb.CheckpointResult.FromString(r) for r in results.wait(3, "results")]
+    assert [(r.error.status, r.error.code) for r in refused] == [(422, "bad_checkpoint")] * 3
+    reply = query_step(robot, step_request("after-refusal", frames(1, 0), 0, INSTRUCTION))
+    assert reply.response.model_version == "v1"
 
 
 def test_announcements_are_ignored_when_admin_is_off(start_server, connect, checkpoints, caplog):
