@@ -59,6 +59,7 @@ class StepJob:
     enqueued_s: float = field(default_factory=time.perf_counter)
     queue_ms: float = 0.0  # set by the worker: submit -> its batch started
     session_id: str = ""  # lets the worker expect this session's next step ('': never)
+    poses: list | None = None  # the frames' odometry (x, z, heading); None: dead reckoning
 
     def group_key(self) -> tuple:
         """Jobs with equal keys can share one pipeline call."""
@@ -238,6 +239,7 @@ class Batcher:
                 sampling=first.sampling,
                 generator=generator,
                 return_bev=any(j.return_bev for j in jobs),
+                new_poses=[j.poses for j in jobs],
             )
         except Exception:  # a model failure must not kill the worker; the waiters get a 500
             log.exception("pipeline step of %d session(s) failed", len(jobs))

@@ -31,6 +31,7 @@ MIN_IMAGE_SIDE_PX = 8
 # JPEG start-of-frame markers (baseline, progressive, ...); C4, C8 and CC are not frames
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 _SCHEMAS: dict[str, type[BaseModel]] = {
+    "mapdream.v1.Odometry": schemas.Odometry,
     "mapdream.v1.Frame": schemas.Frame,
     "mapdream.v1.Sampling": schemas.Sampling,
     "mapdream.v1.StepOptions": schemas.StepOptions,
@@ -42,6 +43,7 @@ _SCHEMAS: dict[str, type[BaseModel]] = {
     "mapdream.v1.Error": schemas.Error,
 }
 _PROTOS: dict[type[BaseModel], type[Message]] = {
+    schemas.Odometry: pb.Odometry,
     schemas.Frame: pb.Frame,
     schemas.Sampling: pb.Sampling,
     schemas.StepOptions: pb.StepOptions,

@@ -41,6 +41,16 @@ class _Wire(BaseModel):
     model_config = ConfigDict(extra="forbid", protected_namespaces=())
 
 
+class Odometry(_Wire):
+    """Where the camera stood: the robot's odometry in a fixed frame of its own (habitat's
+    convention: x, z on the floor in metres, heading counter-clockwise, 0 facing -z)."""
+
+    model_config = ConfigDict(extra="forbid", protected_namespaces=(), allow_inf_nan=False)
+    x_m: float = Field(0.0, description="position along x, metres")
+    z_m: float = Field(0.0, description="position along z, metres")
+    heading_rad: float = Field(0.0, description="heading, radians (counter-clockwise)")
+
+
 class Frame(_Wire):
     """One camera frame."""
 
@@ -50,6 +60,11 @@ class Frame(_Wire):
     )
     capture_time_us: int = Field(
         0, ge=-INT64_MAX - 1, le=INT64_MAX, description="capture time, microseconds since the epoch"
+    )
+    odometry: Odometry | None = Field(
+        None,
+        description="optional; on all of a request's frames or none: without it the server "
+        "dead-reckons the frames' poses from the actions it issued",
     )
 
 

@@ -44,7 +44,7 @@ from mapdream_server.metrics import ServerMetrics
 from mapdream_server.registry import LoadedModel, ModelRegistry, StepFn
 from mapdream_server.sessions import Committed, Session, SessionStore, step_digest
 from mapdream_server.settings import ServerSettings
-from mapdream_server.validation import validate_request
+from mapdream_server.validation import odometry_of, validate_request
 
 log = logging.getLogger(__name__)
 BEV_PNG_CHANNELS = ("occupancy", "distance", "landmark")  # R, G, B of `bev_png`
@@ -197,6 +197,7 @@ class StepService:
 
     def _submit(self, request: pb.StepRequest, t0: float) -> PendingStep:
         frames, sampling, seed = validate_request(request, self.settings)
+        poses = odometry_of(request)
         t_decode = time.perf_counter()
         digest = step_digest(request)
         replayed = self.sessions.replay(request.session_id, digest)
@@ -224,6 +225,7 @@ class StepService:
                     session, request, loaded, state, new_episode, digest, result
                 ),
                 session_id=request.session_id,
+                poses=poses,
             )
             self.batcher.submit(job)
             session.inflight_digest, session.inflight = digest, job.future

@@ -30,12 +30,15 @@ from mapdream_server.errors import StepError
 
 
 def step_digest(request: pb.StepRequest) -> bytes:
-    """What makes two step requests the same step: reset, instruction, frame numbers, images."""
+    """What makes two step requests the same step: reset, instruction, frame numbers, images,
+    odometry."""
     h = hashlib.sha256()
     instruction = request.instruction.encode()
     h.update(b"%d:%d:" % (request.reset, len(instruction)) + instruction)
     for frame in request.frames:
         h.update(b"%d:%d:" % (frame.sequence, len(frame.image)) + frame.image)
+        if frame.HasField("odometry"):
+            h.update(frame.odometry.SerializeToString(deterministic=True))
     return h.digest()
 
 

@@ -87,6 +87,26 @@ def validate_request(
     return frames, sampling, seed
 
 
+def odometry_of(request: pb.StepRequest) -> list[tuple[float, float, float]] | None:
+    """The frames' odometry (x, z, heading), or None when no frame has any (the server then
+    dead-reckons). Raises StepError 422 when only some frames have it, or a value is not
+    finite."""
+    given = [f.HasField("odometry") for f in request.frames]
+    if not any(given):
+        return None
+    if not all(given):
+        raise StepError(
+            422,
+            errors.INVALID_REQUEST,
+            f"odometry on {sum(given)} of the request's {len(given)} frames: give it on all "
+            "of them or on none",
+        )
+    poses = [(f.odometry.x_m, f.odometry.z_m, f.odometry.heading_rad) for f in request.frames]
+    if not all(math.isfinite(v) for p in poses for v in p):
+        raise StepError(422, errors.INVALID_REQUEST, f"odometry must be finite, got {poses}")
+    return poses
+
+
 def sampling_of(options: pb.StepOptions) -> tuple[SamplingConfig, int]:
     """The sampling settings of a request: greedy unless `sample`; (config, seed or 0)."""
     if not options.HasField("sampling") or not options.sampling.sample:

@@ -147,7 +147,10 @@ class MapDreamClient:
         self.instruction, self.next_sequence, self._new_episode = instruction, 0, True
 
     def step(
-        self, frame: np.ndarray | Sequence[np.ndarray], instruction: str | None = None
+        self,
+        frame: np.ndarray | Sequence[np.ndarray],
+        instruction: str | None = None,
+        odometry: Sequence[tuple[float, float, float]] | None = None,
     ) -> StepResult:
         """Send the newest frame (or the frames since the last step, oldest first).
 
@@ -155,6 +158,8 @@ class MapDreamClient:
             frame: uint8 RGB (H, W, 3), or several of them (a list or an (N, H, W, 3) stack).
             instruction: a new instruction starts a new episode (as `reset`); the current
                 one, or None, continues the episode.
+            odometry: per frame, where the camera stood (x m, z m, heading rad, in any fixed
+                frame of the robot's; `Odometry` in protos/). None: the server dead-reckons.
 
         Raises:
             MapDreamClientError: refused by the server, or failed after the retries.
@@ -166,16 +171,20 @@ class MapDreamClient:
                 0, NO_INSTRUCTION, "the first step needs an instruction (step(frame, text))"
             )
         frames = as_frame_list(frame)
+        if odometry is not None and len(odometry) != len(frames):
+            raise ValueError(f"{len(odometry)} odometry poses for {len(frames)} frames")
         try:
-            return self._send(frames)
+            return self._send(frames, odometry)
         except MapDreamClientError as err:
             if not (self.config.auto_reset and err.code in RESET_CODES and not self._new_episode):
                 raise
             self.stats.resets += 1
             self.reset(self.instruction)
-            return self._send(frames)
+            return self._send(frames, odometry)
 
-    def _send(self, frames: list[np.ndarray]) -> StepResult:
+    def _send(
+        self, frames: list[np.ndarray], odometry: Sequence[tuple] | None = None
+    ) -> StepResult:
         cfg = self.config
         reset = self._new_episode
         request = pb.StepRequest(
@@ -190,6 +199,7 @@ class MapDreamClient:
                 cfg.max_side_px,
                 cfg.image_format,
                 cfg.jpeg_quality,
+                odometry,
             ),
             options=pb.StepOptions(return_bev=cfg.return_bev),
         )

@@ -78,16 +78,22 @@ def build_frames(
     max_side_px: int | None,
     image_format: str,
     jpeg_quality: int,
+    odometry: Sequence[tuple[float, float, float]] | None = None,
 ) -> list[pb.Frame]:
-    """Encoded `Frame` messages numbered from `first_sequence`, oldest first."""
-    return [
-        pb.Frame(
+    """Encoded `Frame` messages numbered from `first_sequence`, oldest first, each with its
+    (x, z, heading) odometry when given."""
+    out = []
+    for i, f in enumerate(frames):
+        frame = pb.Frame(
             image=encode_image(resize_max_side(f, max_side_px), image_format, jpeg_quality),
             sequence=first_sequence + i,
             capture_time_us=capture_time_us,
         )
-        for i, f in enumerate(frames)
-    ]
+        if odometry is not None:
+            x, z, heading = odometry[i]
+            frame.odometry.CopyFrom(pb.Odometry(x_m=x, z_m=z, heading_rad=heading))
+        out.append(frame)
+    return out
 
 
 def to_result(response: pb.StepResponse, round_trip_ms: float, reset: bool) -> StepResult:

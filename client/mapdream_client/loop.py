@@ -67,7 +67,7 @@ def run_loop(
             summary.episodes += 1
         if not capture.frames:  # nothing new (the actuator did not move the source): done
             break
-        result = client.step(capture.frames)
+        result = client.step(capture.frames, odometry=capture.odometry)
         chunk = cut_chunk(result.action_ids)
         if video is not None:
             video.write(capture.frames[-1], result, summary.steps)

@@ -59,7 +59,7 @@ class SimulatorSource:
         self.sim = MiniWorldSimulator(SimConfig(rgb_size_px=frame_size_px, max_steps=max_steps))
         self.records: list[dict[str, Any]] = []  # one per finished episode (metrics included)
         self._index = -1
-        self._pending: list[np.ndarray] = []
+        self._pending: list[tuple[np.ndarray, tuple[float, float, float]]] = []
         self._path: dict[str, list] = {}
 
     def read(self) -> Capture | None:
@@ -75,9 +75,9 @@ class SimulatorSource:
             self._path = {"positions": [self.sim.pose.position3()], "actions": []}
             self._path["distances"] = [self.sim.distance_to_goal()]
             self._pending = []
-            return Capture([obs.rgb], episode.instruction_text)
-        frames, self._pending = self._pending, []
-        return Capture(frames)
+            return Capture([obs.rgb], episode.instruction_text, [self.sim.pose.odometry()])
+        pending, self._pending = self._pending, []
+        return Capture([f for f, _ in pending], odometry=[p for _, p in pending])
 
     def actuator(self) -> SimulatorActuator:
         """The actuator that steps this source's simulator."""
@@ -89,7 +89,7 @@ class SimulatorSource:
                 break
             action = ACTION_NAMES.index(name)
             obs = self.sim.step(action)
-            self._pending.append(obs.rgb)
+            self._pending.append((obs.rgb, self.sim.pose.odometry()))
             self._path["actions"].append(action)
             self._path["positions"].append(self.sim.pose.position3())
             self._path["distances"].append(self.sim.distance_to_goal())

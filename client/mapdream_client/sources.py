@@ -26,10 +26,13 @@ class Capture:
     Attributes:
         frames: uint8 RGB (H, W, 3) frames since the last read, oldest first.
         instruction: set when this capture starts a new episode (episodic sources only).
+        odometry: per frame, (x m, z m, heading rad) where the camera stood, when the
+            source knows it (the simulator does); None: the server dead-reckons.
     """
 
     frames: list[np.ndarray]
     instruction: str | None = None
+    odometry: list[tuple[float, float, float]] | None = None
 
 
 class FrameSource(Protocol):

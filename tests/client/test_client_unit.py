@@ -223,3 +223,17 @@ def test_config_is_validated_and_the_client_closes_its_transport():
     with client:
         assert client.info().model_version == "fake"
     assert transport.closed
+
+
+def test_odometry_travels_with_each_frame_or_not_at_all():
+    client, transport = _client([response(1), response(2)])
+    client.step(frames(2, 0), INSTRUCTION, odometry=[(0.0, 0.0, 0.0), (1.0, -2.0, 0.5)])
+    client.step(frames(1, 1)[0])
+    first, second = transport.requests
+    got = [(f.odometry.x_m, f.odometry.z_m, f.odometry.heading_rad) for f in first.frames]
+    assert got == [(0.0, 0.0, 0.0), (1.0, -2.0, 0.5)]
+    assert all(f.HasField("odometry") for f in first.frames)
+    assert not second.frames[0].HasField("odometry")
+    with pytest.raises(ValueError, match="2 odometry poses for 1 frames"):
+        client.step(frames(1, 2)[0], odometry=[(0, 0, 0)] * 2)
+    assert len(transport.requests) == 2  # refused before anything was sent
