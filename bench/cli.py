@@ -40,6 +40,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     mdl.add_argument("--steps", type=int, default=30, help="timed steps at batch 1 (default 30)")
     mdl.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    mdl.add_argument(
+        "--baseline",
+        type=Path,
+        help="another checkpoint: also time its batch-1 step, in alternating rounds of the"
+        " same run, and report the ratio (vs_baseline)",
+    )
     from mapdream_bench.serve_cli import add_serve_parser, run_serve
 
     add_serve_parser(sub)
@@ -51,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("--steps must be >= 5 and --threads >= 1")
         from mapdream_bench.model_bench import run_model_bench
 
-        result = run_model_bench(args.checkpoint, args.steps, args.threads)
+        result = run_model_bench(args.checkpoint, args.steps, args.threads, args.baseline)
     else:
         if args.steps < 1 or args.runs < 1:
             parser.error("--steps and --runs must be positive")

@@ -152,8 +152,31 @@ def no_cache_map_ms(model: MapDreamModel, repeats: int = 3) -> float:
     return round(statistics.median(times), 2)
 
 
-def run_model_bench(checkpoint: Path | None, steps: int = 30, threads: int = 2) -> dict:
-    """All figures of `mapdream-bench model`, as one dict."""
+def compare_latency(
+    model: MapDreamModel, baseline: MapDreamModel, steps: int, rounds: int = 3
+) -> dict:
+    """Batch-1 step p50 of `model` and `baseline`, measured in alternating rounds of the same
+    run (a noisy machine slows both alike): the medians of the rounds' p50s, and their ratio."""
+    mine, theirs = [], []
+    for _ in range(rounds):
+        mine.append(time_steps(model, 1, steps)["p50_ms"])
+        theirs.append(time_steps(baseline, 1, steps)["p50_ms"])
+    p50, base = statistics.median(mine), statistics.median(theirs)
+    return {
+        "baseline_version": baseline.version,
+        "p50_ms_batch1": p50,
+        "baseline_p50_ms_batch1": base,
+        "ratio": round(p50 / base, 3),
+        "rounds_p50_ms": mine,
+        "baseline_rounds_p50_ms": theirs,
+    }
+
+
+def run_model_bench(
+    checkpoint: Path | None, steps: int = 30, threads: int = 2, baseline: Path | None = None
+) -> dict:
+    """All figures of `mapdream-bench model`, as one dict (`baseline`: also the step
+    latency of that checkpoint, measured side by side)."""
     torch.set_num_threads(threads)
     model = load_or_build(checkpoint)
     b1 = time_steps(model, 1, steps)
@@ -186,7 +209,11 @@ def run_model_bench(checkpoint: Path | None, steps: int = 30, threads: int = 2) 
         "map_ms_without_kv_cache": no_cache_map_ms(model),
         "map_ms_d256_l4": time_steps(wide_model, 1, 10, warmup=2)["stages_p50_ms"]["map_ms"],
     }
+    compared = {}
+    if baseline is not None:
+        compared = {"vs_baseline": compare_latency(model, MapDreamModel.load(baseline), steps)}
     return {
+        **compared,
         "model_version": model.version,
         "threads": threads,
         "bev_tokens": model.config.bev.n_tokens,
