@@ -131,7 +131,7 @@ def test_foreground_weight_reweights_the_cells_with_something_there():
     targets = view_classes(view, 24)
     g = torch.Generator().manual_seed(1)
     logits = {t: torch.randn(2, N_CLASSES[t], 24, 24, generator=g) for t in TARGETS}
-    plain = FrameTargetHeads(16).loss(logits, targets)
+    plain = FrameTargetHeads(16, FrameTargetConfig(foreground_weight=1.0)).loss(logits, targets)
     weighted = FrameTargetHeads(16, FrameTargetConfig(foreground_weight=4.0)).loss(logits, targets)
     for t in TARGETS:
         ce = F.cross_entropy(logits[t], targets[t], reduction="none")

@@ -165,11 +165,15 @@ def test_execution_policy(pairs, chunks, max_steps, actions, seen):
 def test_model_agent_sends_every_frame_and_gt_maps(monkeypatch, pairs, tiny_model):
     real_step, calls = mapdream.pipeline.step, []
 
-    def scripted_step(model, sessions, new_frames, sampling, generator, return_bev, override):
+    def scripted_step(
+        model, sessions, new_frames, sampling, generator, return_bev, override, new_poses
+    ):
         calls.append((len(new_frames[0]), override))
+        assert [len(p) for p in new_poses] == [len(f) for f in new_frames]  # the sim's poses
         (result,) = real_step(
-            model, sessions, new_frames, sampling, generator, return_bev, override
-        )
+            model, sessions, new_frames, sampling, generator, return_bev, override,
+            new_poses=new_poses,
+        )  # fmt: skip
         result.actions = (LEFT, FORWARD, RIGHT) if len(calls) < 3 else ()
         return [result]
 
