@@ -14,31 +14,13 @@ from mapdream.sim.bev import BEVSpec
 from mapdream.sim.env import MiniWorldSimulator
 from mapdream.sim.episode import Action
 from mapdream.sim.metrics import METRIC_UUIDS, read_records
-from mapdream.sim.r2r_format import InstructionVocab, write_split
 from mapdream.sim.simulator import SimConfig
-from mapdream.sim.splits import get_split, iter_split
 from mapdream_trainer import evaluate as ev
 from mapdream_trainer.cli import main
 from mapdream_trainer.evaluate import EvalConfig, ModelAgent, evaluate, run_episode
 from tests.tiny_models import tiny_config
 
 STOP, FORWARD, LEFT, RIGHT = (int(a) for a in Action)
-
-
-@pytest.fixture(scope="module")
-def pairs():
-    """The tiny split: the first two val_unseen episodes (one house)."""
-    return list(iter_split(get_split("val_unseen", n_scenes=1, episodes_per_scene=2)))
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory, pairs) -> Path:
-    """The tiny split written as val_unseen.json.gz / val_unseen_gt.json.gz."""
-    d = tmp_path_factory.mktemp("data")
-    episodes = [e for e, _ in pairs]
-    vocab = InstructionVocab.from_texts(e.instruction_text for e in episodes)
-    write_split(d, "val_unseen", episodes, {e.episode_id: g for e, g in pairs}, vocab)
-    return d
 
 
 @pytest.fixture(scope="module")

@@ -16,9 +16,7 @@ from mapdream.model.mapdream_model import build_model
 from mapdream.sim.bev import BEVSpec
 from mapdream.sim.env import MiniWorldSimulator
 from mapdream.sim.episode import Action
-from mapdream.sim.r2r_format import InstructionVocab, write_split
 from mapdream.sim.simulator import SimConfig
-from mapdream.sim.splits import get_split, iter_split
 from mapdream_trainer import evaluate as ev
 from mapdream_trainer import probe_metrics as pm
 from mapdream_trainer.cli import main
@@ -26,22 +24,6 @@ from mapdream_trainer.probe import replay, serve
 from tests.tiny_models import random_context, tiny_config
 
 M_PER_PX = 0.1  # the default BEV: 96 px over 9.6 m
-
-
-@pytest.fixture(scope="module")
-def pairs():
-    """The tiny split: the first two val_unseen episodes (one house)."""
-    return list(iter_split(get_split("val_unseen", n_scenes=1, episodes_per_scene=2)))
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory, pairs) -> Path:
-    """The tiny split written as val_unseen.json.gz / val_unseen_gt.json.gz."""
-    d = tmp_path_factory.mktemp("data")
-    episodes = [e for e, _ in pairs]
-    vocab = InstructionVocab.from_texts(e.instruction_text for e in episodes)
-    write_split(d, "val_unseen", episodes, {e.episode_id: g for e, g in pairs}, vocab)
-    return d
 
 
 def _save(tmp_path_factory, tokenizer, name: str, **overrides) -> Path:
