@@ -324,7 +324,7 @@ def test_a_resent_step_query_after_a_timeout_gets_the_committed_answer(start_ser
     held = threading.Event()
     counting = CountingStep()
     counting.hold = held
-    served = start_server(step_fn=counting, request_timeout_s=0.2)
+    served = start_server(step_fn=counting, request_timeout_s=1.0)
     robot = connect(served.endpoint)
     request = step_request("retry", frames(1, 3), 0, INSTRUCTION)
     try:
