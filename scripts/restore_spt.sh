@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The SPT model (spt-map-seed0) that scripts/spt_recipe.sh made and the repo shipped until
-# the SPT+RFT model replaced it (docs/rft.md), restored from git history into
-# runs/spt/checkpoint (where spt_recipe.sh writes it) unless a checkpoint is already there.
-# The RFT recipes start from it; loading verifies every file against the manifest's sha256.
+# The v1 SPT model (spt-map-seed0, before issue 17) that the repo shipped until the v1
+# SPT+RFT model replaced it (docs/rft.md), restored from git history into
+# runs/spt/checkpoint unless a checkpoint is already there: the v1 RFT experiments of
+# docs/rft.md start from it. Loading verifies every file against the manifest's sha256.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SPT_COMMIT=f050b84  # "Ship the default SPT checkpoint (spt-map-seed0, 23 MB)"
