@@ -102,8 +102,7 @@ class RolloutBatch:
             parts = [getattr(b, name) for b in batches]
             return None if parts[0] is None else torch.cat(parts)
 
-        ctxs = [b.ctx for b in batches]
-        ctx = StepContext(*(torch.cat([getattr(c, f) for c in ctxs]) for f in _CTX_FIELDS))
+        ctx = StepContext.cat([b.ctx for b in batches])  # every field, history poses too
         tensors = (
             "map_tokens", "map_logp_old", "action_tokens", "action_logp_old", "action_reward",
             "format_reward", "progress_reward", "sample_mask",
@@ -115,9 +114,6 @@ class RolloutBatch:
             sum(b.rollouts_ended for b in batches),
             sum(b.stops_at_goal for b in batches),
         )
-
-
-_CTX_FIELDS = ("instr_ids", "instr_mask", "history", "history_mask", "current")
 
 
 GOAL_WINDOW = 6  # steps before the path's STOP state: two chunks
@@ -292,7 +288,7 @@ def _group_rows(idx: list[int], g_size: int, ctx: StepContext, results, rewards)
 
     has_map = results[0].bev_tokens is not None
     return {
-        "ctx": StepContext(*(getattr(ctx, f)[pick].clone() for f in _CTX_FIELDS)),
+        "ctx": ctx.select(pick),  # a copy of the rows (index tensor), every field
         "map_tokens": stack([r.bev_tokens for r in results]).long() if has_map else None,
         "map_logp_old": stack([r.map_logprobs for r in results]).float() if has_map else None,
         "action_tokens": stack([r.action_tokens for r in results]).long(),

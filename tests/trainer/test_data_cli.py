@@ -6,7 +6,12 @@ import json
 
 import pytest
 
-from mapdream.sim.r2r_format import REFERENCE_DIR_ENV, read_split
+from mapdream.sim.r2r_format import (
+    REFERENCE_DIR_ENV,
+    ReferenceDataNotFoundError,
+    read_split,
+    reference_split_paths,
+)
 from mapdream_trainer.cli import main
 
 TINY = ["--split", "val_unseen", "--scenes", "2", "--episodes-per-scene", "2"]
@@ -28,9 +33,10 @@ def test_episodes_are_written_in_r2r_ce_format(written):
 
 def test_stats_json_has_both_sides(written, capsys):
     try:
-        code = main(["data", "stats", *TINY, "--data-dir", str(written), "--json"])
-    except FileNotFoundError:
+        reference_split_paths("val_unseen")
+    except ReferenceDataNotFoundError:
         pytest.skip("the real R2R-CE reference files are not on this machine")
+    code = main(["data", "stats", *TINY, "--data-dir", str(written), "--json"])
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and set(out) == {"synthetic", "reference"}
     for side in out.values():
