@@ -3,7 +3,10 @@
 (session states, newest frame(s) per session) -> per session: the BEV image, its tokens, the
 next 3 actions with the validity flag, and per-stage timings. Each new frame is encoded once;
 its history embedding is cached in the session, and O_t is a uniform sample of those cached
-embeddings (always including the first and the latest previous frame). The instruction is
+embeddings (always including the first and the latest previous frame). Each frame's pose
+is kept beside it: the robot's odometry when it sends one, else dead-reckoned from the
+actions the last step issued (`mapdream.model.poses`); models with `use_poses` read each
+history frame's pose relative to the current frame. The instruction is
 run through each module once per episode: its keys and values are cached in the session too
 (valid while the module's weights are unchanged), so a step computes only what follows it.
 Sessions are batched into one forward pass per stage. A session's state changes only after
