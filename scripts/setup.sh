@@ -21,5 +21,6 @@ PYTHON=${PYTHON:-python3}
 .venv/bin/pip install -q --upgrade pip
 # torch first and pinned: 2.13.0 is the CPU build; an unpinned torch pulls a CUDA build.
 .venv/bin/pip install -q torch==2.13.0
-.venv/bin/pip install -q -e ./client -e ".[all,test]"
+# constraints.txt: the tested versions of everything else
+.venv/bin/pip install -q -c scripts/constraints.txt -e ./client -e ".[all,test]"
 echo "setup done: .venv ready"
