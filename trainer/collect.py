@@ -40,6 +40,7 @@ class CollectConfig:
     split: str = "train"
     n_scenes: int | None = None  # None: the whole split
     episodes_per_scene: int | None = None
+    skip_per_scene: int = 0  # leave out each house's first K episodes (a second collection)
     dagger_fraction: float = 0.15  # of rollouts (25% of samples: DAgger runs ~1.9x longer)
     dagger_policy: str = RolloutConfig.dagger_policy
     dagger_checkpoint: str | None = None  # the "model" policy's checkpoint directory
@@ -66,6 +67,8 @@ class CollectConfig:
         if not self.oracle and self.dagger_fraction == 0:
             raise ValueError("--no-oracle needs --dagger-fraction > 0 (nothing to collect)")
         sizes = (self.n_scenes or 1, self.episodes_per_scene or 1, self.shard_size, self.max_steps)
+        if self.skip_per_scene < 0:
+            raise ValueError(f"--skip-per-scene must be >= 0, got {self.skip_per_scene}")
         if min(sizes) < 1 or self.chunk_actions < 1:
             raise ValueError("--scenes, --episodes-per-scene, --shard-size, --max-steps: >= 1")
 
@@ -152,7 +155,8 @@ def _episodes(out: Path, cfg: CollectConfig) -> Iterator[tuple[Episode, EpisodeG
         yield from ((e, gt[e.episode_id]) for e in episodes)
         return
     pairs = []
-    for pair in iter_split(get_split(cfg.split, cfg.n_scenes, cfg.episodes_per_scene)):
+    spec = get_split(cfg.split, cfg.n_scenes, cfg.episodes_per_scene)
+    for pair in iter_split(spec, cfg.skip_per_scene):
         pairs.append(pair)
         yield pair
     tmp = out / f".episodes.tmp.{os.getpid()}"
@@ -238,6 +242,13 @@ _FLAGS = (
         "episodes_per_scene",
         int,
         "episodes per house (default: the split's)",
+    ),
+    (
+        "--skip-per-scene",
+        "skip_per_scene",
+        int,
+        "leave out each house's first K episodes (default %(default)s): new paths beside a "
+        "collection of K per house (train on both with `spt --data A,B`)",
     ),
     (
         "--dagger-fraction",

@@ -149,18 +149,25 @@ def iter_scenes(spec: SplitSpec) -> Iterator[Scene]:
             yield scene
 
 
-def iter_split(spec: SplitSpec) -> Iterator[tuple[Episode, EpisodeGT]]:
-    """Every episode of the split, house by house, deterministically."""
+def iter_split(spec: SplitSpec, skip_per_scene: int = 0) -> Iterator[tuple[Episode, EpisodeGT]]:
+    """Every episode of the split, house by house, deterministically.
+
+    `skip_per_scene` K: leave out each house's first K episodes, so that a second collection
+    adds new paths beside one of K per house (the ids are those of the split with K more
+    per house).
+    """
     episode_id = 1
+    per_scene = spec.episodes_per_scene + skip_per_scene
     for scene in iter_scenes(spec):
         seed = scene.seed
         grid = NavGrid.from_scene(scene)
         rng = np.random.default_rng([seed, spec.episode_seed, 7])
         made = tries = 0
-        while made < spec.episodes_per_scene and tries < 4 * spec.episodes_per_scene:
+        while made < per_scene and tries < 4 * per_scene:
             tries += 1
             pair = sample_episode(rng, scene, grid, spec, episode_id)
             if pair is not None:
-                yield pair
+                if made >= skip_per_scene:
+                    yield pair
                 episode_id += 1
                 made += 1

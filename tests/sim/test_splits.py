@@ -24,6 +24,14 @@ def test_same_spec_same_episodes(val_unseen_small):
     assert [g for _, g in again] == [g for _, g in val_unseen_small]
 
 
+def test_skipping_episodes_gives_the_rest_of_a_larger_split():
+    whole = list(iter_split(get_split("val_unseen", n_scenes=3, episodes_per_scene=3)))
+    rest = list(iter_split(get_split("val_unseen", n_scenes=3, episodes_per_scene=2), 1))
+    # per house: whole = [a, b, c], rest = [b, c], same ids and paths
+    assert [e for e, _ in rest] == [e for i, (e, _) in enumerate(whole) if i % 3]
+    assert [g for _, g in rest] == [g for i, (_, g) in enumerate(whole) if i % 3]
+
+
 def test_unseen_houses_are_disjoint_from_training_houses():
     train = {s.seed for s in iter_scenes(SPLITS["train"])}
     for name in ("val_unseen", "rxr_val_unseen"):
