@@ -55,6 +55,7 @@ from mapdream.model.frame_pretrain import FrameTargetHeads, pretrain_loss
 from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.model.text_tokenizer import TextTokenizer, train_default_tokenizer
 from mapdream_trainer import train_utils as tu
+from mapdream_trainer.goal_head import GoalHead, goal_hits, goal_loss, goal_targets
 from mapdream_trainer.sample_table import SampleTable, TrunkFeatures
 
 _f = tu.flag  # a config field with its --help text
@@ -94,6 +95,10 @@ class SPTConfig:
     pixel_loss_weight: float = _f(
         0.5, "weight of the map stage's pixel-space loss through the frozen BEV decoder"
     )
+    goal_loss_weight: float = _f(
+        0.0, "weight of the map stage's auxiliary goal-direction loss from the map module's"
+        " BOS state (trainer/goal_head.py): a gradient only the instruction can explain",
+    )  # fmt: skip
     no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
     warmup_steps: int = _f(100, "linear LR warm-up steps (at most a fifth of a stage)")
     min_lr_frac: float = _f(0.1, "the cosine decays to this fraction of the peak LR")
@@ -116,6 +121,11 @@ class SPTConfig:
         " policy from its state (how the no-map and GT-map variants share one frame encoder"
         " and map module)",
     )  # fmt: skip
+    init_keep: str = _f(
+        "tokenizer,frame,map", "with --init-from: the stages taken from it as done; the later"
+        " ones train on, starting from its weights (tokenizer,frame: fine-tune the map stage)",
+    )  # fmt: skip
+    until: str = _f("policy", "the last stage to train; the checkpoint is written after it")
 
 
 SMOKE = dict(
@@ -161,8 +171,10 @@ def map_loss(
     bev: torch.Tensor,
     cfg: SPTConfig,
     generator: torch.Generator | None = None,
+    goal_head: GoalHead | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """L_Map (cross-entropy over the GT codes) with scheduled sampling, plus the pixel loss."""
+    """L_Map (cross-entropy over the GT codes) with scheduled sampling, plus the pixel loss
+    and the auxiliary goal-direction loss (with `goal_head`)."""
     mm, tok = model.map_module, model.bev_tokenizer
     inputs = targets
     if cfg.scheduled_sampling > 0:
@@ -170,10 +182,17 @@ def map_loss(
             own = mm.logits(ctx, targets).argmax(-1)
         swap = torch.rand(targets.shape, generator=generator) < cfg.scheduled_sampling
         inputs = torch.where(swap.to(targets.device), own, targets)
-    logits = mm.logits(ctx, inputs)  # (B, n, K)
+    h = mm.hidden(ctx, inputs)
+    logits = mm.code_logits(h)  # (B, n, K)
     ce = F.cross_entropy(logits.flatten(0, 1), targets.flatten())
     parts = {"map_ce": ce.item()}
     total = ce
+    if goal_head is not None and cfg.goal_loss_weight > 0:
+        pred = goal_head(h[:, 0])
+        want, valid = goal_targets(bev)
+        goal = goal_loss(pred, want, valid)
+        total = total + cfg.goal_loss_weight * goal
+        parts |= {"map_goal": goal.item(), "map_goal_hits": goal_hits(pred, want, valid)}
     if cfg.pixel_loss_weight > 0:
         expected = F.normalize(logits.softmax(-1) @ tok.quantizer.codebook, dim=-1)
         pixel, _ = tok.planes_loss(tok.decode_planes(expected), bev)
@@ -228,7 +247,7 @@ class StageLoss(nn.Module):
             targets = self.gt_tokens[idx].to(device)
             g = torch.Generator().manual_seed(int(idx.sum()))
             loss, self.parts = map_loss(
-                model, ctx, targets, table.bev()[idx].to(device), self.cfg, g
+                model, ctx, targets, table.bev()[idx].to(device), self.cfg, g, self.heads
             )
             return loss
         tokens = None
@@ -342,8 +361,11 @@ def run_stage(
     heads = None
     if stage == "frame":
         heads = FrameTargetHeads.for_encoder(model.frame_encoder).to(d.device)
-        if state is not None and state[1]["stage"] == stage and "frame_heads" in state[0]:
-            heads.load_state_dict(state[0]["frame_heads"])
+    if stage == "map" and cfg.goal_loss_weight > 0:
+        heads = GoalHead(model.config.map_module.d_model).to(d.device)
+    if heads is not None:
+        if state is not None and state[1]["stage"] == stage and "stage_heads" in state[0]:
+            heads.load_state_dict(state[0]["stage_heads"])
         modules.append(heads)
     for m in modules:
         m.requires_grad_(True).train()
@@ -419,7 +441,7 @@ def run_stage(
                 for m in modules:
                     tu.broadcast_module(m)  # VQ buffers follow rank 0
             finished = [*done, stage] if step == total else done
-            extra = {"frame_heads": heads.state_dict()} if heads is not None else {}
+            extra = {"stage_heads": heads.state_dict()} if heads is not None else {}
             save_training(model, cfg, d, opt, finished, (stage, step), extra)
     bar.close()
     return step >= total, done_here
@@ -503,9 +525,25 @@ def run_spt(cfg: SPTConfig) -> MapDreamModel | None:
         tu.teardown_distributed()
 
 
+def init_stages(cfg: SPTConfig) -> list[str]:
+    """The stages --init-from supplies (--init-keep), checked: a prefix of STAGES that
+    includes the tokenizer (the GT tokens and the map cache depend on it)."""
+    keep = [s.strip() for s in cfg.init_keep.split(",") if s.strip()]
+    if keep != list(STAGES[: len(keep)]) or not keep or "policy" in keep:
+        raise ValueError(
+            f"--init-keep must be tokenizer, tokenizer,frame or tokenizer,frame,map; got "
+            f"{cfg.init_keep!r}"
+        )
+    return keep
+
+
 def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
     if cfg.variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {cfg.variant!r}")
+    if cfg.until not in STAGES:
+        raise ValueError(f"--until must be one of {STAGES}, got {cfg.until!r}")
+    if cfg.init_from:
+        init_stages(cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -534,7 +572,7 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
             )
             if any(not k.startswith("policy.") for k in missing):
                 raise ValueError(f"--init-from {cfg.init_from}: weights missing: {missing}")
-            done = ["tokenizer", "frame", "map"]
+            done = init_stages(cfg)
         if d.is_main:
             metrics.write({"stage": "config", "spt": dataclasses.asdict(cfg), "world": d.world})
     budget = cfg.stop_after_steps or 1 << 62
@@ -555,6 +593,8 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         if not ended:  # stopped inside the stage: the state is saved, --resume continues
             return None
         done.append(stage)
+        if stage == cfg.until:
+            break
     if d.is_main:
         version = f"spt-{cfg.variant}-seed{cfg.seed}"
         model.save(out / "checkpoint", version, " ".join(sys.argv))

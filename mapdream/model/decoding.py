@@ -136,6 +136,26 @@ def teacher_forced_logprobs(
     return logp.gather(-1, tokens[..., None]).squeeze(-1)
 
 
+def teacher_forced_hidden(
+    net: Transformer,
+    prefix: torch.Tensor,
+    prefix_mask: torch.Tensor,
+    bos: torch.Tensor,
+    embed: Embed,
+    inputs: torch.Tensor,
+) -> torch.Tensor:
+    """Final hidden states (B, n, C) of the n positions that predict `inputs` (B, n).
+
+    Position i reads inputs[:, :i]; the last input is never read. Usually inputs are the
+    targets (teacher forcing); scheduled sampling feeds some of the model's own predictions.
+    Position 0 (BOS) reads the prefix alone.
+    """
+    b, n = inputs.shape
+    x = torch.cat([prefix, bos.expand(b, 1, -1), embed(inputs[:, :-1])], dim=1)
+    mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, n)], dim=1)
+    return net(x, mask)[:, prefix.shape[1] :]  # position P + i predicts token i
+
+
 def teacher_forced_logits(
     net: Transformer,
     prefix: torch.Tensor,
@@ -145,13 +165,6 @@ def teacher_forced_logits(
     head: Head,
     inputs: torch.Tensor,
 ) -> torch.Tensor:
-    """Logits (B, n, V) of each of n positions given `inputs` (B, n) before it.
-
-    Position i reads inputs[:, :i]; the last input is never read. Usually inputs are the
-    targets (teacher forcing); scheduled sampling feeds some of the model's own predictions.
-    """
-    b, n = inputs.shape
-    x = torch.cat([prefix, bos.expand(b, 1, -1), embed(inputs[:, :-1])], dim=1)
-    mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, n)], dim=1)
-    h = net(x, mask)[:, prefix.shape[1] :]  # (B, n, C): position P + i predicts token i
-    return head(h)
+    """Logits (B, n, V) of each of n positions given `inputs` (B, n) before it
+    (`teacher_forced_hidden` through `head`)."""
+    return head(teacher_forced_hidden(net, prefix, prefix_mask, bos, embed, inputs))

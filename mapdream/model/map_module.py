@@ -18,8 +18,8 @@ from mapdream.model.decoding import (
     Generated,
     SamplingConfig,
     generate,
+    teacher_forced_hidden,
     teacher_forced_log_softmax,
-    teacher_forced_logits,
 )
 from mapdream.model.poses import PoseEmbedding
 from mapdream.model.transformer import PrefixKV, Transformer, init_weights
@@ -105,12 +105,19 @@ class MapModule(nn.Module):
         logp = self.log_softmax(ctx, tokens, temperature)
         return logp.gather(-1, tokens[..., None]).squeeze(-1)
 
+    def hidden(self, ctx: StepContext, inputs: torch.Tensor) -> torch.Tensor:
+        """Final hidden states (B, n, d_model) of the map positions given `inputs` (B, n)
+        before them; position 0 has read only (I, O_t, o_t) (auxiliary heads read it)."""
+        prefix, mask = self._prefix(ctx)
+        return teacher_forced_hidden(self.net, prefix, mask, self.bos, self.codes, inputs)
+
     def logits(self, ctx: StepContext, inputs: torch.Tensor) -> torch.Tensor:
         """Logits (B, n, codebook) of every map position given `inputs` (B, n) before it."""
-        prefix, mask = self._prefix(ctx)
-        return teacher_forced_logits(
-            self.net, prefix, mask, self.bos, self.codes, self._head, inputs
-        )
+        return self.code_logits(self.hidden(ctx, inputs))
+
+    def code_logits(self, h: torch.Tensor) -> torch.Tensor:
+        """Logits over the codes from hidden states (the tied output embedding)."""
+        return self._head(h)
 
     def loss(self, ctx: StepContext, tokens: torch.Tensor) -> torch.Tensor:
         """L_Map: mean cross-entropy over the GT BEV tokens."""

@@ -17,6 +17,7 @@ from mapdream.data.samples import FORMAT, MANIFEST, Rollout, SampleShards, Shard
 from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.pipeline import new_session, step, step_context
 from mapdream_trainer.cli import main
+from mapdream_trainer.goal_head import GoalHead, goal_loss, goal_targets
 from mapdream_trainer.sample_table import SampleTable, TrunkFeatures
 from mapdream_trainer.spt import SMOKE, STAGES, SPTConfig, map_loss, model_config, run_spt
 from tests.tiny_models import CORPUS
@@ -152,6 +153,35 @@ def test_map_loss_falls_on_a_tiny_batch(samples, tokenizer):
     assert losses[-1] < 0.6 * losses[0], losses
 
 
+def test_goal_loss_trains_a_head_on_the_bos_state(samples, tokenizer):
+    cfg = smoke(samples, Path("unused"), goal_loss_weight=1.0)
+    model = build_model(model_config(cfg, 96, 96), tokenizer, seed=0)
+    table = SampleTable(str(samples), model.config.history_frames, progress=False)
+    features = TrunkFeatures.compute(model.frame_encoder, table, torch.device("cpu"))
+    idx = torch.arange(8)
+    bev = table.bev()[idx]
+    want, valid = goal_targets(bev)
+    assert valid.any() and torch.allclose(want[valid].norm(dim=-1), torch.ones(int(valid.sum())))
+    head = GoalHead(model.config.map_module.d_model)
+    targets = model.bev_tokenizer.encode(bev)
+    params = [*model.map_module.parameters(), *head.parameters()]
+    opt = torch.optim.AdamW(params, lr=3e-3)
+    goals = []
+    for _ in range(30):
+        ctx = features.context(model, table, idx, torch.device("cpu"))
+        loss, parts = map_loss(model, ctx, targets, bev, cfg, goal_head=head)
+        assert {"map_ce", "map_pixel", "map_goal", "map_goal_hits"} <= set(parts)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        goals.append(parts["map_goal"])
+    assert goals[-1] < 0.5 * goals[0], goals
+    # no target anywhere: the loss is zero and still differentiable
+    none = torch.zeros(2, dtype=torch.bool)
+    zero = goal_loss(torch.ones(2, 2, requires_grad=True), torch.ones(2, 2), none)
+    assert zero.item() == 0 and zero.requires_grad
+
+
 def test_batches_are_drawn_across_all_rollouts_and_repeat_by_step(samples):
     table = SampleTable(str(samples), 4, progress=False)
     draws = [table.draw(8, seed=0, stage=2, step=s, rank=0) for s in range(20)]
@@ -232,6 +262,38 @@ def test_init_from_trains_only_a_fresh_policy_on_the_shared_map_module(full_run,
     assert {r["stage"] for r in records} == {"config", "policy"}
     assert not (tmp_path / TrunkFeatures.FILE).exists()  # the source run's features were reused
     assert not (tmp_path / "map_cache").exists()
+
+
+def test_init_keep_fine_tunes_the_map_stage_and_until_stops_after_it(full_run, samples, tmp_path):
+    cfg = smoke(
+        samples, tmp_path, init_from=str(full_run), init_keep="tokenizer,frame", until="map",
+        goal_loss_weight=0.5,
+    )  # fmt: skip
+    model = run_spt(cfg)
+    source = MapDreamModel.load(full_run / "checkpoint").state_dict()
+    for name, value in model.state_dict().items():
+        if name.startswith(("bev_tokenizer.", "frame_encoder.stages.")):
+            assert torch.equal(value, source[name]), name
+    assert any(
+        not torch.equal(v, source[k]) for k, v in model.state_dict().items()
+        if k.startswith("map_module.")
+    )  # fmt: skip
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in records} == {"config", "map"}
+    assert any("map_goal" in r for r in records)
+    assert (tmp_path / "checkpoint").is_dir() and not (tmp_path / "map_cache").exists()
+    state = json.loads((tmp_path / "state" / "state.json").read_text())
+    assert state["done"] == ["tokenizer", "frame", "map"]
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [({"init_keep": "frame"}, "--init-keep"), ({"init_keep": "tokenizer,frame,map,policy"},
+     "--init-keep"), ({"until": "rft"}, "--until")],
+)  # fmt: skip
+def test_bad_init_keep_or_until_is_refused(full_run, samples, tmp_path, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        run_spt(smoke(samples, tmp_path, init_from=str(full_run), **overrides))
 
 
 def test_init_from_refuses_a_run_without_a_map_stage(samples, tmp_path):
