@@ -19,7 +19,9 @@ simulator's `ground_truth_bev()`; the expert's chunk is the collection's label
    accuracy (blocked <= 64, unobserved 65..191, free >= 192), distance-channel MAE in [0, 1]
    where GT is traversable, landmark IoU (>= 128); beside the GT map's own tokens decoded
    (the tokenizer's ceiling), a constant map (the per-pixel median of the probe's GT maps)
-   and the per-position most frequent GT code, decoded;
+   and the per-position most frequent GT code, decoded; and the map generated from another
+   episode's instruction, all else as served (`instruction_effect`: its distance MAE over
+   the served map's, and its goal-direction accuracy minus the served map's);
 3. goal direction: the share of states whose map puts the goal within 45 deg of where the
    GT map puts it, the direction being from the agent (image centre, facing up) to the
    centroid of the traversable pixels within 2.5 m whose distance value is in the top 5%;
@@ -83,8 +85,10 @@ FIGURES_HELP = """figures (see docs/training.md, "The probe"):
                 instruction, current frame or history is another episode's, or no history
   pixels        the generated map decoded, per pixel set (current view, seen only in
                 history, observed, unobserved): occupancy accuracy, distance MAE in [0, 1]
-                where GT is traversable, landmark IoU; also for the GT tokens decoded, a
-                constant map (per-pixel median of the GT maps) and the most frequent code
+                where GT is traversable, landmark IoU; also for the map generated from
+                another episode's instruction (all else as served: how much the map
+                follows the instruction), the GT tokens decoded, a constant map
+                (per-pixel median of the GT maps) and the most frequent code
   goal          share of states whose map puts the goal within 45 deg of the GT map's
                 direction (centroid of the top 5% distance values within 2.5 m); also for
                 "straight ahead"
@@ -275,6 +279,9 @@ def model_figures(
         for name, v in variants.items():
             if name != "as_served":
                 per[f"map_nll/{name}"].append(-model.map_module.logprobs(v, gt).mean(1))
+        # the map generated (greedy) from another episode's instruction, all else as served
+        swapped = model.map_module.generate(variants["instruction"]).tokens
+        per["instruction_swapped_tokens"].append(swapped)
         maps = {"gt": gt, "shuffled": generated[donor_index], "constant": constant.expand_as(gt)}
         for kind, tokens in maps.items():
             out = model.policy.generate(ctx, embed(tokens)).tokens.tolist()
@@ -307,6 +314,12 @@ def map_figures(
     frequent = most_frequent_codes(gt_tokens)
     preds = {
         "generated": np.stack([s.bev for s in served]),
+        "instruction_swapped": np.concatenate(
+            [
+                tok.decode(torch.from_numpy(per["instruction_swapped_tokens"][r])).numpy()
+                for r in _batches(len(gt), batch)
+            ]
+        ),
         "gt_tokens": np.concatenate(
             [tok.decode(gt_tokens[r]).numpy() for r in _batches(len(gt), batch)]
         ),
@@ -332,7 +345,26 @@ def map_figures(
         "median_nearest_code_cosine": float(nearest_code_cosine(tok.quantizer.codebook).median()),
     }
     goal = {"within_deg": 45.0, "states": len(gt) - skipped, "skipped": skipped}
-    return {"pixels": pixels, "goal_direction": goal | {"accuracy": accuracy}, "tokens": tokens}
+    return {
+        "pixels": pixels,
+        "goal_direction": goal | {"accuracy": accuracy},
+        "tokens": tokens,
+        "instruction_effect": instruction_effect(pixels, accuracy),
+    }
+
+
+def instruction_effect(pixels: dict, goal_accuracy: dict) -> dict:
+    """What another episode's instruction does to the generated map: the distance MAE's
+    ratio (swapped / as served) on traversable observed and unobserved pixels, and the goal
+    direction's accuracy change in points (swapped - as served)."""
+    out: dict = {"distance_mae_ratio": {}}
+    for name in ("observed", "unobserved"):
+        a = pixels["generated"][name]["distance_mae"]
+        b = pixels["instruction_swapped"][name]["distance_mae"]
+        out["distance_mae_ratio"][name] = b / a if a and b is not None else None
+    a, b = goal_accuracy["generated"], goal_accuracy["instruction_swapped"]
+    out["goal_direction_points"] = 100 * (b - a) if a is not None and b is not None else None
+    return out
 
 
 def analyse(
@@ -366,6 +398,7 @@ def analyse(
         "pixels": None,
         "goal_direction": None,
         "tokens": None,
+        "instruction_effect": None,
         "first_action_agreement": agree,
         "skipped": [],
     }
@@ -450,6 +483,15 @@ def format_markdown(r: dict) -> str:
             "| " + " | ".join(kinds) + " |",
             "|" + "---|" * len(kinds),
             "| " + " | ".join(_pct(g["accuracy"][k]) for k in kinds) + " |",
+        ]
+        e = r["instruction_effect"]
+        ratio = e["distance_mae_ratio"]
+        out += [
+            "",
+            "another episode's instruction (map generated from it, all else as served): "
+            f"distance MAE x{_f(ratio['observed'], 2)} on observed, "
+            f"x{_f(ratio['unobserved'], 2)} on unobserved pixels; goal direction "
+            f"{_f(e['goal_direction_points'], 1, signed=True)} points",
         ]
         t = r["tokens"]
         out += [

@@ -262,6 +262,7 @@ def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path
         assert s["nll"] > 0
         assert set(s["delta"]) == {"instruction", "current", "history", "no_history"}
     kinds = {"generated", "gt_tokens", "constant", "most_frequent_code", "free_everywhere"}
+    kinds.add("instruction_swapped")
     assert set(report["pixels"]) == kinds
     for sets in report["pixels"].values():
         assert set(sets) == {"current", "history_only", "observed", "unobserved"}
@@ -280,6 +281,13 @@ def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path
     assert -1.0 <= t["median_nearest_code_cosine"] <= 1.0
     for key in ("teacher_forced_accuracy", "free_running_accuracy", "most_frequent_code_accuracy"):
         assert 0.0 <= t[key] <= 1.0
+    effect, kinds_swap = report["instruction_effect"], ("generated", "instruction_swapped")
+    for name in ("observed", "unobserved"):
+        served, swapped = (report["pixels"][k][name]["distance_mae"] for k in kinds_swap)
+        assert effect["distance_mae_ratio"][name] == pytest.approx(swapped / served)
+    goal = [g["accuracy"][k] for k in kinds_swap]
+    assert effect["goal_direction_points"] == pytest.approx(100 * (goal[1] - goal[0]))
+    assert "another episode's instruction" in md
     assert set(report["first_action_agreement"]) == {"generated", "gt", "shuffled", "constant"}
     assert all(0.0 <= v <= 1.0 for v in report["first_action_agreement"].values())
     assert report["skipped"] == []
@@ -295,6 +303,7 @@ def test_cli_on_a_no_map_checkpoint_says_what_it_skipped(
                   "--episodes", "2", "--every", "20")  # fmt: skip
     assert report["use_map"] is False and report["sensitivity"]["map"] is None
     assert report["pixels"] is None and report["tokens"] is None
+    assert report["instruction_effect"] is None
     assert list(report["first_action_agreement"]) == ["no_map"]
     assert report["sensitivity"]["policy"]["nll"] > 0
     assert "use_map False" in report["skipped"][0]
