@@ -122,8 +122,13 @@ class SPTConfig:
         " and map module)",
     )  # fmt: skip
     init_keep: str = _f(
-        "tokenizer,frame,map", "with --init-from: the stages taken from it as done; the later"
-        " ones train on, starting from its weights (tokenizer,frame: fine-tune the map stage)",
+        "tokenizer,frame,map", "with --init-from: the stages taken from it (their weights, as"
+        " done); the later ones train from a fresh start (tokenizer,frame: a new map stage on"
+        " its frame encoder, e.g. --no-poses for the pose ablation)",
+    )  # fmt: skip
+    init_continue: bool = _f(
+        False, "with --init-keep: the later stages start from --init-from's weights instead"
+        " (fine-tuning; the model config must then match)",
     )  # fmt: skip
     until: str = _f("policy", "the last stage to train; the checkpoint is written after it")
 
@@ -497,11 +502,19 @@ def text_tokenizer(cfg: SPTConfig, d: tu.Dist, table: SampleTable) -> TextTokeni
     return TextTokenizer.load(where)
 
 
-def _init_weights(run: str, config: ModelConfig) -> dict[str, torch.Tensor]:
-    """BEV tokenizer, frame encoder and map module of a run whose map stage is done.
+def _stage_prefixes(stages: list[str]) -> tuple[str, ...]:
+    """The state-dict prefixes of the weights that `stages` train."""
+    return tuple(f"{name}." for stage in stages for name in TRAINABLE[stage])
+
+
+def _init_weights(
+    run: str, config: ModelConfig, keep: list[str], everything: bool = False
+) -> dict[str, torch.Tensor]:
+    """The weights of the `keep` stages of a run whose map stage is done (`everything`: all
+    but the policy's).
 
     The policy is left as `build_model` made it, so a variant's policy trains from the same
-    start as the source run's did.
+    start as the source run's did; so are the later stages' modules unless `everything`.
     """
     state = tu.load_state(Path(run) / "state")
     if state is None:
@@ -510,9 +523,13 @@ def _init_weights(run: str, config: ModelConfig) -> dict[str, torch.Tensor]:
     if not {"tokenizer", "frame", "map"} <= set(scalars["done"]):
         raise ValueError(f"--init-from {run}: its map stage is not done (done: {scalars['done']})")
     theirs = {**scalars["model_config"], "use_map": config.use_map}
+    if "map" not in keep and not everything:  # a fresh map stage may read poses or not
+        theirs["use_poses"] = config.use_poses
     if theirs != json.loads(config.to_json()):
         raise ValueError(f"--init-from {run}: saved with another model config")
     shared = ("bev_tokenizer.", "frame_encoder.", "map_module.")
+    if not everything:
+        shared = _stage_prefixes(keep)
     return {k: v for k, v in files["model.safetensors"].items() if k.startswith(shared)}
 
 
@@ -567,12 +584,12 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         done = list(scalars["done"])
     else:
         if cfg.init_from:
-            missing, _ = model.load_state_dict(
-                _init_weights(cfg.init_from, model.config), strict=False
-            )
-            if any(not k.startswith("policy.") for k in missing):
-                raise ValueError(f"--init-from {cfg.init_from}: weights missing: {missing}")
             done = init_stages(cfg)
+            weights = _init_weights(cfg.init_from, model.config, done, cfg.init_continue)
+            missing, _ = model.load_state_dict(weights, strict=False)
+            wanted = [k for k in model.state_dict() if k.startswith(_stage_prefixes(done))]
+            if any(k in missing for k in wanted):
+                raise ValueError(f"--init-from {cfg.init_from}: weights missing: {missing}")
         if d.is_main:
             metrics.write({"stage": "config", "spt": dataclasses.asdict(cfg), "world": d.world})
     budget = cfg.stop_after_steps or 1 << 62

@@ -264,20 +264,24 @@ def test_init_from_trains_only_a_fresh_policy_on_the_shared_map_module(full_run,
     assert not (tmp_path / "map_cache").exists()
 
 
-def test_init_keep_fine_tunes_the_map_stage_and_until_stops_after_it(full_run, samples, tmp_path):
+@pytest.mark.parametrize("fine_tune", [False, True])
+def test_init_keep_retrains_the_map_stage_and_until_stops_after_it(
+    full_run, samples, tmp_path, fine_tune
+):
     cfg = smoke(
         samples, tmp_path, init_from=str(full_run), init_keep="tokenizer,frame", until="map",
-        goal_loss_weight=0.5,
+        goal_loss_weight=0.5, init_continue=fine_tune, map_steps=4,
     )  # fmt: skip
     model = run_spt(cfg)
     source = MapDreamModel.load(full_run / "checkpoint").state_dict()
+    fresh = build_model(model.config, model.tokenizer, seed=0).state_dict()
     for name, value in model.state_dict().items():
         if name.startswith(("bev_tokenizer.", "frame_encoder.stages.")):
             assert torch.equal(value, source[name]), name
-    assert any(
-        not torch.equal(v, source[k]) for k, v in model.state_dict().items()
-        if k.startswith("map_module.")
-    )  # fmt: skip
+    # 4 small steps from the source's map module stay nearer to it than to a fresh one
+    bos = {k: v["map_module.bos"] for k, v in (("source", source), ("fresh", fresh))}
+    near = min(bos, key=lambda k: float((model.state_dict()["map_module.bos"] - bos[k]).norm()))
+    assert near == ("source" if fine_tune else "fresh")
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert {r["stage"] for r in records} == {"config", "map"}
     assert any("map_goal" in r for r in records)
@@ -294,6 +298,14 @@ def test_init_keep_fine_tunes_the_map_stage_and_until_stops_after_it(full_run, s
 def test_bad_init_keep_or_until_is_refused(full_run, samples, tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
         run_spt(smoke(samples, tmp_path, init_from=str(full_run), **overrides))
+
+
+def test_a_fresh_map_stage_may_drop_the_poses_of_its_init_run(full_run, samples, tmp_path):
+    common = {"init_from": str(full_run), "until": "map", "map_steps": 2, "no_poses": True}
+    model = run_spt(smoke(samples, tmp_path / "a", init_keep="tokenizer,frame", **common))
+    assert model.config.use_poses is False and model.map_module.pose is None
+    with pytest.raises(ValueError, match="another model config"):
+        run_spt(smoke(samples, tmp_path / "b", **common))  # the map stage kept: poses needed
 
 
 def test_init_from_refuses_a_run_without_a_map_stage(samples, tmp_path):
