@@ -262,6 +262,8 @@ class StageLoss(nn.Module):
                 tokens = self.gt_tokens[idx].to(device)
             elif self.cfg.variant == "map":
                 tokens = self.maps[idx].to(device)
+                if (tokens < 0).any():  # generated_maps caches only the rows drawn
+                    raise RuntimeError("a policy batch drew a sample whose map is not cached")
         return policy_loss(model, ctx, table.labels[idx], tokens)
 
 
@@ -296,14 +298,20 @@ def generated_maps(
     table: SampleTable,
     features: TrunkFeatures,
     targets: torch.Tensor,
+    steps: int,
 ) -> torch.Tensor:
-    """Every sample's map, generated once (greedy) and cached on disk: (samples, n) codes."""
+    """The map of every sample the policy stage's `steps` will draw on this rank, generated
+    once (greedy) and cached on disk: (samples, n) codes, -1 where never drawn. Drawing is
+    seeded per step, so the rows are known in advance (about a third of 100K samples for
+    2000 steps of 32), and a resumed run finds them all cached."""
     cache = Path(cfg.out) / "map_cache"
     mine = cache / f"rank{d.rank}of{d.world}.safetensors"
     counts, t0 = torch.zeros(3, dtype=torch.float64), time.perf_counter()
     if not mine.is_file():
         model.eval()
-        rows = torch.arange(d.rank, len(table), d.world)
+        stage = STAGES.index("policy")
+        draws = [table.draw(cfg.batch_size, cfg.seed, stage, s, d.rank) for s in range(steps)]
+        rows = torch.unique(torch.cat(draws)) if draws else torch.zeros(0, dtype=torch.long)
         tokens = []
         bar = tqdm(total=len(rows), desc="map cache", disable=not d.is_main, file=sys.stderr)
         for idx in rows.split(cfg.map_cache_batch_size):
@@ -384,14 +392,16 @@ def run_stage(
             )
         if data.gt_tokens is None and (stage == "map" or cfg.variant != "no-map"):
             data.gt_tokens = gt_tokens(model, data.table, cfg, d)
-    if stage == "policy" and cfg.variant == "map":
-        maps = generated_maps(model, cfg, d, metrics, data.table, data.features, data.gt_tokens)
-        for m in modules:
-            m.train()
     n = len(data.table)
     total = getattr(cfg, f"{stage}_steps") or math.ceil(
         getattr(cfg, f"{stage}_epochs") * n / (cfg.batch_size * d.world)
     )
+    if stage == "policy" and cfg.variant == "map":
+        maps = generated_maps(
+            model, cfg, d, metrics, data.table, data.features, data.gt_tokens, total
+        )
+        for m in modules:
+            m.train()
     base_lr, warmup = getattr(cfg, f"{stage}_lr"), min(cfg.warmup_steps, max(1, total // 5))
     opt = torch.optim.AdamW(params, lr=base_lr, weight_decay=cfg.weight_decay)
     stage_loss = StageLoss(

@@ -103,7 +103,11 @@ def test_smoke_run_writes_a_checkpoint_that_steps(full_run, samples):
         assert all(r["samples_per_s"] > 0 and np.isfinite(r["loss"]) for r in rows)
         assert (full_run / "plots" / f"{stage}_loss.png").stat().st_size > 1000
     cache = [r for r in records if r["stage"] == "map_cache"]
-    assert cache[0]["samples"] == len(shards)  # every sample's map generated once
+    # the maps of exactly the samples the policy stage draws, each generated once
+    stage = STAGES.index("policy")
+    table = SampleTable(str(samples), model.config.history_frames, progress=False)
+    draws = [table.draw(8, 0, stage, s, 0) for s in range(SHORT["policy_steps"])]
+    assert cache[0]["samples"] == len(torch.unique(torch.cat(draws)))
 
 
 def test_training_context_matches_the_served_step(samples, tokenizer):
