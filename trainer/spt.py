@@ -83,7 +83,7 @@ class SPTConfig:
     tokenizer_steps: int = _f(1500, "optimizer steps of the tokenizer stage (0: from epochs)")
     frame_steps: int = _f(1500, "optimizer steps of the frame stage (0: from epochs)")
     map_steps: int = _f(2000, "optimizer steps of the map stage (0: from epochs)")
-    policy_steps: int = _f(3000, "optimizer steps of the policy stage (0: from epochs)")
+    policy_steps: int = _f(2000, "optimizer steps of the policy stage (0: from epochs)")
     tokenizer_lr: float = _f(1e-3, "peak LR of the tokenizer stage")
     frame_lr: float = _f(1e-3, "peak LR of the frame stage")
     map_lr: float = _f(3e-4, "peak LR of the map stage (paper 1e-4 for pretrained Janus-Pro)")
