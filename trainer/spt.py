@@ -95,6 +95,10 @@ class SPTConfig:
     pixel_loss_weight: float = _f(
         0.5, "weight of the map stage's pixel-space loss through the frozen BEV decoder"
     )
+    map_distance_weight: float = _f(
+        5.0, "weight of the distance term in the map stage's pixel loss (the tokenizer's is"
+        " 5): the channel that only the instruction can decide",
+    )  # fmt: skip
     goal_loss_weight: float = _f(
         0.0, "weight of the map stage's auxiliary goal-direction loss from the map module's"
         " BOS state (trainer/goal_head.py): a gradient only the instruction can explain",
@@ -200,7 +204,7 @@ def map_loss(
         parts |= {"map_goal": goal.item(), "map_goal_hits": goal_hits(pred, want, valid)}
     if cfg.pixel_loss_weight > 0:
         expected = F.normalize(logits.softmax(-1) @ tok.quantizer.codebook, dim=-1)
-        pixel, _ = tok.planes_loss(tok.decode_planes(expected), bev)
+        pixel, _ = tok.planes_loss(tok.decode_planes(expected), bev, cfg.map_distance_weight)
         total = total + cfg.pixel_loss_weight * pixel
         parts["map_pixel"] = pixel.item()
     return total, parts

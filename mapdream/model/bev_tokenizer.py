@@ -308,9 +308,10 @@ class BEVTokenizer(nn.Module):
         return total, {**parts, "commit": commit.item()}
 
     def planes_loss(
-        self, out: torch.Tensor, bev: torch.Tensor
+        self, out: torch.Tensor, bev: torch.Tensor, distance_weight: float | None = None
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Pixel-space loss of output planes (B, 6, S, S) against uint8 maps (B, S, S, 3)."""
+        """Pixel-space loss of output planes (B, 6, S, S) against uint8 maps (B, S, S, 3);
+        `distance_weight` replaces the config's weight of the distance term."""
         bev = self.keep_channels(bev)
         occ_t = bev_occupancy_class(bev)  # (B, S, S) in {0, 1, 2}
         dist_t = bev[..., 1].float()  # (B, S, S)
@@ -336,7 +337,8 @@ class BEVTokenizer(nn.Module):
         if lm_t.sum() == 0:  # nothing to overlap: Dice would only repeat BCE, much slower
             dice = dice * 0
         w = self.config
-        total = occ + trav + w.distance_weight * dist + lm_bce + w.dice_weight * dice
+        dw = w.distance_weight if distance_weight is None else distance_weight
+        total = occ + trav + dw * dist + lm_bce + w.dice_weight * dice
         parts = {
             "occupancy": occ.item(),
             "traversable": trav.item(),

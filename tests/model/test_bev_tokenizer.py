@@ -202,3 +202,13 @@ def test_a_left_out_channel_carries_no_information():
         BEVTokenizer(tiny().config, ("occupancy", "colour"))
     with pytest.raises(ValueError, match="map_channels"):
         BEVTokenizer(tiny().config, ())
+
+
+def test_the_distance_weight_of_the_planes_loss_can_be_overridden():
+    model = tiny()
+    bev = random_bev(2, 96)
+    out = torch.randn(2, 6, 96, 96)
+    base, parts = model.planes_loss(out, bev)
+    heavier, _ = model.planes_loss(out, bev, distance_weight=model.config.distance_weight + 10)
+    assert parts["distance"] > 0
+    assert heavier.item() == pytest.approx(base.item() + 10 * parts["distance"], rel=1e-5)
