@@ -69,11 +69,13 @@ from mapdream_trainer.evaluate import (
 from mapdream_trainer.probe_metrics import (
     donor_rows,
     free_everywhere,
+    goal_direction_deg,
     goal_direction_hits,
     input_variants,
     median_map,
     most_frequent_codes,
     nearest_code_cosine,
+    opening_side,
     pixel_metrics,
     pixel_sets,
     straight_ahead_hits,
@@ -96,6 +98,9 @@ FIGURES_HELP = """figures (see docs/training.md, "The probe"):
                 frequent code's; codes in use and median cosine to the nearest other code
   first action  the policy's agreement with the expert's first action given generated,
                 GT, shuffled (another state's generated) and constant maps
+  opening turn  at the first state of episodes whose instruction opens with a left or
+                right turn: how often the policy's first action turns that way, and how
+                often the generated map puts the goal on that side
 """
 
 
@@ -140,6 +145,7 @@ class ProbeState:
     gt_bev: np.ndarray  # (S, S, 3) uint8, the simulator's GT map
     view_bev: np.ndarray  # (S, S, 3) uint8, the GT map of the current pose's view alone
     expert_chunk: tuple[int, ...]  # the expert's next N actions (the training label)
+    t: int = 0  # the state's step in the replay
 
 
 @dataclass
@@ -166,7 +172,7 @@ def replay(sim, episode: Episode, gt: EpisodeGT, every: int, chunk: int) -> list
         bev, view = sim.ground_truth_bev(), sim.current_view_bev()
         states.append(
             ProbeState(
-                episode.episode_id, episode.instruction_text, frames, poses, bev, view, label
+                episode.episode_id, episode.instruction_text, frames, poses, bev, view, label, t
             )
         )
         run.execute(list(gt.actions[t : t + every]))  # an empty chunk is STOP
@@ -399,6 +405,7 @@ def analyse(
         "goal_direction": None,
         "tokens": None,
         "instruction_effect": None,
+        "opening_turn": opening_turn(states, served),
         "first_action_agreement": agree,
         "skipped": [],
     }
@@ -412,6 +419,30 @@ def analyse(
     for kind in ("gt", "shuffled", "constant"):
         agree[kind] = float(np.mean(per[f"first_action/{kind}"] == expert_first))
     return report | map_figures(model, states, served, gt_tokens, per, cfg.batch)
+
+
+def opening_turn(states: list[ProbeState], served: list[Served]) -> dict:
+    """The plainest instruction following: at the first state of episodes whose instruction
+    opens with a left or right turn ("Turn left, ...", "Make a right. ..."), the share where
+    the policy's first action turns that way, and where the generated map's goal direction
+    (the probe's definition) lies on that side; with how often the expert turns that way."""
+    m_per_px = BEVSpec().m_per_px
+    rows = []
+    for s, sv in zip(states, served, strict=True):
+        side = opening_side(s.instruction)
+        if s.t != 0 or side is None:
+            continue
+        turn = int(Action.TURN_LEFT if side == "left" else Action.TURN_RIGHT)
+        deg = goal_direction_deg(sv.bev[..., 1], m_per_px) if sv.bev is not None else None
+        on_side = None if deg is None else (deg < 0) == (side == "left")
+        rows.append((sv.first_action == turn, on_side, s.expert_chunk[0] == turn))
+    maps = [r[1] for r in rows if r[1] is not None]
+    return {
+        "episodes": len(rows),
+        "policy_turns_that_way": float(np.mean([r[0] for r in rows])) if rows else None,
+        "map_goal_on_that_side": float(np.mean(maps)) if maps else None,
+        "expert_turns_that_way": float(np.mean([r[2] for r in rows])) if rows else None,
+    }
 
 
 def probe(cfg: ProbeConfig, progress: bool = True) -> dict:
@@ -503,6 +534,14 @@ def format_markdown(r: dict) -> str:
             f"{_pct(t['most_frequent_code_accuracy'])} | {t['codes_in_use']} of "
             f"{t['codebook_size']} | {_f(t['median_nearest_code_cosine'])} |",
         ]
+    o = r["opening_turn"]
+    out += [
+        "",
+        f"instructions that open with a left or right turn ({o['episodes']} episodes), first "
+        f"state: the policy turns that way {_pct(o['policy_turns_that_way'])}, the generated "
+        f"map puts the goal on that side {_pct(o['map_goal_on_that_side'])} (the expert "
+        f"turns that way {_pct(o['expert_turns_that_way'])})",
+    ]
     a = r["first_action_agreement"]
     out += [
         "",

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Sequence
 
 import numpy as np
@@ -145,6 +146,18 @@ def goal_direction_deg(distance: np.ndarray, m_per_px: float) -> float | None:
     if math.hypot(x, y) < 1e-9:
         return None
     return math.degrees(math.atan2(x, y))
+
+
+_OPENING_TURN = re.compile(
+    r"^\W*(?:turn|make|take)\b(?![^.,;]*\baround\b)[^.,;]*?\b(left|right)\b", re.IGNORECASE
+)
+
+
+def opening_side(instruction: str) -> str | None:
+    """ "left" or "right" when the instruction's first clause is a turn to that side ("Turn
+    to your left, ...", "Make a right. ..."), else None."""
+    m = _OPENING_TURN.match(instruction)
+    return m.group(1).lower() if m else None
 
 
 def angle_deg(a: float, b: float) -> float:

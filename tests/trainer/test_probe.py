@@ -169,6 +169,23 @@ def _field(fn, size: int = 96) -> np.ndarray:
     return np.clip(np.round(fn(right, ahead)), 1, 255).astype(np.uint8)
 
 
+@pytest.mark.parametrize(
+    ("text", "side"),
+    [
+        ("Turn to your left, go out of the bathroom.", "left"),
+        ("Make a right. Go along the hallway.", "right"),
+        ("turn left and enter the kitchen", "left"),
+        ("Go out of the office, then turn right.", None),  # the turn is not the opening
+        ("Walk out of the kitchen.", None),
+        ("Turn around and pass the bathroom on your right.", None),
+        ("Go along the hallway and go through the first door on the left.", None),
+        ("Turn around to face the other way, then turn left.", None),
+    ],
+)
+def test_opening_side_reads_only_a_first_clause_turn(text, side):
+    assert pm.opening_side(text) == side
+
+
 def test_goal_direction_points_at_the_brightest_nearby_pixels():
     ahead = _field(lambda r, a: 128 + 20 * a)
     assert pm.goal_direction_deg(ahead, M_PER_PX) == pytest.approx(0.0, abs=1.0)
@@ -288,6 +305,11 @@ def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path
     goal = [g["accuracy"][k] for k in kinds_swap]
     assert effect["goal_direction_points"] == pytest.approx(100 * (goal[1] - goal[0]))
     assert "another episode's instruction" in md
+    o = report["opening_turn"]
+    assert set(o) == {"episodes", "policy_turns_that_way", "map_goal_on_that_side",
+                      "expert_turns_that_way"}  # fmt: skip
+    assert o["episodes"] == sum(pm.opening_side(e.instruction_text) is not None for e, _ in pairs)
+    assert "open with a left or right turn" in md
     assert set(report["first_action_agreement"]) == {"generated", "gt", "shuffled", "constant"}
     assert all(0.0 <= v <= 1.0 for v in report["first_action_agreement"].values())
     assert report["skipped"] == []
