@@ -1,11 +1,18 @@
 #!/usr/bin/env bash
-# The v1 SPT model (spt-map-seed0, before issue 17) that the repo shipped until the v1
-# SPT+RFT model replaced it (docs/rft.md), restored from git history into
-# runs/spt/checkpoint unless a checkpoint is already there: the v1 RFT experiments of
-# docs/rft.md start from it. Loading verifies every file against the manifest's sha256.
+# An SPT model the repo once shipped, restored from git history into runs/spt/checkpoint
+# unless a checkpoint is already there. Loading verifies every file against the manifest's
+# sha256.
+#   bash scripts/restore_spt.sh v2   the v2 SPT model (issue 17, spt-map-seed0), shipped until
+#                                    v2 SPT+RFT replaced it: scripts/rft_recipe.sh starts here
+#   bash scripts/restore_spt.sh      (v1) the v1 SPT model (spt-map-seed0, before issue 17):
+#                                    the v1 RFT experiments of docs/rft.md start from it
 set -euo pipefail
 cd "$(dirname "$0")/.."
-SPT_COMMIT=f050b84  # "Ship the default SPT checkpoint (spt-map-seed0, 23 MB)"
+case "${1:-v1}" in
+    v1) SPT_COMMIT=f050b84 ;;  # "Ship the default SPT checkpoint (spt-map-seed0, 23 MB)"
+    v2) SPT_COMMIT=68a8388 ;;  # the v2 SPT model shipped by issue 17's second pass
+    *) echo "usage: $0 [v1|v2]" >&2; exit 2 ;;
+esac
 OUT=runs/spt/checkpoint
 if [ -f "$OUT/manifest.json" ]; then
     echo "$OUT is there already; leaving it"

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The Stage-2 recipe of the shipped SPT+RFT model on a 2-core CPU (about 10 min of RFT, then
 # the evaluation; docs/rft.md): GRPO joint fine-tuning of the SPT model (runs/spt/checkpoint:
-# scripts/spt_recipe.sh, else the shipped v2 SPT model) online in the simulator on the 300 train
+# scripts/spt_recipe.sh, else `scripts/restore_spt.sh v2`) online in the simulator on the 300 train
 # houses for 200 steps with the compact model's settings (try 10 plus the progress term),
 # then SPT+RFT through the staged-learning evaluator. The paper's defaults (2000 steps,
 # lr 1e-6, no expert in the group, no progress term) are plain `mapdream-trainer rft`.
@@ -13,9 +13,8 @@ T=.venv/bin/mapdream-trainer
 R=${RESUME:+--resume}
 P=${PUSH:+--push $PUSH}
 [ -f data/episodes/train_gt.json.gz ] || $T data episodes --split train --out data/episodes
-if [ ! -f runs/spt/checkpoint/manifest.json ]; then  # the shipped default is the v2 SPT model
-  mkdir -p runs/spt && cp -r mapdream/checkpoints/default runs/spt/checkpoint
-fi
+# the v2 SPT model: made by scripts/spt_recipe.sh, else restored from git history
+[ -f runs/spt/checkpoint/manifest.json ] || bash scripts/restore_spt.sh v2
 # --lr 1e-5: the compact model's value (the paper's 1e-6 moves it too little); the rest:
 # docs/rft.md ("A progress term in the reward")
 $T rft --init runs/spt/checkpoint --out runs/rft --data-dir data/episodes --lr 1e-5 \
