@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import math
 from pathlib import Path
@@ -23,6 +24,7 @@ from mapdream_trainer.cli import main
 from mapdream_trainer.probe import replay, serve
 from tests.tiny_models import random_context, tiny_config
 
+PROBE_TABLE = Path(__file__).resolve().parents[2] / "scripts" / "probe_table.py"
 M_PER_PX = 0.1  # the default BEV: 96 px over 9.6 m
 
 
@@ -315,6 +317,27 @@ def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path
     assert report["skipped"] == []
     again = _run(capsys, *argv, "--every", "6")  # deterministic
     assert {**again, "wall_s": 0} == {**report, "wall_s": 0}
+
+
+def test_probe_table_puts_reports_side_by_side(checkpoint, data_dir, tmp_path, capsys):
+    argv = ["--checkpoint", str(checkpoint), "--data-dir", str(data_dir), "--episodes", "2"]
+    report = _run(capsys, *argv, "--every", "6", "--out", str(tmp_path / "a"))
+    (tmp_path / "old").mkdir()  # a report from before the instruction-effect figures
+    old = {k: v for k, v in report.items() if k not in ("instruction_effect", "opening_turn")}
+    (tmp_path / "old" / "probe.json").write_text(json.dumps(old))
+    spec = importlib.util.spec_from_file_location("probe_table", PROBE_TABLE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main([str(tmp_path / "a"), str(tmp_path / "old")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "| figure | a | old |" and len(lines) == 2 + len(module.ROWS)
+    nll = next(line for line in lines if line.startswith("| map NLL"))
+    cell = f"{report['sensitivity']['map']['nll']:.3f}"
+    assert nll == f"| map NLL of the GT tokens | {cell} | {cell} |"
+    points = next(line for line in lines if "goal direction, points" in line)
+    assert points.endswith(" | - |")  # the old report has no such figure
+    with pytest.raises(SystemExit, match="not found"):
+        module.main([str(tmp_path / "missing")])
 
 
 def test_cli_on_a_no_map_checkpoint_says_what_it_skipped(
