@@ -118,11 +118,9 @@ class TrunkFeatures:
         """From the first of `dirs` that holds features of this trunk on these samples."""
         key = features_key(encoder, table)
         for where in filter(None, dirs):
-            path = Path(where) / cls.FILE
-            if path.is_file():
-                with safe_open(str(path), "pt") as f:
-                    if (f.metadata() or {}).get("key") == key:
-                        return cls(f.get_tensor("features"))
+            features = load_keyed(Path(where) / cls.FILE, key, "features")
+            if features is not None:
+                return cls(features)
         features = cls.compute(encoder, table, device)
         out = Path(dirs[0])
         tmp = out / f".{cls.FILE}.tmp"
@@ -181,8 +179,24 @@ class TrunkFeatures:
 
 def features_key(encoder: FrameEncoder, table: SampleTable) -> str:
     """Digest of the trunk's weights and the samples' manifests."""
+    return cache_key(encoder.stages, table)
+
+
+def cache_key(module: torch.nn.Module, table: SampleTable) -> str:
+    """Digest of a module's weights and the samples' manifests: what a cache made by that
+    module from those samples is valid for."""
     h = hashlib.sha256(table.index.fingerprint().encode())
-    for name, t in sorted(encoder.stages.state_dict().items()):
+    for name, t in sorted(module.state_dict().items()):
         h.update(name.encode())
         h.update(t.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
+
+
+def load_keyed(path: Path, key: str, name: str) -> torch.Tensor | None:
+    """Tensor `name` of a safetensors file whose metadata "key" is `key`, else None."""
+    if not path.is_file():
+        return None
+    with safe_open(str(path), "pt") as f:
+        if (f.metadata() or {}).get("key") != key:
+            return None
+        return f.get_tensor(name)

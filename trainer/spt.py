@@ -56,7 +56,7 @@ from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.model.text_tokenizer import TextTokenizer, train_default_tokenizer
 from mapdream_trainer import train_utils as tu
 from mapdream_trainer.goal_head import GoalHead, goal_hits, goal_loss, goal_targets
-from mapdream_trainer.sample_table import SampleTable, TrunkFeatures
+from mapdream_trainer.sample_table import SampleTable, TrunkFeatures, cache_key, load_keyed
 
 _f = tu.flag  # a config field with its --help text
 STAGES = ("tokenizer", "frame", "map", "policy")
@@ -274,10 +274,13 @@ class StageLoss(nn.Module):
 @torch.no_grad()
 def gt_tokens(model: MapDreamModel, table: SampleTable, cfg: SPTConfig, d: tu.Dist) -> torch.Tensor:
     """Every sample's GT-map codes under the frozen tokenizer, (N, n), cached in --out (or
-    read from --init-from, whose tokenizer this run shares)."""
+    read from --init-from) under a digest of the tokenizer and the samples, so a run on
+    other samples or another tokenizer computes its own."""
+    key = cache_key(model.bev_tokenizer, table)
     for where in filter(None, (cfg.out, cfg.init_from)):
-        if (Path(where) / GT_TOKENS).is_file():
-            return load_file(Path(where) / GT_TOKENS)["tokens"]
+        tokens = load_keyed(Path(where) / GT_TOKENS, key, "tokens")
+        if tokens is not None:
+            return tokens
     bev, parts = table.bev(), []
     bar = tqdm(total=len(bev), desc="GT tokens", disable=not d.is_main, file=sys.stderr)
     for start in range(0, len(bev), 512):
@@ -287,7 +290,7 @@ def gt_tokens(model: MapDreamModel, table: SampleTable, cfg: SPTConfig, d: tu.Di
     tokens = torch.cat(parts)
     if d.is_main:
         tmp = Path(cfg.out) / f".{GT_TOKENS}.tmp"
-        save_file({"tokens": tokens}, tmp)
+        save_file({"tokens": tokens}, tmp, metadata={"key": key})
         os.replace(tmp, Path(cfg.out) / GT_TOKENS)
     tu.barrier()
     return tokens

@@ -19,7 +19,15 @@ from mapdream.pipeline import new_session, step, step_context
 from mapdream_trainer.cli import main
 from mapdream_trainer.goal_head import GoalHead, goal_loss, goal_targets
 from mapdream_trainer.sample_table import SampleTable, TrunkFeatures
-from mapdream_trainer.spt import SMOKE, STAGES, SPTConfig, map_loss, model_config, run_spt
+from mapdream_trainer.spt import (
+    GT_TOKENS,
+    SMOKE,
+    STAGES,
+    SPTConfig,
+    map_loss,
+    model_config,
+    run_spt,
+)
 from tests.tiny_models import CORPUS
 
 
@@ -310,6 +318,19 @@ def test_a_fresh_map_stage_may_drop_the_poses_of_its_init_run(full_run, samples,
     assert model.config.use_poses is False and model.map_module.pose is None
     with pytest.raises(ValueError, match="another model config"):
         run_spt(smoke(samples, tmp_path / "b", **common))  # the map stage kept: poses needed
+
+
+def test_gt_codes_of_the_init_run_are_reused_only_for_the_same_samples(full_run, samples, tmp_path):
+    same = run_spt(smoke(samples, tmp_path / "same", init_from=str(full_run), variant="gt-maps"))
+    assert same is not None and not (tmp_path / "same" / GT_TOKENS).exists()  # reused
+    more = write_samples(tmp_path / "more", shards=1, rollouts=2, states=5)
+    data = f"{samples},{more}"
+    cfg = smoke(samples, tmp_path / "other", data=data, init_from=str(full_run), variant="gt-maps")
+    model = run_spt(cfg)
+    codes = load_file(tmp_path / "other" / GT_TOKENS)["tokens"]
+    table = SampleTable(data, model.config.history_frames, progress=False)
+    assert len(codes) == len(table)
+    assert torch.equal(codes, model.bev_tokenizer.encode(table.bev()))
 
 
 def test_init_from_refuses_a_run_without_a_map_stage(samples, tmp_path):
