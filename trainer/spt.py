@@ -12,8 +12,9 @@ Four stages, each a plain loop (AdamW, warm-up + cosine LR, grad clipping), run 
    with scheduled sampling (some input tokens are the module's own predictions: the
    remedy for exposure bias) and a pixel-space loss through the frozen BEV decoder (the
    expected code under the predicted distribution, so near-identical codes are near-right);
-4. policy: the map of every training sample is generated once (greedy) by the trained map
-   module and cached; the policy learns L_Action = cross-entropy over the expert's 3 actions +
+   optionally an auxiliary goal-direction loss (`goal_head`, --goal-loss-weight);
+4. policy: the map of every sample the stage will draw is generated once (greedy) by the
+   trained map module and cached; the policy learns L_Action = cross-entropy over the expert's 3 actions +
    <END> given those imperfect maps ("the generated BEV maps are then used to condition the VLN
    policy"), frame encoder and map module frozen, on oracle and DAgger samples as collected.
    Variants: --no-map (ModelConfig.use_map=False) and --gt-maps (GT-map tokens: upper bound).
