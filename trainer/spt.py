@@ -14,9 +14,10 @@ Four stages, each a plain loop (AdamW, warm-up + cosine LR, grad clipping), run 
    expected code under the predicted distribution, so near-identical codes are near-right);
    optionally an auxiliary goal-direction loss (`goal_head`, --goal-loss-weight);
 4. policy: the map of every sample the stage will draw is generated once (greedy) by the
-   trained map module and cached; the policy learns L_Action = cross-entropy over the expert's 3 actions +
-   <END> given those imperfect maps ("the generated BEV maps are then used to condition the VLN
-   policy"), frame encoder and map module frozen, on oracle and DAgger samples as collected.
+   trained map module and cached; the policy learns L_Action = cross-entropy over the
+   expert's 3 actions + <END> given those imperfect maps ("the generated BEV maps are then
+   used to condition the VLN policy"), frame encoder and map module frozen, on oracle and
+   DAgger samples as collected.
    Variants: --no-map (ModelConfig.use_map=False) and --gt-maps (GT-map tokens: upper bound).
 Every batch is drawn uniformly from all samples of all houses (`SampleTable`).
 Under torchrun each rank draws its own batches (DDP, gloo on CPU); rank 0 logs and saves.
