@@ -152,6 +152,12 @@ def main() -> None:
         help="then count how each directory's episodes end (STOP, out of steps, turn loop)",
     )  # fmt: skip
     args = parser.parse_args()
+    for d in args.dirs:
+        for part in parts(d):
+            if not (part / "summary.json").is_file():
+                parser.error(
+                    f"{part}/summary.json not found (run `mapdream-trainer eval --out {part}`)"
+                )
     head = ["agent", "episodes", "SR", "SPL", "OSR", "nDTW", "SDTW", "NE (m)", "steps"]
     head += ["step ms", "model version"]
     if args.map_quality:

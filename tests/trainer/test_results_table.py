@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -75,3 +77,12 @@ def test_joined_directories_make_one_row_over_all_their_episodes(table, tmp_path
     assert table.paired(joined, joined).startswith("| first+fresh | 2 | 1 | 0 | 0 |")
     with pytest.raises(SystemExit, match="share episodes"):
         table.records_by_id(Path(f"{first},{first}"))
+
+
+def test_a_missing_evaluation_is_a_clear_error(tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), str(tmp_path / "nope")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2 and "summary.json not found" in out.stderr
+    assert "Traceback" not in out.stderr
