@@ -16,13 +16,8 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
-
-def _pct(x: float | None) -> str:
-    return "-" if x is None else f"{100 * x:.1f}%"
-
-
-def _num(x: float | None, digits: int = 3, signed: bool = False) -> str:
-    return "-" if x is None else f"{x:+.{digits}f}" if signed else f"{x:.{digits}f}"
+from mapdream_trainer.probe import fmt_num as _num
+from mapdream_trainer.probe import fmt_pct as _pct
 
 
 def _generated(r: dict, pixels: str, figure: str) -> float | None:

@@ -462,13 +462,15 @@ def probe(cfg: ProbeConfig, progress: bool = True) -> dict:
     return report
 
 
-def _f(x: float | None, digits: int = 3, signed: bool = False) -> str:
+def fmt_num(x: float | None, digits: int = 3, signed: bool = False) -> str:
+    """A figure for the tables: fixed digits, "-" when missing."""
     if x is None:
         return "-"
     return f"{x:+.{digits}f}" if signed else f"{x:.{digits}f}"
 
 
-def _pct(x: float | None) -> str:
+def fmt_pct(x: float | None) -> str:
+    """A share for the tables, in percent."""
     return "-" if x is None else f"{100 * x:.1f}%"
 
 
@@ -486,8 +488,8 @@ def format_markdown(r: dict) -> str:
     for module, what in (("map", "map module, GT map tokens"), ("policy", "policy, expert chunk")):
         s = r["sensitivity"][module]
         if s is not None:
-            cells = [_f(s["delta"][v], signed=True) for v in variants]
-            out.append(f"| {what} | {_f(s['nll'])} | " + " | ".join(cells) + " |")
+            cells = [fmt_num(s["delta"][v], signed=True) for v in variants]
+            out.append(f"| {what} | {fmt_num(s['nll'])} | " + " | ".join(cells) + " |")
     codes = {"gt": "given the GT map's codes", None: "no map"}[r["policy_map_codes"]]
     out += ["", f"(changes when the input is another episode's or removed; policy {codes})"]
     if r["pixels"] is not None:
@@ -501,8 +503,8 @@ def format_markdown(r: dict) -> str:
             for name, m in sets.items():
                 share = m["pixels"] / total if total else None
                 out.append(
-                    f"| {kind} | {name} | {_pct(share)} | {_pct(m['occupancy_accuracy'])} | "
-                    f"{_f(m['distance_mae'])} | {_f(m['landmark_iou'])} |"
+                    f"| {kind} | {name} | {fmt_pct(share)} | {fmt_pct(m['occupancy_accuracy'])} | "
+                    f"{fmt_num(m['distance_mae'])} | {fmt_num(m['landmark_iou'])} |"
                 )
         g = r["goal_direction"]
         kinds = list(g["accuracy"])
@@ -513,16 +515,16 @@ def format_markdown(r: dict) -> str:
             "",
             "| " + " | ".join(kinds) + " |",
             "|" + "---|" * len(kinds),
-            "| " + " | ".join(_pct(g["accuracy"][k]) for k in kinds) + " |",
+            "| " + " | ".join(fmt_pct(g["accuracy"][k]) for k in kinds) + " |",
         ]
         e = r["instruction_effect"]
         ratio = e["distance_mae_ratio"]
         out += [
             "",
             "another episode's instruction (map generated from it, all else as served): "
-            f"distance MAE x{_f(ratio['observed'], 2)} on observed, "
-            f"x{_f(ratio['unobserved'], 2)} on unobserved pixels; goal direction "
-            f"{_f(e['goal_direction_points'], 1, signed=True)} points",
+            f"distance MAE x{fmt_num(ratio['observed'], 2)} on observed, "
+            f"x{fmt_num(ratio['unobserved'], 2)} on unobserved pixels; goal direction "
+            f"{fmt_num(e['goal_direction_points'], 1, signed=True)} points",
         ]
         t = r["tokens"]
         out += [
@@ -530,24 +532,24 @@ def format_markdown(r: dict) -> str:
             "| token accuracy teacher forced | free running | most frequent code | "
             "codes in use | median cos to nearest code |",
             "|---|---|---|---|---|",
-            f"| {_pct(t['teacher_forced_accuracy'])} | {_pct(t['free_running_accuracy'])} | "
-            f"{_pct(t['most_frequent_code_accuracy'])} | {t['codes_in_use']} of "
-            f"{t['codebook_size']} | {_f(t['median_nearest_code_cosine'])} |",
+            f"| {fmt_pct(t['teacher_forced_accuracy'])} | {fmt_pct(t['free_running_accuracy'])} | "
+            f"{fmt_pct(t['most_frequent_code_accuracy'])} | {t['codes_in_use']} of "
+            f"{t['codebook_size']} | {fmt_num(t['median_nearest_code_cosine'])} |",
         ]
     o = r["opening_turn"]
     out += [
         "",
         f"instructions that open with a left or right turn ({o['episodes']} episodes), first "
-        f"state: the policy turns that way {_pct(o['policy_turns_that_way'])}, the generated "
-        f"map puts the goal on that side {_pct(o['map_goal_on_that_side'])} (the expert "
-        f"turns that way {_pct(o['expert_turns_that_way'])})",
+        f"state: the policy turns that way {fmt_pct(o['policy_turns_that_way'])}, the generated "
+        f"map puts the goal on that side {fmt_pct(o['map_goal_on_that_side'])} (the expert "
+        f"turns that way {fmt_pct(o['expert_turns_that_way'])})",
     ]
     a = r["first_action_agreement"]
     out += [
         "",
         "| first-action agreement | " + " | ".join(a) + " |",
         "|---|" + "---|" * len(a),
-        "| with the expert | " + " | ".join(_f(v) for v in a.values()) + " |",
+        "| with the expert | " + " | ".join(fmt_num(v) for v in a.values()) + " |",
     ]
     out += [f"\nskipped: {s}" for s in r["skipped"]]
     return "\n".join(out)
