@@ -125,7 +125,7 @@ class SPTConfig:
     init_from: str = _f(
         "", "a run directory whose tokenizer, frame and map stages are done: train only the"
         " policy from its state (how the no-map and GT-map variants share one frame encoder"
-        " and map module)",
+        " and map module); without a state, its checkpoint/ (scripts/restore_spt.sh)",
     )  # fmt: skip
     init_keep: str = _f(
         "tokenizer,frame,map", "with --init-from: the stages taken from it (their weights, as"
@@ -504,7 +504,7 @@ def text_tokenizer(cfg: SPTConfig, d: tu.Dist, table: SampleTable) -> TextTokeni
     where = Path(cfg.out) / "text_tokenizer"
     if cfg.init_from:  # the source run's tokenizer, copied so that this run stands alone
         if d.is_main and not (where / "tokenizer.json").is_file():
-            TextTokenizer.load(Path(cfg.init_from) / "text_tokenizer").save(where)
+            TextTokenizer.load(_source_tokenizer_dir(cfg.init_from)).save(where)
         tu.barrier()
         return TextTokenizer.load(where)
     if cfg.text_tokenizer not in ("default", "samples"):
@@ -535,13 +535,8 @@ def _init_weights(
     The policy is left as `build_model` made it, so a variant's policy trains from the same
     start as the source run's did; so are the later stages' modules unless `everything`.
     """
-    state = tu.load_state(Path(run) / "state")
-    if state is None:
-        raise FileNotFoundError(f"--init-from {run}: no training state in {run}/state")
-    files, scalars = state
-    if not {"tokenizer", "frame", "map"} <= set(scalars["done"]):
-        raise ValueError(f"--init-from {run}: its map stage is not done (done: {scalars['done']})")
-    theirs = {**scalars["model_config"], "use_map": config.use_map}
+    weights, their_config = _source_weights(run)
+    theirs = {**their_config, "use_map": config.use_map}
     if "map" not in keep and not everything:  # a fresh map stage may read poses or not
         theirs["use_poses"] = config.use_poses
     if theirs != json.loads(config.to_json()):
@@ -549,7 +544,32 @@ def _init_weights(
     shared = ("bev_tokenizer.", "frame_encoder.", "map_module.")
     if not everything:
         shared = _stage_prefixes(keep)
-    return {k: v for k, v in files["model.safetensors"].items() if k.startswith(shared)}
+    return {k: v for k, v in weights.items() if k.startswith(shared)}
+
+
+def _source_weights(run: str) -> tuple[dict[str, torch.Tensor], dict]:
+    """(state dict, model config) of an --init-from run: its training state, or, where the
+    state is gone (a model restored from git by scripts/restore_spt.sh), its checkpoint."""
+    state = tu.load_state(Path(run) / "state")
+    if state is not None:
+        files, scalars = state
+        if not {"tokenizer", "frame", "map"} <= set(scalars["done"]):
+            done = scalars["done"]
+            raise ValueError(f"--init-from {run}: its map stage is not done (done: {done})")
+        return files["model.safetensors"], scalars["model_config"]
+    checkpoint = Path(run) / "checkpoint"
+    if not (checkpoint / "manifest.json").is_file():
+        raise FileNotFoundError(f"--init-from {run}: neither {run}/state nor {checkpoint}")
+    model = MapDreamModel.load(checkpoint)
+    return model.state_dict(), json.loads(model.config.to_json())
+
+
+def _source_tokenizer_dir(run: str) -> Path:
+    """Where an --init-from run keeps its instruction tokenizer (see _source_weights)."""
+    for where in (Path(run) / "text_tokenizer", Path(run) / "checkpoint"):
+        if (where / "tokenizer.json").is_file():
+            return where
+    raise FileNotFoundError(f"--init-from {run}: neither {run}/state nor {run}/checkpoint")
 
 
 def run_spt(cfg: SPTConfig) -> MapDreamModel | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 from pathlib import Path
 
@@ -331,6 +332,24 @@ def test_gt_codes_of_the_init_run_are_reused_only_for_the_same_samples(full_run,
     table = SampleTable(data, model.config.history_frames, progress=False)
     assert len(codes) == len(table)
     assert torch.equal(codes, model.bev_tokenizer.encode(table.bev()))
+
+
+def test_init_from_a_run_that_kept_only_its_checkpoint(full_run, samples, tmp_path):
+    """A model restored from git (scripts/restore_spt.sh) has no training state: its
+    checkpoint supplies the weights and the instruction tokenizer."""
+    shutil.copytree(full_run / "checkpoint", tmp_path / "restored" / "checkpoint")
+    keep = {"init_keep": "tokenizer,frame", "init_continue": True, "until": "map"}
+    cfg = smoke(samples, tmp_path / "ft", init_from=str(tmp_path / "restored"), map_steps=2, **keep)
+    model = run_spt(cfg)
+    source = MapDreamModel.load(full_run / "checkpoint")
+    for name, value in model.state_dict().items():
+        if name.startswith(("bev_tokenizer.", "frame_encoder.stages.")):
+            assert torch.equal(value, source.state_dict()[name]), name
+    assert (tmp_path / "ft" / "text_tokenizer" / "tokenizer.json").read_text() == (
+        full_run / "checkpoint" / "tokenizer.json"
+    ).read_text()
+    with pytest.raises(FileNotFoundError, match="neither"):
+        run_spt(smoke(samples, tmp_path / "none", init_from=str(tmp_path / "nothing")))
 
 
 def test_init_from_refuses_a_run_without_a_map_stage(samples, tmp_path):
