@@ -78,7 +78,7 @@ def test_a_refusal_keeps_the_keep_alive_connection_usable(live_http, checkpoints
     url, _ = live_http
     transport = httpx.HTTPTransport()
     with httpx.Client(base_url=url, transport=transport, timeout=30) as client:
-        for variant in ("truncated", "header_2_62", "header_not_json", "symlink_outside"):
+        for variant in sorted(VARIANTS):
             bad = corrupt_copy(checkpoints["v2"], tmp_path / variant, variant)
             assert _load(client, bad).status_code == 422
             body = {

@@ -35,7 +35,7 @@ from tests.server.conftest import (
     make_settings,
 )
 from tests.server.conftest import wait_until as _wait_until
-from tests.server.corrupt import corrupt_copy
+from tests.server.corrupt import VARIANTS, corrupt_copy
 
 ROBOT = "robot-7"
 SERVER_ID = "test-server"
@@ -397,11 +397,13 @@ def test_a_corrupt_checkpoint_announced_over_zenoh_is_422_not_500(
         reliability=zenoh.Reliability.RELIABLE,
     )
     wait_until(lambda: admin.matching_status, "the server's admin subscriber")
-    for variant in ("truncated", "header_2_62", "nan_weights"):
+    for variant in sorted(VARIANTS):
         bad = corrupt_copy(checkpoints["v2"], tmp_path / variant, variant)
         admin.put(pb.CheckpointAnnouncement(path=str(bad), token=TOKEN).SerializeToString())
-    refused = [pb.CheckpointResult.FromString(r) for r in results.wait(3, "results")]
-    assert [(r.error.status, r.error.code) for r in refused] == [(422, "bad_checkpoint")] * 3
+    refused = [pb.CheckpointResult.FromString(r) for r in results.wait(len(VARIANTS), "results")]
+    assert [(r.error.status, r.error.code) for r in refused] == [(422, "bad_checkpoint")] * len(
+        VARIANTS
+    )
     reply = query_step(robot, step_request("after-refusal", frames(1, 0), 0, INSTRUCTION))
     assert reply.response.model_version == "v1"
 
