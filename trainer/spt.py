@@ -106,6 +106,9 @@ class SPTConfig:
         " BOS state (trainer/goal_head.py): a gradient only the instruction can explain",
     )  # fmt: skip
     no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
+    codebook_size: int = _f(
+        0, "BEV tokenizer codes (0: the model's default, 256; the codebook ablation's 1024)"
+    )
     warmup_steps: int = _f(100, "linear LR warm-up steps (at most a fifth of a stage)")
     min_lr_frac: float = _f(0.1, "the cosine decays to this fraction of the peak LR")
     weight_decay: float = _f(0.01, "AdamW weight decay")
@@ -130,7 +133,8 @@ class SPTConfig:
     init_keep: str = _f(
         "tokenizer,frame,map", "with --init-from: the stages taken from it (their weights, as"
         " done); the later ones train from a fresh start (tokenizer,frame: a new map stage on"
-        " its frame encoder, e.g. --no-poses for the pose ablation)",
+        " its frame encoder, e.g. --no-poses for the pose ablation; frame: a new tokenizer"
+        " too, e.g. --codebook-size 1024 for the codebook ablation)",
     )  # fmt: skip
     init_continue: bool = _f(
         False, "with --init-keep: the later stages start from --init-from's weights instead"
@@ -160,6 +164,8 @@ def model_config(cfg: SPTConfig, frame_px: int, bev_px: int) -> ModelConfig:
         mc = ModelConfig(frame, bev, tc, tc, history_frames=4, instruction_max_tokens=24)
     frame = dataclasses.replace(mc.frame, frame_size_px=frame_px)
     bev = dataclasses.replace(mc.bev, bev_size_px=bev_px)
+    if cfg.codebook_size:
+        bev = dataclasses.replace(bev, codebook_size=cfg.codebook_size)
     channels = tuple(c.strip() for c in cfg.map_channels.split(",") if c.strip())
     use_map = cfg.variant != "no-map"
     return dataclasses.replace(
@@ -539,6 +545,8 @@ def _init_weights(
     theirs = {**their_config, "use_map": config.use_map}
     if "map" not in keep and not everything:  # a fresh map stage may read poses or not
         theirs["use_poses"] = config.use_poses
+    if "tokenizer" not in keep and not everything:  # a fresh tokenizer: another codebook
+        theirs["bev"] = json.loads(config.to_json())["bev"]
     if theirs != json.loads(config.to_json()):
         raise ValueError(f"--init-from {run}: saved with another model config")
     shared = ("bev_tokenizer.", "frame_encoder.", "map_module.")
@@ -582,13 +590,15 @@ def run_spt(cfg: SPTConfig) -> MapDreamModel | None:
 
 
 def init_stages(cfg: SPTConfig) -> list[str]:
-    """The stages --init-from supplies (--init-keep), checked: a prefix of STAGES that
-    includes the tokenizer (the GT tokens and the map cache depend on it)."""
+    """The stages --init-from supplies (--init-keep), checked: a prefix of STAGES, or the
+    frame stage alone (its trunk reads frames only: a fresh tokenizer, e.g. another
+    --codebook-size, and a fresh map stage on it)."""
     keep = [s.strip() for s in cfg.init_keep.split(",") if s.strip()]
-    if keep != list(STAGES[: len(keep)]) or not keep or "policy" in keep:
+    prefix = keep == list(STAGES[: len(keep)]) and bool(keep) and "policy" not in keep
+    if not prefix and keep != ["frame"]:
         raise ValueError(
-            f"--init-keep must be tokenizer, tokenizer,frame or tokenizer,frame,map; got "
-            f"{cfg.init_keep!r}"
+            f"--init-keep must be tokenizer, tokenizer,frame, tokenizer,frame,map or frame; "
+            f"got {cfg.init_keep!r}"
         )
     return keep
 

@@ -305,12 +305,29 @@ def test_init_keep_retrains_the_map_stage_and_until_stops_after_it(
 
 @pytest.mark.parametrize(
     ("overrides", "message"),
-    [({"init_keep": "frame"}, "--init-keep"), ({"init_keep": "tokenizer,frame,map,policy"},
+    [({"init_keep": "map"}, "--init-keep"), ({"init_keep": "tokenizer,frame,map,policy"},
      "--init-keep"), ({"until": "rft"}, "--until")],
 )  # fmt: skip
 def test_bad_init_keep_or_until_is_refused(full_run, samples, tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
         run_spt(smoke(samples, tmp_path, init_from=str(full_run), **overrides))
+
+
+def test_init_keep_frame_trains_a_fresh_tokenizer_of_another_codebook(full_run, samples, tmp_path):
+    cfg = smoke(samples, tmp_path, init_from=str(full_run), init_keep="frame", until="map",
+                codebook_size=32)  # fmt: skip
+    model = run_spt(cfg)
+    source = MapDreamModel.load(full_run / "checkpoint")
+    assert model.config.bev.codebook_size == 32 != source.config.bev.codebook_size
+    assert model.map_module.codes.weight.shape[0] == 32
+    for name, value in model.state_dict().items():
+        if name.startswith("frame_encoder.stages."):
+            assert torch.equal(value, source.state_dict()[name]), name
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in records} == {"config", "tokenizer", "map"}
+    with pytest.raises(ValueError, match="another model config"):  # fine-tuning needs one config
+        run_spt(smoke(samples, tmp_path / "b", init_from=str(full_run), init_keep="frame",
+                      init_continue=True, codebook_size=32))  # fmt: skip
 
 
 def test_a_fresh_map_stage_may_drop_the_poses_of_its_init_run(full_run, samples, tmp_path):
