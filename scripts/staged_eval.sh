@@ -8,10 +8,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/mapdream-trainer
 N=${EPISODES:-600}
-E="--split val_unseen --episodes $N --data-dir data/episodes --workers 2 --batch 8"
+A="--split val_unseen --episodes $N --data-dir data/episodes --workers 2"
+E="$A --batch 8"  # --batch steps the model's episodes in lock-step: model agents only
 [ -f data/episodes/val_unseen_gt.json.gz ] || $T data episodes --split val_unseen --out data/episodes
-$T eval --agent random $E --out runs/eval/random
-$T eval --agent expert $E --out runs/eval/expert
+$T eval --agent random $A --out runs/eval/random
+$T eval --agent expert $A --out runs/eval/expert
 $T eval --checkpoint runs/spt-no-map/checkpoint $E --out runs/eval/no-map
 $T eval --checkpoint runs/spt/checkpoint $E --out runs/eval/spt --pictures 4
 rows="spt no-map random"  # the first is what --paired compares with
