@@ -24,6 +24,12 @@ def _generated(r: dict, pixels: str, figure: str) -> float | None:
     return r["pixels"]["generated"][pixels][figure] if r["pixels"] else None
 
 
+def _swapped(r: dict, pixels: str, figure: str) -> float | None:
+    """The map generated from another episode's instruction (None in older reports)."""
+    swapped = (r["pixels"] or {}).get("instruction_swapped")
+    return swapped[pixels][figure] if swapped else None
+
+
 ROWS: list[tuple[str, Callable[[dict], str]]] = [
     ("map NLL of the GT tokens", lambda r: _num(r["sensitivity"]["map"]["nll"])),
     (
@@ -50,6 +56,10 @@ ROWS: list[tuple[str, Callable[[dict], str]]] = [
         ),
     ),
     ("landmark IoU, observed", lambda r: _num(_generated(r, "observed", "landmark_iou"))),
+    (
+        "landmark IoU, observed, instruction swapped",
+        lambda r: _num(_swapped(r, "observed", "landmark_iou")),
+    ),
     (
         "goal direction within 45 deg: generated / instruction swapped / straight ahead",
         lambda r: " / ".join(

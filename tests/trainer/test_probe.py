@@ -334,6 +334,9 @@ def test_probe_table_puts_reports_side_by_side(checkpoint, data_dir, tmp_path, c
     nll = next(line for line in lines if line.startswith("| map NLL"))
     cell = f"{report['sensitivity']['map']['nll']:.3f}"
     assert nll == f"| map NLL of the GT tokens | {cell} | {cell} |"
+    swapped = report["pixels"]["instruction_swapped"]["observed"]["landmark_iou"]
+    landmark = next(line for line in lines if "landmark IoU, observed, instruction" in line)
+    assert landmark.split(" | ")[1] == f"{swapped:.3f}"
     points = next(line for line in lines if "goal direction, points" in line)
     assert points.endswith(" | - |")  # the old report has no such figure
     with pytest.raises(SystemExit, match="not found"):
