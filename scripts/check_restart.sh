@@ -23,11 +23,14 @@ ready() { for _ in $(seq 1 600); do curl -sf "127.0.0.1:$PORT/readyz" > /dev/nul
 start; ready
 .venv/bin/mapdream-client --sim --split val_unseen --episodes 3 $SERVER --no-bev > "$LOGS/client.log" 2>&1 &
 CLIENT=$!
-sleep 12  # the first episode is under way
+# kill once 5 steps are served: mid-way through the first episode (13 steps) on any machine
+served() { curl -s "127.0.0.1:$PORT/metrics" | awk '/^mapdream_steps_total/ {n += $2} END {print int(n)}'; }
+for _ in $(seq 1 1200); do [ "$(served)" -ge 5 ] && break; sleep 0.05; done
 kill -9 "$PID"; wait "$PID" 2> /dev/null
-t0=$(date +%s.%N)
+t0=$(date +%s%N)
 sleep "$OUTAGE_S"; start; ready
-echo "kill-to-ready: $(echo "$(date +%s.%N) - $t0" | bc) s"
+ms=$((($(date +%s%N) - t0) / 1000000))
+echo "kill-to-ready: $((ms / 1000)).$(printf %03d $((ms % 1000))) s"
 wait "$CLIENT"; rc=$?
 kill "$PID"; wait "$PID" 2> /dev/null
 grep -E "steps,|\"episode_id\"" "$LOGS/client.log"
