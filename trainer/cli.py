@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from mapdream.sim.splits import SPLITS
-from mapdream_trainer import collect, evaluate, probe, push, rft, spt
+from mapdream_trainer import collect, evaluate, instruction_probe, probe, push, rft, spt
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -96,6 +96,16 @@ def build_parser() -> argparse.ArgumentParser:
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
     )
+    instruction_probe.add_arguments(
+        sub.add_parser(
+            "probe-instruction",
+            help="how well the instruction alone gives the path's first leg and the goal's "
+            "direction: a head on a checkpoint's frozen map module, or the same transformer "
+            "from scratch",
+            description=instruction_probe.__doc__.split("\n\n", 1)[1],
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+    )
     rft.add_arguments(
         sub.add_parser(
             "rft",
@@ -134,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         return evaluate.run_cli(args)
     if args.command == "probe":
         return probe.run_cli(args)
+    if args.command == "probe-instruction":
+        return instruction_probe.run_cli(args)
     from mapdream_trainer import data
 
     spec = data.resolve_split(args.split, args.scenes, args.episodes_per_scene)
