@@ -106,13 +106,21 @@ class InstructionReader(nn.Module):
             for p in [*text.parameters(), *net.parameters()]:
                 p.requires_grad_(False)
 
+    def features(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, L) ids and mask -> the hidden state at each instruction's last token (B, d)."""
+        n = mask.long().sum(1).clamp(min=1)
+        width = int(n.max())  # causal: the padding after the longest one changes nothing
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+            h = self.net(self.text(ids[:, :width]), mask[:, :width])  # (B, width, d)
+        return h[torch.arange(len(h)), n - 1]
+
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(B, L) ids and mask -> (B, len(TARGETS), 2)."""
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
-            h = self.net(self.text(ids), mask)  # (B, L, d)
-        last = mask.long().sum(1).clamp(min=1) - 1
-        h = h[torch.arange(len(h)), last]
-        return self.head(h).view(len(h), len(TARGETS), 2)
+        return self.predict(self.features(ids, mask))
+
+    def predict(self, features: torch.Tensor) -> torch.Tensor:
+        """Features (B, d) -> (B, len(TARGETS), 2)."""
+        return self.head(features).view(len(features), len(TARGETS), 2)
 
 
 @dataclass(frozen=True)
@@ -193,10 +201,17 @@ def run(cfg: InstructionProbeConfig, progress: bool = True) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed)
     valid = torch.ones(cfg.batch, dtype=torch.bool)
     reader.train()
+    frozen_features = None
+    if cfg.frozen:  # the trunk never changes: read every instruction once
+        with torch.no_grad():
+            frozen_features = _features(reader, tr_ids, tr_mask)
     bar = tqdm(range(cfg.steps), desc="instruction probe", disable=not progress)
     for _ in bar:
         idx = torch.randint(len(train_eps), (cfg.batch,), generator=gen)
-        pred = reader(tr_ids[idx], tr_mask[idx])
+        if frozen_features is not None:
+            pred = reader.predict(frozen_features[idx])
+        else:
+            pred = reader(tr_ids[idx], tr_mask[idx])
         loss = sum(goal_loss(pred[:, i], tr_t[idx, i], valid) for i in range(len(TARGETS)))
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -205,8 +220,8 @@ def run(cfg: InstructionProbeConfig, progress: bool = True) -> dict:
         bar.set_postfix(loss=f"{loss.item():.3f}", refresh=False)
     reader.eval()
     with torch.no_grad():
-        train_hits = hits(_predict(reader, tr_ids, tr_mask), tr_t)
-        val_hits = hits(_predict(reader, va_ids, va_mask), va_t)
+        train_hits = hits(reader.predict(_features(reader, tr_ids, tr_mask)), tr_t)
+        val_hits = hits(reader.predict(_features(reader, va_ids, va_mask)), va_t)
     report = {
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
         "train_instructions": len(train_eps),
@@ -222,8 +237,9 @@ def run(cfg: InstructionProbeConfig, progress: bool = True) -> dict:
     return report
 
 
-def _predict(reader: InstructionReader, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    return torch.cat([reader(ids[s : s + 256], mask[s : s + 256]) for s in range(0, len(ids), 256)])
+def _features(reader: InstructionReader, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    parts = [reader.features(ids[s : s + 256], mask[s : s + 256]) for s in range(0, len(ids), 256)]
+    return torch.cat(parts)
 
 
 def format_markdown(r: dict) -> str:

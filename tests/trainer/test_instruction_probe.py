@@ -133,3 +133,18 @@ def test_bad_input_is_a_clear_error(tmp_path, checkpoint):
         main([*base, "--train", str(tmp_path / "t"), "--steps", "0"])
     with pytest.raises(SystemExit, match="--per-scene"):
         main([*base, "--train", str(tmp_path / "t"), "--per-scene", "0"])
+
+
+def test_features_are_those_the_map_module_computes_for_its_instruction(checkpoint):
+    cfg = ip.InstructionProbeConfig(
+        train=checkpoint / "config.json",
+        val=checkpoint / "config.json",
+        checkpoint=checkpoint,
+        frozen=True,
+    )
+    reader, tokenizer, max_tokens = ip.build_reader(cfg)
+    ids, mask = tokenizer.encode_batch(["turn left", "walk past the sofa and stop"], max_tokens)
+    full = reader.net(reader.text(ids), mask)  # the map module's first max_tokens positions
+    last = mask.sum(1) - 1
+    with torch.no_grad():
+        assert torch.allclose(reader.features(ids, mask), full[torch.arange(2), last], atol=1e-5)
