@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import save_file
 from torch import nn
 from tqdm import tqdm
 
@@ -41,6 +42,7 @@ from mapdream.sim.scene import quaternion_to_heading
 from mapdream_trainer.goal_head import goal_hits, goal_loss
 
 FIRST_LEG_M = 2.0
+READER_FILE = "reader.safetensors"  # the from-scratch reader's text embedding and transformer
 TARGETS = ("first_leg", "goal")
 COS_45 = math.cos(math.radians(45))
 
@@ -234,6 +236,9 @@ def run(cfg: InstructionProbeConfig, progress: bool = True) -> dict:
     if cfg.out is not None:
         cfg.out.mkdir(parents=True, exist_ok=True)
         (cfg.out / "instruction_probe.json").write_text(json.dumps(report, indent=2) + "\n")
+        if not cfg.frozen:  # a text-pretrained start for a map stage (`spt --init-map-text`)
+            trunk = {k: v for k, v in reader.state_dict().items() if not k.startswith("head.")}
+            save_file(trunk, cfg.out / READER_FILE)
     return report
 
 
@@ -278,7 +283,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default = d[name].default
         p.add_argument(f"--{name}", type=int, default=default, help=f"(default {default})")
     p.add_argument("--lr", type=float, default=d["lr"].default, help="(default 1e-3)")
-    p.add_argument("--out", type=Path, help="also write instruction_probe.json here")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="also write instruction_probe.json here (and, from scratch, the reader's trunk: "
+        f"{READER_FILE}, for `spt --init-map-text`)",
+    )
     p.add_argument("--json", action="store_true", help="print the JSON report")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

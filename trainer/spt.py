@@ -141,6 +141,11 @@ class SPTConfig:
         " (fine-tuning; the model config must then match)",
     )  # fmt: skip
     until: str = _f("policy", "the last stage to train; the checkpoint is written after it")
+    init_map_text: str = _f(
+        "", "a fresh map stage starts its instruction embedding and transformer from this file"
+        " (`probe-instruction --out`'s reader.safetensors: text-pretrained, as the paper's map"
+        " module starts from an LLM)",
+    )  # fmt: skip
 
 
 SMOKE = dict(
@@ -580,6 +585,24 @@ def _source_tokenizer_dir(run: str) -> Path:
     raise FileNotFoundError(f"--init-from {run}: neither {run}/state nor {run}/checkpoint")
 
 
+def load_map_text(model: MapDreamModel, path: Path) -> None:
+    """The map module's instruction embedding and transformer from a text-pretrained reader
+    (`text.*`, `net.*`; trainer/instruction_probe.py), which must have their shapes."""
+    if not path.is_file():
+        raise FileNotFoundError(f"--init-map-text: no file {path} (`probe-instruction --out`)")
+    weights = load_file(path)
+    mm = model.map_module
+    for name, module in (("text", mm.text), ("net", mm.net)):
+        part = {k[len(name) + 1 :]: v for k, v in weights.items() if k.startswith(f"{name}.")}
+        try:
+            module.load_state_dict(part)
+        except RuntimeError as err:
+            first = str(err).splitlines()[0]
+            raise ValueError(
+                f"--init-map-text {path}: not this map module's {name}: {first}"
+            ) from None
+
+
 def run_spt(cfg: SPTConfig) -> MapDreamModel | None:
     """The whole job; returns the trained model (None when stopped early by stop_after_steps)."""
     d = tu.setup_distributed(cfg.device)
@@ -639,6 +662,10 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
             wanted = [k for k in model.state_dict() if k.startswith(_stage_prefixes(done))]
             if any(k in missing for k in wanted):
                 raise ValueError(f"--init-from {cfg.init_from}: weights missing: {missing}")
+        if cfg.init_map_text:
+            if "map" in done:
+                raise ValueError("--init-map-text starts a fresh map stage: not with map kept")
+            load_map_text(model, Path(cfg.init_map_text))
         if d.is_main:
             metrics.write({"stage": "config", "spt": dataclasses.asdict(cfg), "world": d.world})
     budget = cfg.stop_after_steps or 1 << 62

@@ -109,6 +109,7 @@ def test_the_reader_trains_and_the_cli_reports(tmp_path, data_dir, checkpoint, f
     report = json.loads((tmp_path / "instruction_probe.json").read_text())
     assert report["train_instructions"] == report["val_instructions"] == 2
     assert report["config"]["frozen"] is frozen
+    assert (tmp_path / ip.READER_FILE).is_file() is not frozen  # a start for spt's map stage
     for hits in (report["val_hits"], *report["val_baselines"].values()):
         assert set(hits) == set(ip.TARGETS) and all(0 <= v <= 1 for v in hits.values())
 

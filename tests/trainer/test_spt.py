@@ -390,3 +390,32 @@ def test_several_sample_directories_read_as_one_set(samples, tmp_path):
     assert model is not None
     with pytest.raises(FileNotFoundError, match="mapdream-trainer collect"):
         SampleShards(f"{samples},{tmp_path / 'missing'}")
+
+
+def test_init_map_text_starts_a_fresh_map_stage_from_a_text_pretrained_reader(
+    full_run, samples, tmp_path
+):
+    source = MapDreamModel.load(full_run / "checkpoint")
+    mm = source.map_module
+    torch.manual_seed(1)
+    reader = {f"text.{k}": torch.randn_like(v) for k, v in mm.text.state_dict().items()}
+    reader |= {f"net.{k}": torch.randn_like(v) for k, v in mm.net.state_dict().items()}
+    save_file(reader, tmp_path / "reader.safetensors")
+    common = {"init_from": str(full_run), "until": "map", "map_steps": 2}
+    cfg = smoke(samples, tmp_path / "a", init_keep="tokenizer,frame", **common,
+                init_map_text=str(tmp_path / "reader.safetensors"))  # fmt: skip
+    model = run_spt(cfg)
+    got = model.state_dict()["map_module.text.weight"]
+    fresh = build_model(model.config, model.tokenizer, seed=0).state_dict()
+    # two small steps from the reader's embedding stay nearer to it than to a fresh one
+    assert (got - reader["text.weight"]).norm() < (got - fresh["map_module.text.weight"]).norm()
+    with pytest.raises(ValueError, match="fresh map stage"):
+        run_spt(smoke(samples, tmp_path / "b", **common, init_map_text=cfg.init_map_text))
+    with pytest.raises(FileNotFoundError, match="no file"):
+        run_spt(smoke(samples, tmp_path / "c", init_keep="tokenizer,frame", **common,
+                      init_map_text=str(tmp_path / "missing.safetensors")))  # fmt: skip
+    reader["text.weight"] = reader["text.weight"][:, :3].contiguous()
+    save_file(reader, tmp_path / "wrong.safetensors")
+    with pytest.raises(ValueError, match="not this map module's text"):
+        run_spt(smoke(samples, tmp_path / "d", init_keep="tokenizer,frame", **common,
+                      init_map_text=str(tmp_path / "wrong.safetensors")))  # fmt: skip
