@@ -114,14 +114,14 @@ def test_the_reader_trains_and_the_cli_reports(tmp_path, data_dir, checkpoint, f
         assert set(hits) == set(ip.TARGETS) and all(0 <= v <= 1 for v in hits.values())
 
 
+def _frozen_reader(checkpoint):
+    any_file = checkpoint / "config.json"  # build_reader reads no episodes
+    cfg = ip.InstructionProbeConfig(any_file, any_file, checkpoint, frozen=True)
+    return ip.build_reader(cfg)
+
+
 def test_frozen_reader_trains_only_its_head(checkpoint):
-    cfg = ip.InstructionProbeConfig(
-        train=checkpoint / "config.json",
-        val=checkpoint / "config.json",
-        checkpoint=checkpoint,
-        frozen=True,
-    )
-    reader, _, _ = ip.build_reader(cfg)
+    reader, _, _ = _frozen_reader(checkpoint)
     trainable = {n for n, p in reader.named_parameters() if p.requires_grad}
     assert trainable and all(n.startswith("head.") for n in trainable)
 
@@ -137,13 +137,7 @@ def test_bad_input_is_a_clear_error(tmp_path, checkpoint):
 
 
 def test_features_are_those_the_map_module_computes_for_its_instruction(checkpoint):
-    cfg = ip.InstructionProbeConfig(
-        train=checkpoint / "config.json",
-        val=checkpoint / "config.json",
-        checkpoint=checkpoint,
-        frozen=True,
-    )
-    reader, tokenizer, max_tokens = ip.build_reader(cfg)
+    reader, tokenizer, max_tokens = _frozen_reader(checkpoint)
     ids, mask = tokenizer.encode_batch(["turn left", "walk past the sofa and stop"], max_tokens)
     full = reader.net(reader.text(ids), mask)  # the map module's first max_tokens positions
     last = mask.sum(1) - 1
