@@ -80,6 +80,10 @@ def test_steps_of_one_session_stay_in_order(serve):
     assert client.get("/v1/sessions/s").json()["last_sequence"] == 5
 
 
+def _idle(session) -> bool:
+    return session is not None and not session.busy
+
+
 def test_a_step_the_model_does_not_finish_in_time_is_503_and_frees_its_session(serve):
     counter = CountingStep()
     client, service = serve(step_fn=counter, request_timeout_s=0.2)
@@ -94,7 +98,8 @@ def test_a_step_the_model_does_not_finish_in_time_is_503_and_frees_its_session(s
     finally:
         release.set()
     wait_until(lambda: counter.batch_sizes == [1], "the held step finished")
-    wait_until(lambda: service.sessions.get("slow") is not None, "the held step committed")
+    # committed, then released: on a loaded machine a step sent between the two gets 429
+    wait_until(lambda: _idle(service.sessions.get("slow")), "the held step committed and ended")
     again = json_step(client, "slow", frames(1, 2), 1)  # the session is free and advanced
     assert again.status_code == 200 and again.json()["last_sequence"] == 1
     assert 'mapdream_step_errors_total{code="timeout"} 1.0' in client.get("/metrics").text
