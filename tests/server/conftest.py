@@ -146,6 +146,12 @@ def wait_until(condition: Callable[[], bool], what: str, polls: int = 3000) -> N
     raise AssertionError(f"never happened: {what}")
 
 
+def session_idle(service, session_id: str) -> bool:
+    """The session's step committed and released: the next step will not get 429."""
+    s = service.sessions.get(session_id)
+    return s is not None and not s.busy
+
+
 def free_port() -> int:
     """A TCP port free on loopback right now."""
     with socket.socket() as sock:

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import threading
 
-from tests.server.conftest import INSTRUCTION, CountingStep, frames, json_step, wait_until
+from tests.server.conftest import (
+    INSTRUCTION,
+    CountingStep,
+    frames,
+    json_step,
+    session_idle,
+    wait_until,
+)
 
 
 def _in_thread(results: dict, key: str, call) -> threading.Thread:
@@ -80,10 +87,6 @@ def test_steps_of_one_session_stay_in_order(serve):
     assert client.get("/v1/sessions/s").json()["last_sequence"] == 5
 
 
-def _idle(session) -> bool:
-    return session is not None and not session.busy
-
-
 def test_a_step_the_model_does_not_finish_in_time_is_503_and_frees_its_session(serve):
     counter = CountingStep()
     client, service = serve(step_fn=counter, request_timeout_s=0.2)
@@ -98,8 +101,7 @@ def test_a_step_the_model_does_not_finish_in_time_is_503_and_frees_its_session(s
     finally:
         release.set()
     wait_until(lambda: counter.batch_sizes == [1], "the held step finished")
-    # committed, then released: on a loaded machine a step sent between the two gets 429
-    wait_until(lambda: _idle(service.sessions.get("slow")), "the held step committed and ended")
+    wait_until(lambda: session_idle(service, "slow"), "the held step committed and ended")
     again = json_step(client, "slow", frames(1, 2), 1)  # the session is free and advanced
     assert again.status_code == 200 and again.json()["last_sequence"] == 1
     assert 'mapdream_step_errors_total{code="timeout"} 1.0' in client.get("/metrics").text

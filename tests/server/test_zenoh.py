@@ -33,6 +33,7 @@ from tests.server.conftest import (
     frames,
     free_port,
     make_settings,
+    session_idle,
 )
 from tests.server.conftest import wait_until as _wait_until
 from tests.server.corrupt import VARIANTS, corrupt_copy
@@ -315,7 +316,7 @@ def test_a_step_query_the_model_does_not_finish_in_time_gets_503(start_server, c
     finally:
         held.set()
     assert reply.error.status == 503 and reply.error.code == "timeout"
-    wait_until(lambda: served.service.sessions.get("slow") is not None, "the held step committed")
+    wait_until(lambda: session_idle(served.service, "slow"), "the held step committed and ended")
     again = query_step(robot, step_request("slow", frames(1, 4), 1, ""))
     assert again.WhichOneof("result") == "response" and again.response.last_sequence == 1
 
