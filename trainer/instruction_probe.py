@@ -34,6 +34,7 @@ from torch import nn
 from tqdm import tqdm
 
 from mapdream.model.mapdream_model import MapDreamModel
+from mapdream.model.poses import egocentric_offset
 from mapdream.model.text_tokenizer import TextTokenizer
 from mapdream.model.transformer import Transformer, init_weights
 from mapdream.sim.episode import Episode
@@ -51,8 +52,7 @@ def in_start_frame(episode: Episode, x: float, z: float) -> tuple[float, float]:
     """(right, ahead) of the floor point (x, z) seen from the episode's start pose."""
     theta = quaternion_to_heading(episode.start_rotation)
     dx, dz = x - episode.start_position[0], z - episode.start_position[2]
-    ahead = -math.sin(theta) * dx - math.cos(theta) * dz  # along heading_vector(theta)
-    right = math.cos(theta) * dx - math.sin(theta) * dz
+    ahead, right = egocentric_offset(dx, dz, theta)
     return right, ahead
 
 

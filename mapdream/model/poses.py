@@ -25,6 +25,15 @@ AGE_SCALE = 64.0  # ages in frames are divided by this
 FORWARD_M, TURN_RAD = 0.25, math.radians(15.0)  # R2R-CE's action sizes, for dead reckoning
 
 
+def egocentric_offset(
+    dx: float | torch.Tensor, dz: float | torch.Tensor, heading_rad: float
+) -> tuple[float | torch.Tensor, float | torch.Tensor]:
+    """(forward, right) metres of a floor offset (dx, dz) seen by an agent of that heading
+    (floats or tensors); its forward is (-sin h, -cos h), its right (cos h, -sin h)."""
+    s, c = math.sin(heading_rad), math.cos(heading_rad)
+    return -dx * s - dz * c, dx * c - dz * s
+
+
 def relative_features(past: Sequence[Pose], current: Pose, ages: Sequence[int]) -> torch.Tensor:
     """Features (len(past), 5) of poses `past` seen from `current`; `ages` in frames."""
     if len(past) != len(ages):
@@ -33,10 +42,7 @@ def relative_features(past: Sequence[Pose], current: Pose, ages: Sequence[int]) 
         return torch.zeros(0, N_POSE_FEATURES)
     p = torch.tensor(past, dtype=torch.float64)
     x, z, h = current
-    dx, dz = p[:, 0] - x, p[:, 1] - z
-    # the agent's forward is (-sin h, -cos h) and its right (cos h, -sin h) (mapdream.sim.bev)
-    forward = -dx * math.sin(h) - dz * math.cos(h)
-    right = dx * math.cos(h) - dz * math.sin(h)
+    forward, right = egocentric_offset(p[:, 0] - x, p[:, 1] - z, h)
     dh = p[:, 2] - h
     age = torch.tensor(ages, dtype=torch.float64)
     feats = [forward / OFFSET_SCALE_M, right / OFFSET_SCALE_M, dh.sin(), dh.cos(), age / AGE_SCALE]
