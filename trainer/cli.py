@@ -7,7 +7,16 @@ import sys
 from pathlib import Path
 
 from mapdream.sim.splits import SPLITS
-from mapdream_trainer import collect, evaluate, instruction_probe, probe, push, rft, spt
+from mapdream_trainer import (
+    collect,
+    counterfactual,
+    evaluate,
+    instruction_probe,
+    probe,
+    push,
+    rft,
+    spt,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,6 +71,15 @@ def build_parser() -> argparse.ArgumentParser:
             description="Roll out a split's episodes (oracle replays and DAgger rollouts), label "
             "every state with the expert's next 3 actions, and write frames, GT BEV maps and "
             "labels as shards that StepSampleDataset streams. Rerunning resumes.",
+        )
+    )
+    counterfactual.add_arguments(
+        sub.add_parser(
+            "counterfactual",
+            help="relabel every collected state for another episode of its house (its "
+            "instruction, the expert's chunk and the GT BEV map): spt --counterfactual",
+            description=counterfactual.__doc__.split("\n\n", 2)[1],
+            formatter_class=argparse.RawDescriptionHelpFormatter,
         )
     )
     spt.add_arguments(
@@ -140,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
         return collect.run_cli(args)
     if args.command == "spt":
         return spt.run_cli(args)
+    if args.command == "counterfactual":
+        return counterfactual.run_cli(args)
     if args.command == "eval":
         return evaluate.run_cli(args)
     if args.command == "probe":

@@ -24,15 +24,21 @@ from mapdream.model.context import StepContext
 from mapdream.model.frame_encoder import FrameEncoder, resize_frames
 from mapdream.model.mapdream_model import MapDreamModel
 from mapdream.pipeline import history_slots, pack_history, pack_poses
+from mapdream_trainer.counterfactual import Counterfactuals
 
 
 class SampleTable:
     """Per sample: rollout, state index, pose, expert labels; per rollout: instruction, kind.
 
     Sample i is the i-th of `SampleShards` order, so `rollout_first[r] + t` is its row.
+    With `counterfactual`, rows `n_real + i` are sample i relabelled for another episode of
+    its house (`trainer/counterfactual.py`): the same frames, history and pose, that
+    episode's instruction, labels and GT BEV map; `draw(..., counterfactual=P)` mixes them in.
     """
 
-    def __init__(self, data: str, history_frames: int, progress: bool = True) -> None:
+    def __init__(
+        self, data: str, history_frames: int, progress: bool = True, counterfactual: bool = False
+    ) -> None:
         self.index = SampleShards(data, history_frames)
         self.history_frames = history_frames
         self.rollout_first = torch.from_numpy(self.index.rollout_rows())
@@ -50,16 +56,68 @@ class SampleTable:
         self.t = torch.arange(len(self.rollout)) - self.rollout_first[self.rollout]
         self.poses = [tuple(map(float, p)) for p in np.concatenate(poses)]
         self.labels = torch.from_numpy(np.concatenate(labels).astype(np.int64))
+        self.n_real = len(self.rollout)
         self.progress = progress
         self._bev: torch.Tensor | None = None
+        self._cf: list[Counterfactuals] = []
+        if counterfactual:
+            self._add_counterfactuals()
+
+    def _add_counterfactuals(self) -> None:
+        dirs = self.index.directories
+        self._cf = [Counterfactuals(d, SampleShards(d).fingerprint()) for d in dirs]
+        if sum(map(len, self._cf)) != self.n_real:
+            raise ValueError("the counterfactual files do not have a row per sample")
+        self.cf_valid = torch.from_numpy(np.concatenate([c.episode >= 0 for c in self._cf]))
+        self.cf_instructions = [text for c in self._cf for text in c.instructions]
+        cf_labels = np.concatenate([c.labels for c in self._cf]).astype(np.int64)
+        self.labels = torch.cat([self.labels, torch.from_numpy(cf_labels)])
+        self.rollout = torch.cat([self.rollout, self.rollout])
+        self.t = torch.cat([self.t, self.t])
+        self.poses = self.poses + self.poses
+
+    @property
+    def has_counterfactuals(self) -> bool:
+        return bool(self._cf)
+
+    def fingerprint(self) -> str:
+        """What caches of these rows are keyed by: the samples' (and counterfactuals')."""
+        if not self._cf:
+            return self.index.fingerprint()
+        return hashlib.sha256(f"{self.index.fingerprint()} counterfactual/1".encode()).hexdigest()
+
+    def frame_row(self, idx: torch.Tensor) -> torch.Tensor:
+        """The collected row whose frame samples `idx` show (a counterfactual's own state)."""
+        return torch.where(idx >= self.n_real, idx - self.n_real, idx)
+
+    def instruction(self, i: int) -> str:
+        """Sample i's instruction."""
+        if i >= self.n_real:
+            return self.cf_instructions[i - self.n_real]
+        return self.instructions[int(self.rollout[i])]
 
     def __len__(self) -> int:
         return len(self.rollout)
 
-    def draw(self, batch_size: int, seed: int, stage: int, step: int, rank: int) -> torch.Tensor:
-        """Sample indices of one batch, uniform over all samples (a seed per step)."""
+    def draw(
+        self,
+        batch_size: int,
+        seed: int,
+        stage: int,
+        step: int,
+        rank: int,
+        counterfactual: float = 0.0,
+    ) -> torch.Tensor:
+        """Sample indices of one batch, uniform over all collected samples (a seed per step),
+        each replaced by its counterfactual row with probability `counterfactual`."""
         g = torch.Generator().manual_seed(hash_seed(seed, stage, step, rank))
-        return torch.randint(len(self), (batch_size,), generator=g)
+        idx = torch.randint(self.n_real, (batch_size,), generator=g)
+        if counterfactual > 0:
+            if not self._cf:
+                raise ValueError("counterfactual draws need SampleTable(counterfactual=True)")
+            flip = (torch.rand(batch_size, generator=g) < counterfactual) & self.cf_valid[idx]
+            idx = torch.where(flip, idx + self.n_real, idx)
+        return idx
 
     def bev(self) -> torch.Tensor:
         """Every sample's GT BEV map, (N, S, S, 3) uint8, decoded once."""
@@ -68,9 +126,19 @@ class SampleTable:
             out = torch.empty((len(self), *first.shape), dtype=torch.uint8)
             bar = tqdm(range(len(self)), desc="GT maps", disable=not self.progress, file=sys.stderr)
             for i in bar:
-                out[i] = torch.from_numpy(self.index.bev(int(self.rollout[i]), int(self.t[i])))
+                if i < self.n_real:
+                    out[i] = torch.from_numpy(self.index.bev(int(self.rollout[i]), int(self.t[i])))
+                else:
+                    out[i] = torch.from_numpy(self._cf_bev(i - self.n_real))
             self._bev = out
         return self._bev
+
+    def _cf_bev(self, row: int) -> np.ndarray:
+        for cf in self._cf:
+            if row < len(cf):
+                return cf.bev(row)
+            row -= len(cf)
+        raise IndexError(row)
 
     @property
     def has_views(self) -> bool:
@@ -93,7 +161,7 @@ class SampleTable:
     def past_poses(self, i: int) -> list[tuple[float, float, float]]:
         """Poses of every frame before sample i in its rollout."""
         first = int(self.rollout_first[self.rollout[i]])
-        return self.poses[first:i]
+        return self.poses[first : first + int(self.t[i])]
 
 
 def hash_seed(*parts: int) -> int:
@@ -134,7 +202,7 @@ class TrunkFeatures:
         """Every frame through the trunk once, shard by shard, in batches of 256."""
         index, size = table.index, encoder.config.frame_size_px
         parts = []
-        bar = tqdm(total=len(table), desc="trunk features", disable=not table.progress)
+        bar = tqdm(total=table.n_real, desc="trunk features", disable=not table.progress)
         was_training = encoder.training
         encoder.eval()
         for k in range(len(index.shards)):
@@ -155,7 +223,7 @@ class TrunkFeatures:
         encoder's token heads run here (differentiable), its trunk does not."""
         cfg, enc = model.config, model.frame_encoder
         idx_list = idx.tolist()
-        current = enc.current(self.features[idx].to(device).float())
+        current = enc.current(self.features[table.frame_row(idx)].to(device).float())
         rows = [table.history_rows(i) for i in idx_list]
         flat = [r for rs in rows for r in rs]
         past = enc.history(self.features[flat].to(device).float()) if flat else None
@@ -172,20 +240,21 @@ class TrunkFeatures:
             past_poses = [table.past_poses(i) for i in idx_list]
             now = [table.poses[i] for i in idx_list]
             pose = pack_poses(past_poses, now, cfg.history_frames, per_frame, device)
-        instructions = [table.instructions[int(table.rollout[i])] for i in idx_list]
+        instructions = [table.instruction(i) for i in idx_list]
         ids, imask = model.tokenizer.encode_batch(instructions, cfg.instruction_max_tokens)
         return StepContext(ids.to(device), imask.to(device), history, mask, current, pose)
 
 
 def features_key(encoder: FrameEncoder, table: SampleTable) -> str:
-    """Digest of the trunk's weights and the samples' manifests."""
-    return cache_key(encoder.stages, table)
+    """Digest of the trunk's weights and the samples' manifests (frames only: a
+    counterfactual row shows its own state's frame)."""
+    return cache_key(encoder.stages, table.index.fingerprint())
 
 
-def cache_key(module: torch.nn.Module, table: SampleTable) -> str:
-    """Digest of a module's weights and the samples' manifests: what a cache made by that
-    module from those samples is valid for."""
-    h = hashlib.sha256(table.index.fingerprint().encode())
+def cache_key(module: torch.nn.Module, fingerprint: str) -> str:
+    """Digest of a module's weights and a fingerprint of the rows (`SampleTable.fingerprint`):
+    what a cache made by that module from those rows is valid for."""
+    h = hashlib.sha256(fingerprint.encode())
     for name, t in sorted(module.state_dict().items()):
         h.update(name.encode())
         h.update(t.detach().cpu().contiguous().numpy().tobytes())

@@ -105,6 +105,12 @@ class SPTConfig:
         0.0, "weight of the map stage's auxiliary goal-direction loss from the map module's"
         " BOS state (trainer/goal_head.py): a gradient only the instruction can explain",
     )  # fmt: skip
+    counterfactual: float = _f(
+        0.0, "share of the map and policy stages' samples that take another episode of their"
+        " house (its instruction, its expert chunk, its GT BEV map) on their own frames:"
+        " only the instruction tells the two apart (`mapdream-trainer counterfactual --data"
+        " DIR` writes them first)",
+    )  # fmt: skip
     no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
     codebook_size: int = _f(
         0, "BEV tokenizer codes (0: the model's default, 256; the codebook ablation's 1024)"
@@ -289,7 +295,7 @@ def gt_tokens(model: MapDreamModel, table: SampleTable, cfg: SPTConfig, d: tu.Di
     """Every sample's GT-map codes under the frozen tokenizer, (N, n), cached in --out (or
     read from --init-from) under a digest of the tokenizer and the samples, so a run on
     other samples or another tokenizer computes its own."""
-    key = cache_key(model.bev_tokenizer, table)
+    key = cache_key(model.bev_tokenizer, table.fingerprint())
     for where in filter(None, (cfg.out, cfg.init_from)):
         tokens = load_keyed(Path(where) / GT_TOKENS, key, "tokens")
         if tokens is not None:
@@ -330,7 +336,10 @@ def generated_maps(
     if not mine.is_file():
         model.eval()
         stage = STAGES.index("policy")
-        draws = [table.draw(cfg.batch_size, cfg.seed, stage, s, d.rank) for s in range(steps)]
+        draws = [
+            table.draw(cfg.batch_size, cfg.seed, stage, s, d.rank, cfg.counterfactual)
+            for s in range(steps)
+        ]
         rows = torch.unique(torch.cat(draws)) if draws else torch.zeros(0, dtype=torch.long)
         tokens = []
         bar = tqdm(total=len(rows), desc="map cache", disable=not d.is_main, file=sys.stderr)
@@ -412,7 +421,7 @@ def run_stage(
             )
         if data.gt_tokens is None and (stage == "map" or cfg.variant != "no-map"):
             data.gt_tokens = gt_tokens(model, data.table, cfg, d)
-    n = len(data.table)
+    n = data.table.n_real
     total = getattr(cfg, f"{stage}_steps") or math.ceil(
         getattr(cfg, f"{stage}_epochs") * n / (cfg.batch_size * d.world)
     )
@@ -446,7 +455,8 @@ def run_stage(
     done_here, acc, t0 = 0, torch.zeros(3, dtype=torch.float64), time.perf_counter()
     parts: dict[str, float] = {}
     while step < total and done_here < budget:
-        idx = data.table.draw(cfg.batch_size, cfg.seed, i, step, d.rank)
+        share = cfg.counterfactual if stage in ("map", "policy") else 0.0
+        idx = data.table.draw(cfg.batch_size, cfg.seed, i, step, d.rank, share)
         lr = tu.cosine_lr(step, total, base_lr, warmup, cfg.min_lr_frac)
         for g in opt.param_groups:
             g["lr"] = lr
@@ -639,7 +649,9 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
     state = tu.load_state(out / "state") if cfg.resume else None
     if not cfg.resume and ((out / "state").exists() or (out / "checkpoint").exists()):
         raise FileExistsError(f"{out} holds a run: pass --resume to continue it, or a new --out")
-    table = SampleTable(cfg.data, 1, progress=d.is_main)
+    if not 0.0 <= cfg.counterfactual < 1.0:
+        raise ValueError(f"--counterfactual must be in [0, 1), got {cfg.counterfactual}")
+    table = SampleTable(cfg.data, 1, d.is_main, counterfactual=cfg.counterfactual > 0)
     mc = model_config(cfg, table.index.frame(0, 0).shape[0], table.index.bev(0, 0).shape[0])
     table.history_frames = mc.history_frames
     model = build_model(mc, text_tokenizer(cfg, d, table), cfg.seed).to(d.device)

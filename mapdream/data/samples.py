@@ -50,7 +50,7 @@ class Rollout:
     view: np.ndarray | None = None  # (n, B, B, 3) uint8 view targets at state t (ViewTargets)
 
 
-def _encode(images: np.ndarray, level: int) -> list[bytes]:
+def encode_pngs(images: np.ndarray, level: int) -> list[bytes]:
     """Lossless PNGs of RGB-ordered (n, H, W, 3) uint8 images."""
     out = []
     for img in images:
@@ -61,7 +61,7 @@ def _encode(images: np.ndarray, level: int) -> list[bytes]:
     return out
 
 
-def _decode(blob: np.ndarray) -> np.ndarray:
+def decode_png(blob: np.ndarray) -> np.ndarray:
     """One RGB image from its PNG bytes."""
     return np.ascontiguousarray(cv2.imdecode(blob, cv2.IMREAD_COLOR)[..., ::-1])
 
@@ -88,10 +88,10 @@ class ShardWriter:
             raise ValueError("a shard's rollouts must all have view targets, or none")
         if has_view and rollout.view.shape != rollout.bev.shape:
             raise ValueError(f"view {rollout.view.shape}: expected the BEV's {rollout.bev.shape}")
-        self._png["frames"] += _encode(rollout.frames, self.png_level)
-        self._png["bev"] += _encode(rollout.bev, self.png_level)
+        self._png["frames"] += encode_pngs(rollout.frames, self.png_level)
+        self._png["bev"] += encode_pngs(rollout.bev, self.png_level)
         if has_view:
-            self._png["view"] += _encode(rollout.view, self.png_level)
+            self._png["view"] += encode_pngs(rollout.view, self.png_level)
         self._arrays["labels"].append(rollout.labels.astype(np.int8))
         self._arrays["actions"].append(rollout.actions.astype(np.int8))
         self._arrays["poses"].append(rollout.poses.astype(np.float32))
@@ -153,7 +153,7 @@ class Shard:
     def _image(self, name: str, r: int, t: int) -> np.ndarray:
         self._file()
         i, off = self._row(r, t), self._t[f"{name}_offsets"]
-        return _decode(self._png[name][int(off[i]) : int(off[i + 1])])
+        return decode_png(self._png[name][int(off[i]) : int(off[i + 1])])
 
     def __len__(self) -> int:
         """Number of samples (states) in the shard."""
