@@ -76,10 +76,6 @@ class SampleTable:
         self.t = torch.cat([self.t, self.t])
         self.poses = self.poses + self.poses
 
-    @property
-    def has_counterfactuals(self) -> bool:
-        return bool(self._cf)
-
     def fingerprint(self) -> str:
         """What caches of these rows are keyed by: the samples' (and counterfactuals')."""
         if not self._cf:
