@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from mapdream.data.samples import SampleShards, Shard
+from mapdream.data.samples import SampleShards, Shard, decode_png
 from mapdream.sim.r2r_format import read_split
 from mapdream_trainer.cli import main
 from mapdream_trainer.counterfactual import FILE, Counterfactuals, relabel_shard
 from mapdream_trainer.sample_table import SampleTable
-from mapdream_trainer.spt import SPTConfig, run_spt
+from mapdream_trainer.spt import SMOKE, SPTConfig, run_spt
 
 # 2 houses x 2 episodes, one DAgger rollout per episode: 8 rollouts
 COLLECT = ["--smoke", "--episodes-per-scene", "2", "--dagger-fraction", "0.5", "--shard-size", "4"]
@@ -82,8 +82,6 @@ def test_relabelled_for_a_copy_of_its_own_episode_a_state_gets_its_own_labels_an
     assert (got["episode"][:n] == 10_000).all()
     assert np.mean((got["labels"][:n] == shard._t["labels"][:n]).all(1)) > 0.95
     offsets = np.concatenate([[0], np.cumsum(got["bev_lengths"])])
-    from mapdream.data.samples import decode_png
-
     for t in range(0, n, 5):
         bev = decode_png(got["bev_png"][offsets[t] : offsets[t + 1]])
         assert np.mean(bev == shard.bev(0, t)) > 0.99
@@ -139,6 +137,4 @@ def test_the_command_reports_bad_input(tmp_path, capsys):
 
 
 def _smoke() -> dict:
-    from mapdream_trainer.spt import SMOKE
-
     return {**SMOKE, "tokenizer_steps": 4, "frame_steps": 4, "map_steps": 4, "policy_steps": 4}
