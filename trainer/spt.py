@@ -146,6 +146,10 @@ class SPTConfig:
         False, "with --init-keep: the later stages start from --init-from's weights instead"
         " (fine-tuning; the model config must then match)",
     )  # fmt: skip
+    init_policy: bool = _f(
+        False, "with --init-from: the policy stage starts from its trained policy (a longer"
+        " policy stage in a second run; give another --seed so that it draws other batches)",
+    )  # fmt: skip
     until: str = _f("policy", "the last stage to train; the checkpoint is written after it")
     init_map_text: str = _f(
         "", "a fresh map stage starts its instruction embedding and transformer from this file"
@@ -548,16 +552,23 @@ def _stage_prefixes(stages: list[str]) -> tuple[str, ...]:
 
 
 def _init_weights(
-    run: str, config: ModelConfig, keep: list[str], everything: bool = False
+    run: str,
+    config: ModelConfig,
+    keep: list[str],
+    everything: bool = False,
+    policy: bool = False,
 ) -> dict[str, torch.Tensor]:
     """The weights of the `keep` stages of a run whose map stage is done (`everything`: all
-    but the policy's).
+    but the policy's; `policy`: its trained policy's too).
 
-    The policy is left as `build_model` made it, so a variant's policy trains from the same
-    start as the source run's did; so are the later stages' modules unless `everything`.
+    The policy is left as `build_model` made it unless `policy`, so a variant's policy
+    trains from the same start as the source run's did; so are the later stages' modules
+    unless `everything`.
     """
-    weights, their_config = _source_weights(run)
-    theirs = {**their_config, "use_map": config.use_map}
+    weights, their_config, their_done = _source_weights(run)
+    if policy and "policy" not in their_done:
+        raise ValueError(f"--init-from {run}: its policy stage is not done (--init-policy)")
+    theirs = {**their_config, "use_map": their_config["use_map"] if policy else config.use_map}
     if "map" not in keep and not everything:  # a fresh map stage may read poses or not
         theirs["use_poses"] = config.use_poses
     if "tokenizer" not in keep and not everything:  # a fresh tokenizer: another codebook
@@ -567,24 +578,27 @@ def _init_weights(
     shared = ("bev_tokenizer.", "frame_encoder.", "map_module.")
     if not everything:
         shared = _stage_prefixes(keep)
+    if policy:
+        shared += _stage_prefixes(["policy"])
     return {k: v for k, v in weights.items() if k.startswith(shared)}
 
 
-def _source_weights(run: str) -> tuple[dict[str, torch.Tensor], dict]:
-    """(state dict, model config) of an --init-from run: its training state, or, where the
-    state is gone (a model restored from git by scripts/restore_spt.sh), its checkpoint."""
+def _source_weights(run: str) -> tuple[dict[str, torch.Tensor], dict, list[str]]:
+    """(state dict, model config, stages done) of an --init-from run: its training state,
+    or, where the state is gone (a model restored from git by scripts/restore_spt.sh), its
+    checkpoint, taken as fully trained."""
     state = tu.load_state(Path(run) / "state")
     if state is not None:
         files, scalars = state
         if not {"tokenizer", "frame", "map"} <= set(scalars["done"]):
             done = scalars["done"]
             raise ValueError(f"--init-from {run}: its map stage is not done (done: {done})")
-        return files["model.safetensors"], scalars["model_config"]
+        return files["model.safetensors"], scalars["model_config"], list(scalars["done"])
     checkpoint = Path(run) / "checkpoint"
     if not (checkpoint / "manifest.json").is_file():
         raise FileNotFoundError(f"--init-from {run}: neither {run}/state nor {checkpoint}")
     model = MapDreamModel.load(checkpoint)
-    return model.state_dict(), json.loads(model.config.to_json())
+    return model.state_dict(), json.loads(model.config.to_json()), list(STAGES)
 
 
 def _source_tokenizer_dir(run: str) -> Path:
@@ -643,6 +657,8 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         raise ValueError(f"--until must be one of {STAGES}, got {cfg.until!r}")
     if cfg.init_from:
         init_stages(cfg)
+    elif cfg.init_policy:
+        raise ValueError("--init-policy starts the policy from --init-from's: give --init-from")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -669,7 +685,9 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
     else:
         if cfg.init_from:
             done = init_stages(cfg)
-            weights = _init_weights(cfg.init_from, model.config, done, cfg.init_continue)
+            weights = _init_weights(
+                cfg.init_from, model.config, done, cfg.init_continue, cfg.init_policy
+            )
             missing, _ = model.load_state_dict(weights, strict=False)
             wanted = [k for k in model.state_dict() if k.startswith(_stage_prefixes(done))]
             if any(k in missing for k in wanted):

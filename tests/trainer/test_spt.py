@@ -277,6 +277,24 @@ def test_init_from_trains_only_a_fresh_policy_on_the_shared_map_module(full_run,
     assert not (tmp_path / "map_cache").exists()
 
 
+def test_init_policy_continues_the_source_runs_policy(full_run, samples, tmp_path):
+    model = run_spt(smoke(samples, tmp_path, init_from=str(full_run), init_policy=True,
+                          seed=1, policy_steps=2))  # fmt: skip
+    source = MapDreamModel.load(full_run / "checkpoint").state_dict()
+    fresh = build_model(model.config, model.tokenizer, seed=1).state_dict()
+    mine = model.state_dict()
+    for name in [k for k in mine if k.startswith("policy.")]:
+        # 2 small steps from the source's policy stay nearer to it than to a fresh one
+        assert (mine[name] - source[name]).norm() <= (mine[name] - fresh[name]).norm(), name
+    with pytest.raises(ValueError, match="give --init-from"):
+        run_spt(smoke(samples, tmp_path / "b", init_policy=True))
+    half = tmp_path / "half"
+    run_spt(smoke(samples, half, until="map"))
+    (half / "checkpoint").rename(half / "moved")  # the state alone says the policy is not done
+    with pytest.raises(ValueError, match="policy stage is not done"):
+        run_spt(smoke(samples, tmp_path / "c", init_from=str(half), init_policy=True))
+
+
 @pytest.mark.parametrize("fine_tune", [False, True])
 def test_init_keep_retrains_the_map_stage_and_until_stops_after_it(
     full_run, samples, tmp_path, fine_tune
