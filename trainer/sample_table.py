@@ -187,7 +187,7 @@ class TrunkFeatures:
                 return cls(features)
         features = cls.compute(encoder, table, device)
         out = Path(dirs[0])
-        tmp = out / f".{cls.FILE}.tmp"
+        tmp = out / f".{cls.FILE}.tmp{os.getpid()}"  # DDP ranks compute and write it alike
         save_file({"features": features.features}, tmp, metadata={"key": key})
         os.replace(tmp, out / cls.FILE)
         return features
