@@ -44,6 +44,7 @@ class CollectConfig:
     dagger_fraction: float = 0.15  # of rollouts (25% of samples: DAgger runs ~1.9x longer)
     dagger_policy: str = RolloutConfig.dagger_policy
     dagger_checkpoint: str | None = None  # the "model" policy's checkpoint directory
+    stop_overrides: int = RolloutConfig.stop_overrides  # "model": wrong STOPs replaced
     oracle: bool = True  # False: only DAgger rollouts (a round beside an earlier collection)
     dagger_beta: float = RolloutConfig.dagger_beta  # the expert's action, else a random move
     detour_prob: float = RolloutConfig.detour_prob  # per step: 2-6 wrong turns, 2-6 steps
@@ -64,6 +65,10 @@ class CollectConfig:
             raise ValueError(f"--dagger-policy must be one of {list(DAGGER_POLICIES)}")
         if (self.dagger_policy == "model") != (self.dagger_checkpoint is not None):
             raise ValueError("--dagger-checkpoint goes with --dagger-policy model, and only there")
+        if self.stop_overrides < 0:
+            raise ValueError(f"--stop-overrides must be >= 0, got {self.stop_overrides}")
+        if self.stop_overrides and self.dagger_policy != "model":
+            raise ValueError("--stop-overrides goes with --dagger-policy model, and only there")
         if not self.oracle and self.dagger_fraction == 0:
             raise ValueError("--no-oracle needs --dagger-fraction > 0 (nothing to collect)")
         sizes = (self.n_scenes or 1, self.episodes_per_scene or 1, self.shard_size, self.max_steps)
@@ -122,7 +127,8 @@ def open_manifest(out: Path, config: dict) -> dict:
     path = out / MANIFEST
     if path.is_file():
         manifest = json.loads(path.read_text())
-        old = manifest.get("config", {})
+        # a setting newer than the folder's manifest had its default when it was collected
+        old = asdict(CollectConfig()) | manifest.get("config", {})
         diff = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in config.items() if old.get(k) != v]
         if manifest.get("format") != FORMAT or diff:
             raise SystemExit(
@@ -270,6 +276,15 @@ _FLAGS = (
         "dagger_checkpoint",
         str,
         "checkpoint directory of the 'model' DAgger policy",
+    ),
+    (
+        "--stop-overrides",
+        "stop_overrides",
+        int,
+        "'model' DAgger: in each rollout, the expert replaces the policy's first K wrong "
+        "STOPs (where it would move on) with its own action, and the policy drives on, so "
+        "the states after a mistaken stop are labelled too (default %(default)s: a STOP "
+        "ends the rollout)",
     ),
     (
         "--frame-size",

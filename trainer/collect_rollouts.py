@@ -134,10 +134,19 @@ class ChunkAgentPolicy:
     The chunk runs action by action, then the agent decides again on every observation since
     its last decision: the evaluator's execution policy (`evaluate.run_episode`), so DAgger
     visits the states the evaluated policy visits.
+
+    With `stop_overrides` K > 0, the first K wrong STOPs (where `expert_action` moves on) are
+    replaced by the expert's action and the agent decides again from there: a rollout that
+    ends at the policy's first wrong STOP labels one state of the mistake and none of the
+    states the policy would meet after it (most of the shipped model's failures are such
+    STOPs).
     """
 
     agent: object  # evaluate.Agent: reset(episode, obs), act(observations) -> chunk
     episode: Episode
+    expert_action: Callable[[Pose], int] | None = None
+    stop_overrides: int = 0
+    overridden: int = 0  # wrong STOPs replaced so far
     pending: list[int] = field(default_factory=list)
     seen: list[Observations] = field(default_factory=list)
     started: bool = False
@@ -151,7 +160,14 @@ class ChunkAgentPolicy:
         if not self.pending:
             self.pending = list(self.agent.act(self.seen)) or [STOP]
             self.seen = []
-        return int(self.pending.pop(0))
+        a = int(self.pending.pop(0))
+        if a == STOP and self.overridden < self.stop_overrides and self.expert_action:
+            expert = self.expert_action(pose)
+            if expert != STOP:
+                self.overridden += 1
+                self.pending = []  # the chunk's rest assumed a STOP; decide again next step
+                return expert
+        return a
 
 
 @dataclass(frozen=True)
@@ -164,6 +180,7 @@ class RolloutConfig:
     dagger_beta: float = 0.85  # noisy expert: chance of the expert's action
     detour_prob: float = 0.03  # noisy expert: per-step chance of a detour
     dagger_checkpoint: str | None = None  # the learned policy ("model"): a checkpoint dir
+    stop_overrides: int = 0  # learned policy: wrong STOPs the expert replaces per rollout
     frame_size_px: int = 96
     bev_size_px: int = 96
     png_level: int = 1
@@ -193,7 +210,7 @@ def _learned_policy(job: Job, labeler: ExpertLabeler, cfg: RolloutConfig) -> Pol
     if cfg.dagger_checkpoint is None:
         raise ValueError("the 'model' DAgger policy needs a checkpoint (--dagger-checkpoint)")
     agent = ModelAgent(load_policy_model(cfg.dagger_checkpoint), None, False, job.seed[0])
-    return ChunkAgentPolicy(agent, job.episode)
+    return ChunkAgentPolicy(agent, job.episode, labeler.action, cfg.stop_overrides)
 
 
 # DAgger's rollout policies by name: (job, expert labeler, config) -> a fresh policy for one
@@ -251,6 +268,8 @@ def run_rollout(sim, job: Job, cfg: RolloutConfig) -> Rollout:
         "ended": "stop" if actions[-1] == STOP else "max_steps",
         "final_distance_m": round(float(sim.distance_to_goal()), 4),
     }
+    if isinstance(policy, ChunkAgentPolicy) and policy.stop_overrides:
+        meta["overridden_stops"] = policy.overridden
     return Rollout(
         np.stack(frames),
         np.stack(bevs),

@@ -331,3 +331,52 @@ def test_a_dagger_round_refuses_a_checkpoint_of_another_frame_size(tiny_model, t
         main(args)
     with pytest.raises(SystemExit, match="--dagger-checkpoint"):
         main(["collect", "--smoke", "--dagger-policy", "model", "--out", str(tmp_path / "x")])
+
+
+class _StopAgent:
+    """An evaluator agent that stops at once, every time (counts its decisions)."""
+
+    def __init__(self) -> None:
+        self.decisions = 0
+
+    def reset(self, episode, obs) -> None:
+        pass
+
+    def act(self, observations) -> list[int]:
+        self.decisions += 1
+        return [int(Action.STOP)] * 3
+
+
+def test_stop_overrides_replace_the_first_wrong_stops_with_the_experts_action():
+    from mapdream_trainer.collect_rollouts import ChunkAgentPolicy
+
+    agent, pose = _StopAgent(), Pose(0.0, 0.0, 0.0)
+    policy = ChunkAgentPolicy(agent, None, lambda p: int(Action.MOVE_FORWARD), stop_overrides=2)
+    taken = [policy(pose, None) for _ in range(3)]
+    assert taken == [int(Action.MOVE_FORWARD), int(Action.MOVE_FORWARD), int(Action.STOP)]
+    assert policy.overridden == 2
+    assert agent.decisions == 3  # each override drops the chunk's STOPs: a new decision
+
+
+def test_stop_overrides_keep_a_stop_the_expert_would_make():
+    from mapdream_trainer.collect_rollouts import ChunkAgentPolicy
+
+    policy = ChunkAgentPolicy(_StopAgent(), None, lambda p: int(Action.STOP), stop_overrides=2)
+    assert policy(Pose(0.0, 0.0, 0.0), None) == int(Action.STOP)
+    assert policy.overridden == 0
+
+
+def test_stop_overrides_need_the_model_policy():
+    with pytest.raises(SystemExit, match="--stop-overrides goes with --dagger-policy model"):
+        main(["collect", "--smoke", "--stop-overrides", "2", "--out", "unused"])
+    with pytest.raises(SystemExit, match="--stop-overrides must be >= 0"):
+        main(["collect", "--smoke", "--stop-overrides", "-1", "--out", "unused"])
+
+
+def test_a_manifest_from_before_a_new_setting_still_resumes(collected, tmp_path):
+    out = tmp_path / "old"
+    shutil.copytree(collected, out)
+    manifest = json.loads((out / MANIFEST).read_text())
+    del manifest["config"]["stop_overrides"]  # written before the setting existed
+    (out / MANIFEST).write_text(json.dumps(manifest))
+    assert collect(CONFIG, out, workers=1, progress=False)["complete"]
