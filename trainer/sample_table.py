@@ -11,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import os
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -118,16 +120,45 @@ class SampleTable:
     def bev(self) -> torch.Tensor:
         """Every sample's GT BEV map, (N, S, S, 3) uint8, decoded once."""
         if self._bev is None:
-            first = self.index.bev(0, 0)
-            out = torch.empty((len(self), *first.shape), dtype=torch.uint8)
-            bar = tqdm(range(len(self)), desc="GT maps", disable=not self.progress, file=sys.stderr)
-            for i in bar:
-                if i < self.n_real:
-                    out[i] = torch.from_numpy(self.index.bev(int(self.rollout[i]), int(self.t[i])))
-                else:
-                    out[i] = torch.from_numpy(self._cf_bev(i - self.n_real))
-            self._bev = out
+            self._bev = self.bev_rows(range(len(self)))
         return self._bev
+
+    def bev_rows(self, rows: range) -> torch.Tensor:
+        """The GT BEV maps of samples `rows`, (len(rows), S, S, 3) uint8 (decoded now, unless
+        every map is decoded already)."""
+        if self._bev is not None:
+            return self._bev[rows.start : rows.stop]
+        first = self.index.bev(0, 0)
+        out = torch.empty((len(rows), *first.shape), dtype=torch.uint8)
+        bar = tqdm(rows, desc="GT maps", disable=not self.progress, file=sys.stderr)
+        for k, i in enumerate(bar):
+            if i < self.n_real:
+                out[k] = torch.from_numpy(self.index.bev(int(self.rollout[i]), int(self.t[i])))
+            else:
+                out[k] = torch.from_numpy(self._cf_bev(i - self.n_real))
+        return out
+
+    def parts(self, counterfactual: bool = False) -> list[Part]:
+        """The rows of each collected directory, what caches of them are keyed by: its real
+        rows, then (`counterfactual`) each directory's counterfactual rows, in row order."""
+        out, row, shard = [], 0, 0
+        for d, m in zip(self.index.directories, self.index.manifests, strict=True):
+            n = sum(s["samples"] for s in m["shards"])
+            fingerprint = SampleShards(d).fingerprint()
+            out.append(
+                Part(fingerprint, range(row, row + n), range(shard, shard + len(m["shards"])))
+            )
+            row, shard = row + n, shard + len(m["shards"])
+        if counterfactual and self._cf:
+            out += [
+                Part(
+                    f"{p.fingerprint} counterfactual/1",
+                    range(p.rows.start + row, p.rows.stop + row),
+                    p.shards,
+                )
+                for p in list(out)
+            ]
+        return out
 
     def _cf_bev(self, row: int) -> np.ndarray:
         for cf in self._cf:
@@ -160,6 +191,51 @@ class SampleTable:
         return self.poses[first : first + int(self.t[i])]
 
 
+@dataclass(frozen=True)
+class Part:
+    """One collected directory's share of the rows: caches are kept per part, so a run that
+    adds a directory (a DAgger round) computes only that directory's rows."""
+
+    fingerprint: str  # of its manifest (`SampleShards.fingerprint`)
+    rows: range
+    shards: range  # its shards in `SampleShards` order
+
+
+def load_or_compute_parts(
+    name: str,
+    module: torch.nn.Module,
+    parts: list[Part],
+    dirs: list[str | None],
+    compute: Callable[[Part], torch.Tensor],
+    write: bool = True,
+) -> torch.Tensor:
+    """What `module` makes of every part's rows, concatenated: each part read from
+    `<dir>/<name>/` of the first of `dirs` that holds it for this module, else computed and
+    written to the first of `dirs` (`write`)."""
+    out = []
+    for part in parts:
+        key = cache_key(module, part.fingerprint)
+        file = Path(name) / f"{key[:24]}.safetensors"
+        tensor = next(
+            (
+                t
+                for w in filter(None, dirs)
+                if (t := load_keyed(Path(w) / file, key, "data")) is not None
+            ),
+            None,
+        )
+        if tensor is None:
+            tensor = compute(part)
+            if write:
+                path = Path(dirs[0]) / file
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")  # DDP ranks write alike
+                save_file({"data": tensor.contiguous()}, tmp, metadata={"key": key})
+                os.replace(tmp, path)
+        out.append(tensor)
+    return torch.cat(out)
+
+
 def hash_seed(*parts: int) -> int:
     """A 63-bit seed from integers (stable across runs and machines)."""
     digest = hashlib.sha256(",".join(map(str, parts)).encode()).digest()
@@ -170,7 +246,7 @@ class TrunkFeatures:
     """The frozen frame encoder trunk's feature map of every collected frame, (N, C, g, g)
     fp16, cached on disk under a digest of the trunk's weights and the samples."""
 
-    FILE = "trunk_features.safetensors"
+    DIR = "trunk_features"  # a file per collected directory (`Part`)
 
     def __init__(self, features: torch.Tensor) -> None:
         self.features = features
@@ -179,29 +255,37 @@ class TrunkFeatures:
     def load_or_compute(
         cls, encoder: FrameEncoder, table: SampleTable, dirs: list[str], device: torch.device
     ) -> TrunkFeatures:
-        """From the first of `dirs` that holds features of this trunk on these samples."""
-        key = features_key(encoder, table)
-        for where in filter(None, dirs):
-            features = load_keyed(Path(where) / cls.FILE, key, "features")
-            if features is not None:
-                return cls(features)
-        features = cls.compute(encoder, table, device)
-        out = Path(dirs[0])
-        tmp = out / f".{cls.FILE}.tmp{os.getpid()}"  # DDP ranks compute and write it alike
-        save_file({"features": features.features}, tmp, metadata={"key": key})
-        os.replace(tmp, out / cls.FILE)
-        return features
+        """Each collected directory's features from the first of `dirs` that holds them for
+        this trunk, else computed (and written to the first)."""
+        return cls(
+            load_or_compute_parts(
+                cls.DIR,
+                encoder.stages,
+                table.parts(),
+                dirs,
+                lambda part: cls.compute(encoder, table, device, part.shards).features,
+            )
+        )
 
     @classmethod
     @torch.inference_mode()
-    def compute(cls, encoder: FrameEncoder, table: SampleTable, device: torch.device):
-        """Every frame through the trunk once, shard by shard, in batches of 256."""
+    def compute(
+        cls,
+        encoder: FrameEncoder,
+        table: SampleTable,
+        device: torch.device,
+        shards: range | None = None,
+    ) -> TrunkFeatures:
+        """Every frame of `shards` (all by default) through the trunk once, shard by shard,
+        in batches of 256."""
         index, size = table.index, encoder.config.frame_size_px
+        shards = range(len(index.shards)) if shards is None else shards
         parts = []
-        bar = tqdm(total=table.n_real, desc="trunk features", disable=not table.progress)
+        total = int(index.sample_counts[shards.start : shards.stop].sum())
+        bar = tqdm(total=total, desc="trunk features", disable=not table.progress)
         was_training = encoder.training
         encoder.eval()
-        for k in range(len(index.shards)):
+        for k in shards:
             shard = index.shard(k)
             frames = np.concatenate([shard.frames(r) for r in range(len(shard.rollouts))])
             for chunk in np.array_split(frames, max(1, len(frames) // 256)):
@@ -239,12 +323,6 @@ class TrunkFeatures:
         instructions = [table.instruction(i) for i in idx_list]
         ids, imask = model.tokenizer.encode_batch(instructions, cfg.instruction_max_tokens)
         return StepContext(ids.to(device), imask.to(device), history, mask, current, pose)
-
-
-def features_key(encoder: FrameEncoder, table: SampleTable) -> str:
-    """Digest of the trunk's weights and the samples' manifests (frames only: a
-    counterfactual row shows its own state's frame)."""
-    return cache_key(encoder.stages, table.index.fingerprint())
 
 
 def cache_key(module: torch.nn.Module, fingerprint: str) -> str:

@@ -58,12 +58,17 @@ from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.model.text_tokenizer import TextTokenizer, train_default_tokenizer
 from mapdream_trainer import train_utils as tu
 from mapdream_trainer.goal_head import GoalHead, goal_hits, goal_loss, goal_targets
-from mapdream_trainer.sample_table import SampleTable, TrunkFeatures, cache_key, load_keyed
+from mapdream_trainer.sample_table import (
+    Part,
+    SampleTable,
+    TrunkFeatures,
+    load_or_compute_parts,
+)
 
 _f = tu.flag  # a config field with its --help text
 STAGES = ("tokenizer", "frame", "map", "policy")
 VARIANTS = ("map", "no-map", "gt-maps")
-GT_TOKENS = "gt_tokens.safetensors"
+GT_TOKENS = "gt_tokens"  # a file per collected directory (`sample_table.Part`)
 
 
 @dataclass(frozen=True)
@@ -296,25 +301,23 @@ class StageLoss(nn.Module):
 
 @torch.no_grad()
 def gt_tokens(model: MapDreamModel, table: SampleTable, cfg: SPTConfig, d: tu.Dist) -> torch.Tensor:
-    """Every sample's GT-map codes under the frozen tokenizer, (N, n), cached in --out (or
-    read from --init-from) under a digest of the tokenizer and the samples, so a run on
-    other samples or another tokenizer computes its own."""
-    key = cache_key(model.bev_tokenizer, table.fingerprint())
-    for where in filter(None, (cfg.out, cfg.init_from)):
-        tokens = load_keyed(Path(where) / GT_TOKENS, key, "tokens")
-        if tokens is not None:
-            return tokens
-    bev, parts = table.bev(), []
-    bar = tqdm(total=len(bev), desc="GT tokens", disable=not d.is_main, file=sys.stderr)
-    for start in range(0, len(bev), 512):
-        parts.append(model.bev_tokenizer.encode(bev[start : start + 512].to(d.device)).cpu())
-        bar.update(len(parts[-1]))
-    bar.close()
-    tokens = torch.cat(parts)
-    if d.is_main:
-        tmp = Path(cfg.out) / f".{GT_TOKENS}.tmp"
-        save_file({"tokens": tokens}, tmp, metadata={"key": key})
-        os.replace(tmp, Path(cfg.out) / GT_TOKENS)
+    """Every sample's GT-map codes under the frozen tokenizer, (N, n): each collected
+    directory's cached in --out (or read from --init-from) under a digest of the tokenizer
+    and its samples, so a run that adds samples or changes the tokenizer computes only
+    what is new."""
+
+    def encode(part: Part) -> torch.Tensor:
+        bev, codes = table.bev_rows(part.rows), []
+        bar = tqdm(total=len(bev), desc="GT tokens", disable=not d.is_main, file=sys.stderr)
+        for start in range(0, len(bev), 512):
+            codes.append(model.bev_tokenizer.encode(bev[start : start + 512].to(d.device)).cpu())
+            bar.update(len(codes[-1]))
+        bar.close()
+        return torch.cat(codes)
+
+    parts = table.parts(counterfactual=True)
+    dirs = [cfg.out, cfg.init_from]
+    tokens = load_or_compute_parts(GT_TOKENS, model.bev_tokenizer, parts, dirs, encode, d.is_main)
     tu.barrier()
     return tokens
 

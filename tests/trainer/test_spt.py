@@ -257,7 +257,7 @@ def test_stop_at_a_stage_end_leaves_the_next_stage_untouched(samples, tmp_path):
     assert run_spt(smoke(samples, tmp_path, stop_after_steps=24)) is None  # 12 + 12
     state = json.loads((tmp_path / "state" / "state.json").read_text())
     assert state["done"] == ["tokenizer", "frame"]
-    assert not (tmp_path / TrunkFeatures.FILE).exists()  # the map stage did not start
+    assert not (tmp_path / TrunkFeatures.DIR).exists()  # the map stage did not start
 
 
 def test_init_from_trains_only_a_fresh_policy_on_the_shared_map_module(full_run, samples, tmp_path):
@@ -273,7 +273,7 @@ def test_init_from_trains_only_a_fresh_policy_on_the_shared_map_module(full_run,
             assert torch.equal(value, source[name]), name
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert {r["stage"] for r in records} == {"config", "policy"}
-    assert not (tmp_path / TrunkFeatures.FILE).exists()  # the source run's features were reused
+    assert not (tmp_path / TrunkFeatures.DIR).exists()  # the source run's features were reused
     assert not (tmp_path / "map_cache").exists()
 
 
@@ -356,17 +356,34 @@ def test_a_fresh_map_stage_may_drop_the_poses_of_its_init_run(full_run, samples,
         run_spt(smoke(samples, tmp_path / "b", **common))  # the map stage kept: poses needed
 
 
-def test_gt_codes_of_the_init_run_are_reused_only_for_the_same_samples(full_run, samples, tmp_path):
+def test_caches_of_the_init_run_are_reused_for_its_samples_only(full_run, samples, tmp_path):
     same = run_spt(smoke(samples, tmp_path / "same", init_from=str(full_run), variant="gt-maps"))
     assert same is not None and not (tmp_path / "same" / GT_TOKENS).exists()  # reused
     more = write_samples(tmp_path / "more", shards=1, rollouts=2, states=5)
-    data = f"{samples},{more}"
-    cfg = smoke(samples, tmp_path / "other", data=data, init_from=str(full_run), variant="gt-maps")
+    cfg = smoke(samples, tmp_path / "other", data=f"{samples},{more}", init_from=str(full_run),
+                variant="gt-maps")  # fmt: skip
     model = run_spt(cfg)
-    codes = load_file(tmp_path / "other" / GT_TOKENS)["tokens"]
-    table = SampleTable(data, model.config.history_frames, progress=False)
-    assert len(codes) == len(table)
-    assert torch.equal(codes, model.bev_tokenizer.encode(table.bev()))
+    added = SampleTable(str(more), model.config.history_frames, progress=False)
+    for name in (GT_TOKENS, TrunkFeatures.DIR):  # only the added directory's rows computed
+        (written,) = (tmp_path / "other" / name).glob("*.safetensors")
+        assert len(load_file(written)["data"]) == len(added)
+    codes = load_file(next((tmp_path / "other" / GT_TOKENS).glob("*.safetensors")))["data"]
+    assert torch.equal(codes, model.bev_tokenizer.encode(added.bev()))
+
+
+def test_per_directory_caches_assemble_in_row_order(samples, tmp_path, tokenizer):
+    more = write_samples(tmp_path / "more", shards=2, rollouts=2, states=4)
+    model = build_model(model_config(smoke(samples, Path("unused")), 96, 96), tokenizer, seed=0)
+    table = SampleTable(f"{samples},{more}", model.config.history_frames, progress=False)
+    parts = table.parts()
+    assert [len(p.rows) for p in parts] == [table.n_real - 16, 16]
+    cpu = torch.device("cpu")
+    whole = TrunkFeatures.compute(model.frame_encoder, table, cpu).features
+    cached = TrunkFeatures.load_or_compute(model.frame_encoder, table, [str(tmp_path)], cpu)
+    assert torch.equal(cached.features, whole)
+    again = TrunkFeatures.load_or_compute(model.frame_encoder, table, [str(tmp_path)], cpu)
+    assert torch.equal(again.features, whole)  # read back from the two files
+    assert len(list((tmp_path / TrunkFeatures.DIR).glob("*.safetensors"))) == 2
 
 
 def test_init_from_a_run_that_kept_only_its_checkpoint(full_run, samples, tmp_path):
