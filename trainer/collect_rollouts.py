@@ -25,6 +25,7 @@ import numpy as np
 
 from mapdream.sim.episode import Action, Episode, EpisodeGT
 from mapdream.sim.expert import ShortestPathExpert
+from mapdream.sim.metrics import SUCCESS_DISTANCE_M
 from mapdream.sim.motion import MotionConfig, Pose, apply_action
 from mapdream.sim.navgrid import NavGrid
 from mapdream.sim.simulator import Observations
@@ -58,6 +59,19 @@ class ExpertLabeler:
         if pose not in self._cache:
             self._cache[pose] = int(self.expert.action(pose))
         return self._cache[pose]
+
+    def correction(self, success_distance_m: float) -> Callable[[Pose], int | None]:
+        """What replaces a wrong STOP at a pose: the expert's action, or None where a STOP is
+        right (the expert stops, or the goal is within `success_distance_m`, a success: the
+        expert's own stop radius is smaller, and overriding there taught the policy never to
+        stop)."""
+
+        def instead(pose: Pose) -> int | None:
+            a = self.action(pose)
+            near = self.expert.field.at(pose.x, pose.z) <= success_distance_m
+            return None if a == STOP or near else a
+
+        return instead
 
     def chunk(
         self, pose: Pose, n: int, proposed: Sequence[int] = (), accept_stop_within_m: float = 0.0
@@ -135,16 +149,16 @@ class ChunkAgentPolicy:
     its last decision: the evaluator's execution policy (`evaluate.run_episode`), so DAgger
     visits the states the evaluated policy visits.
 
-    With `stop_overrides` K > 0, the first K wrong STOPs (where `expert_action` moves on) are
-    replaced by the expert's action and the agent decides again from there: a rollout that
-    ends at the policy's first wrong STOP labels one state of the mistake and none of the
-    states the policy would meet after it (most of the shipped model's failures are such
+    With `stop_overrides` K > 0, the first K wrong STOPs (where `correction` gives an action,
+    not None) are replaced by that action and the agent decides again from there: a rollout
+    that ends at the policy's first wrong STOP labels one state of the mistake and none of
+    the states the policy would meet after it (most of the shipped model's failures are such
     STOPs).
     """
 
     agent: object  # evaluate.Agent: reset(episode, obs), act(observations) -> chunk
     episode: Episode
-    expert_action: Callable[[Pose], int] | None = None
+    correction: Callable[[Pose], int | None] | None = None
     stop_overrides: int = 0
     overridden: int = 0  # wrong STOPs replaced so far
     pending: list[int] = field(default_factory=list)
@@ -161,12 +175,12 @@ class ChunkAgentPolicy:
             self.pending = list(self.agent.act(self.seen)) or [STOP]
             self.seen = []
         a = int(self.pending.pop(0))
-        if a == STOP and self.overridden < self.stop_overrides and self.expert_action:
-            expert = self.expert_action(pose)
-            if expert != STOP:
+        if a == STOP and self.overridden < self.stop_overrides and self.correction:
+            instead = self.correction(pose)
+            if instead is not None:
                 self.overridden += 1
                 self.pending = []  # the chunk's rest assumed a STOP; decide again next step
-                return expert
+                return instead
         return a
 
 
@@ -210,7 +224,8 @@ def _learned_policy(job: Job, labeler: ExpertLabeler, cfg: RolloutConfig) -> Pol
     if cfg.dagger_checkpoint is None:
         raise ValueError("the 'model' DAgger policy needs a checkpoint (--dagger-checkpoint)")
     agent = ModelAgent(load_policy_model(cfg.dagger_checkpoint), None, False, job.seed[0])
-    return ChunkAgentPolicy(agent, job.episode, labeler.action, cfg.stop_overrides)
+    return ChunkAgentPolicy(agent, job.episode, labeler.correction(SUCCESS_DISTANCE_M),
+                            cfg.stop_overrides)  # fmt: skip
 
 
 # DAgger's rollout policies by name: (job, expert labeler, config) -> a fresh policy for one

@@ -361,9 +361,32 @@ def test_stop_overrides_replace_the_first_wrong_stops_with_the_experts_action():
 def test_stop_overrides_keep_a_stop_the_expert_would_make():
     from mapdream_trainer.collect_rollouts import ChunkAgentPolicy
 
-    policy = ChunkAgentPolicy(_StopAgent(), None, lambda p: int(Action.STOP), stop_overrides=2)
+    policy = ChunkAgentPolicy(_StopAgent(), None, lambda p: None, stop_overrides=2)
     assert policy(Pose(0.0, 0.0, 0.0), None) == int(Action.STOP)
     assert policy.overridden == 0
+
+
+def test_a_stop_within_the_success_distance_is_not_corrected(episodes):
+    from mapdream.sim.motion import MotionConfig
+    from mapdream_trainer.collect_rollouts import ExpertLabeler
+
+    episode, _ = next(iter(episodes.values()))
+    grid = NavGrid.from_scene(load_scene(episode.scene_id))
+    gx, _, gz = episode.goal_position
+    labeler = ExpertLabeler(ShortestPathExpert.toward(grid, gx, gz), grid, MotionConfig())
+    correction = labeler.correction(3.0)
+    pose, seen = _start(episode), []
+    for _ in range(500):  # the expert's walk: far, then within 3 m but moving, then STOP
+        a = labeler.action(pose)
+        seen.append((labeler.expert.field.at(pose.x, pose.z), a, correction(pose)))
+        if a == int(Action.STOP):
+            break
+        pose, _ = apply_action(grid, pose, Action(a))
+    far = [(a, c) for d, a, c in seen if d > 3.0]
+    near_moving = [c for d, a, c in seen if d <= 3.0 and a != int(Action.STOP)]
+    assert far and all(c == a for a, c in far)  # a wrong STOP: the expert's action instead
+    assert near_moving and all(c is None for c in near_moving)  # a success: kept
+    assert seen[-1][1:] == (int(Action.STOP), None)
 
 
 def test_stop_overrides_need_the_model_policy():
