@@ -78,12 +78,6 @@ class SampleTable:
         self.t = torch.cat([self.t, self.t])
         self.poses = self.poses + self.poses
 
-    def fingerprint(self) -> str:
-        """What caches of these rows are keyed by: the samples' (and counterfactuals')."""
-        if not self._cf:
-            return self.index.fingerprint()
-        return hashlib.sha256(f"{self.index.fingerprint()} counterfactual/1".encode()).hexdigest()
-
     def frame_row(self, idx: torch.Tensor) -> torch.Tensor:
         """The collected row whose frame samples `idx` show (a counterfactual's own state)."""
         return torch.where(idx >= self.n_real, idx - self.n_real, idx)

@@ -102,7 +102,9 @@ def test_the_table_mixes_counterfactual_rows_into_draws_on_request(collected, ro
     assert table.past_poses(i) == table.past_poses(11)
     assert int(table.frame_row(torch.tensor([i]))) == 11
     assert torch.equal(table.bev()[i], torch.from_numpy(rows.bev(11)))
-    assert table.fingerprint() != plain.fingerprint()
+    real, cf = table.parts(counterfactual=True)  # one directory: its rows, then its counterfactuals
+    assert [p.fingerprint for p in plain.parts(counterfactual=True)] == [real.fingerprint]
+    assert cf.fingerprint != real.fingerprint and cf.rows == range(n, 2 * n)
     with pytest.raises(ValueError, match="counterfactual=True"):
         plain.draw(4, 0, 2, 0, 0, counterfactual=0.5)
 
