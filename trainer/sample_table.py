@@ -137,12 +137,10 @@ class SampleTable:
         rows, then (`counterfactual`) each directory's counterfactual rows, in row order."""
         out, row, shard = [], 0, 0
         for d, m in zip(self.index.directories, self.index.manifests, strict=True):
-            n = sum(s["samples"] for s in m["shards"])
-            fingerprint = SampleShards(d).fingerprint()
-            out.append(
-                Part(fingerprint, range(row, row + n), range(shard, shard + len(m["shards"])))
-            )
-            row, shard = row + n, shard + len(m["shards"])
+            shards = range(shard, shard + len(m["shards"]))
+            n = int(self.index.sample_counts[shards.start : shards.stop].sum())
+            out.append(Part(SampleShards(d).fingerprint(), range(row, row + n), shards))
+            row, shard = row + n, shards.stop
         if counterfactual and self._cf:
             out += [
                 Part(
@@ -210,14 +208,11 @@ def load_or_compute_parts(
     for part in parts:
         key = cache_key(module, part.fingerprint)
         file = Path(name) / f"{key[:24]}.safetensors"
-        tensor = next(
-            (
-                t
-                for w in filter(None, dirs)
-                if (t := load_keyed(Path(w) / file, key, "data")) is not None
-            ),
-            None,
-        )
+        tensor = None
+        for where in filter(None, dirs):
+            tensor = load_keyed(Path(where) / file, key, "data")
+            if tensor is not None:
+                break
         if tensor is None:
             tensor = compute(part)
             if write:

@@ -364,11 +364,12 @@ def test_caches_of_the_init_run_are_reused_for_its_samples_only(full_run, sample
                 variant="gt-maps")  # fmt: skip
     model = run_spt(cfg)
     added = SampleTable(str(more), model.config.history_frames, progress=False)
+    written = {}
     for name in (GT_TOKENS, TrunkFeatures.DIR):  # only the added directory's rows computed
-        (written,) = (tmp_path / "other" / name).glob("*.safetensors")
-        assert len(load_file(written)["data"]) == len(added)
-    codes = load_file(next((tmp_path / "other" / GT_TOKENS).glob("*.safetensors")))["data"]
-    assert torch.equal(codes, model.bev_tokenizer.encode(added.bev()))
+        (path,) = (tmp_path / "other" / name).glob("*.safetensors")
+        written[name] = load_file(path)["data"]
+        assert len(written[name]) == len(added)
+    assert torch.equal(written[GT_TOKENS], model.bev_tokenizer.encode(added.bev()))
 
 
 def test_per_directory_caches_assemble_in_row_order(samples, tmp_path, tokenizer):
