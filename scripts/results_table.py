@@ -17,7 +17,8 @@ A directory argument `A,B` joins the episodes of several evaluations of one agen
 disjoint episodes, e.g. `--skip-episodes`) into one row, labelled `A+B`; its metrics are
 re-computed over all their episodes, its step time and model version are A's.
 `--endings` counts how each directory's episodes end: by a successful STOP, by a STOP
-outside the success distance, or at the step budget, there either still walking or turning
+outside the success distance (split by whether the agent had come within it before: a wrong
+route, or a goal passed and left), or at the step budget, there either still walking or turning
 in place (no forward move in the last `TURN_LOOP_ACTIONS` actions: greedy decoding caught in
 a left/right cycle such as LLL, RRR, LLL, ...).
 """
@@ -34,7 +35,13 @@ from mapdream.sim.metrics import read_records, summarize
 
 PERCENT = ("sr", "spl", "osr", "ndtw", "sdtw")
 TURN_LOOP_ACTIONS = 30  # ten chunks without a forward move: no longer going anywhere
-ENDINGS = ("success", "wrong STOP", "out of steps, walking", "out of steps, turning in place")
+ENDINGS = (
+    "success",
+    "wrong STOP, never near the goal",
+    "wrong STOP after passing the goal",
+    "out of steps, walking",
+    "out of steps, turning in place",
+)
 
 
 def map_quality(checkpoint: str | None) -> list[str]:
@@ -120,9 +127,11 @@ def paired(base: Path, other: Path, episodes: int | None = None) -> str:
 def ending(record: dict[str, Any]) -> str:
     """How an episode ended: one of `ENDINGS`."""
     if record["stop_called"]:
-        return ENDINGS[0] if record["sr"] > 0 else ENDINGS[1]
+        if record["sr"] > 0:
+            return ENDINGS[0]
+        return ENDINGS[2] if record["osr"] > 0 else ENDINGS[1]  # OSR: once within it
     tail = record["actions"][-TURN_LOOP_ACTIONS:]
-    return ENDINGS[2] if "MOVE_FORWARD" in tail else ENDINGS[3]
+    return ENDINGS[3] if "MOVE_FORWARD" in tail else ENDINGS[4]
 
 
 def endings(directory: Path, episodes: int | None = None) -> str:

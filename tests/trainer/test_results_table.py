@@ -41,9 +41,10 @@ def test_endings_tell_each_way_an_episode_ends(table) -> None:
     walking = [F] * 2 + [L] * 27 + [F]  # out of steps, but a forward move among the last 30
     cases = {
         table.ENDINGS[0]: [F, F, S],  # 2 m from the goal: inside 3 m
-        table.ENDINGS[1]: [S],  # 4 m from the goal
-        table.ENDINGS[2]: walking,
-        table.ENDINGS[3]: loop,
+        table.ENDINGS[1]: [S],  # 4 m from the goal, never nearer
+        table.ENDINGS[2]: [F] * 8 + [S],  # past the goal and 4 m beyond it
+        table.ENDINGS[3]: walking,
+        table.ENDINGS[4]: loop,
     }
     for expected, actions in cases.items():
         assert table.ending(record(0, actions)) == expected
@@ -54,8 +55,8 @@ def test_endings_row_counts_episodes_in_id_order(table, tmp_path: Path) -> None:
     run.mkdir()
     records = [record(2, [S]), record(1, [F, F, S]), record(3, [F, F, S])]
     write_records(run / "episodes.jsonl", records)
-    assert table.endings(run) == "| run | 3 | 2 | 1 | 0 | 0 |"
-    assert table.endings(run, episodes=1) == "| run | 1 | 1 | 0 | 0 | 0 |"  # id 1 only
+    assert table.endings(run) == "| run | 3 | 2 | 1 | 0 | 0 | 0 |"
+    assert table.endings(run, episodes=1) == "| run | 1 | 1 | 0 | 0 | 0 | 0 |"  # id 1 only
 
 
 def test_mcnemar_exact_p_by_hand(table) -> None:
@@ -71,7 +72,7 @@ def test_joined_directories_make_one_row_over_all_their_episodes(table, tmp_path
         write_records(directory / "episodes.jsonl", records)
         (directory / "summary.json").write_text('{"episodes": 1, "sr": 1.0, "model_version": "v"}')
     joined = Path(f"{first},{fresh}")
-    assert table.endings(joined) == "| first+fresh | 2 | 1 | 1 | 0 | 0 |"
+    assert table.endings(joined) == "| first+fresh | 2 | 1 | 1 | 0 | 0 | 0 |"
     summary = table.load_summary(joined)
     assert (summary["episodes"], summary["sr"], summary["model_version"]) == (2, 0.5, "v")
     assert table.paired(joined, joined).startswith("| first+fresh | 2 | 1 | 0 | 0 |")
