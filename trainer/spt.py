@@ -12,7 +12,8 @@ Four stages, each a plain loop (AdamW, warm-up + cosine LR, grad clipping), run 
    with scheduled sampling (some input tokens are the module's own predictions: the
    remedy for exposure bias) and a pixel-space loss through the frozen BEV decoder (the
    expected code under the predicted distribution, so near-identical codes are near-right);
-   optionally an auxiliary goal-direction loss (`goal_head`, --goal-loss-weight);
+   optionally an auxiliary goal-direction loss (`goal_head`, --goal-loss-weight; the head
+   is written beside the run's checkpoint for `probe --goal-head`);
 4. policy: the map of every sample the stage will draw is generated once (greedy) by the
    trained map module and cached; the policy learns L_Action = cross-entropy over the
    expert's 3 actions + <END> given those imperfect maps ("the generated BEV maps are then
@@ -69,6 +70,8 @@ _f = tu.flag  # a config field with its --help text
 STAGES = ("tokenizer", "frame", "map", "policy")
 VARIANTS = ("map", "no-map", "gt-maps")
 GT_TOKENS = "gt_tokens"  # a file per collected directory (`sample_table.Part`)
+HEADS_FILE = "stage_heads.safetensors"  # a stage's training-aid heads, in the resumable state
+GOAL_HEAD_FILE = "goal_head.safetensors"  # the map stage's goal head, kept for the probe
 
 
 @dataclass(frozen=True)
@@ -413,8 +416,8 @@ def run_stage(
     if stage == "map" and cfg.goal_loss_weight > 0:
         heads = GoalHead(model.config.map_module.d_model).to(d.device)
     if heads is not None:
-        if state is not None and state[1]["stage"] == stage and "stage_heads" in state[0]:
-            heads.load_state_dict(state[0]["stage_heads"])
+        if state is not None and state[1]["stage"] == stage and HEADS_FILE in state[0]:
+            heads.load_state_dict(state[0][HEADS_FILE])
         modules.append(heads)
     for m in modules:
         m.requires_grad_(True).train()
@@ -493,8 +496,10 @@ def run_stage(
                 for m in modules:
                     tu.broadcast_module(m)  # VQ buffers follow rank 0
             finished = [*done, stage] if step == total else done
-            extra = {"stage_heads": heads.state_dict()} if heads is not None else {}
+            extra = {HEADS_FILE: heads.state_dict()} if heads is not None else {}
             save_training(model, cfg, d, opt, finished, (stage, step), extra)
+            if step == total and stage == "map" and heads is not None and d.is_main:
+                save_file(heads.state_dict(), Path(cfg.out) / GOAL_HEAD_FILE)  # for the probe
     bar.close()
     return step >= total, done_here
 

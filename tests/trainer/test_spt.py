@@ -21,6 +21,7 @@ from mapdream_trainer.cli import main
 from mapdream_trainer.goal_head import GoalHead, goal_loss, goal_targets
 from mapdream_trainer.sample_table import SampleTable, TrunkFeatures
 from mapdream_trainer.spt import (
+    GOAL_HEAD_FILE,
     GT_TOKENS,
     SMOKE,
     STAGES,
@@ -217,6 +218,25 @@ def test_resume_continues_and_matches_an_uninterrupted_run(samples, full_run, tm
     reference = MapDreamModel.load(full_run / "checkpoint").state_dict()
     for name, value in resumed.state_dict().items():
         assert torch.equal(value, reference[name]), name
+
+
+def test_resume_inside_a_stage_with_heads_keeps_them(samples, full_run, tmp_path):
+    """The frame stage trains heads beside the trunk: a resume must restore them too."""
+    out = tmp_path / "run"
+    assert run_spt(smoke(samples, out, stop_after_steps=15)) is None  # 12 + 3 frame steps
+    state = json.loads((out / "state" / "state.json").read_text())
+    assert (state["stage"], state["step"]) == ("frame", 3)
+    resumed = run_spt(smoke(samples, out, resume=True))
+    reference = MapDreamModel.load(full_run / "checkpoint").state_dict()
+    for name, value in resumed.state_dict().items():
+        assert torch.equal(value, reference[name]), name
+
+
+def test_a_map_stage_with_a_goal_head_writes_the_head(samples, tmp_path):
+    steps = {"tokenizer_steps": 2, "frame_steps": 2, "map_steps": 3}
+    run_spt(smoke(samples, tmp_path, **steps, goal_loss_weight=1.0, until="map"))
+    head = GoalHead(MapDreamModel.load(tmp_path / "checkpoint").config.map_module.d_model)
+    head.load_state_dict(load_file(tmp_path / GOAL_HEAD_FILE))  # the probe's --goal-head
 
 
 def _ddp_worker(rank: int, port: int, samples: str, out: str) -> None:
