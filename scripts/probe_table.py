@@ -89,6 +89,12 @@ ROWS: list[tuple[str, Callable[[dict], str]]] = [
             _num(r["first_action_agreement"][k]) for k in ("generated", "constant")
         ),
     ),
+    (
+        "goal head on the BOS state, within 45 deg: as served / instruction swapped",
+        lambda r: " / ".join(
+            _pct(r["goal_head"]["accuracy"][k]) for k in ("as_served", "instruction_swapped")
+        ),
+    ),
 ]
 
 

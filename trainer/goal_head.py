@@ -13,10 +13,12 @@ instruction and frame tokens. It is a training aid: the checkpoint does not keep
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors.torch import load_file
 from torch import nn
 
 from mapdream.sim.bev import BEVSpec
@@ -32,6 +34,29 @@ class GoalHead(nn.Module):
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         return self.net(h)
+
+    def degrees(self, h: torch.Tensor) -> torch.Tensor:
+        """The predicted goal direction in degrees from straight ahead (+ right), (B,)."""
+        right, ahead = self(h).unbind(-1)
+        return torch.rad2deg(torch.atan2(right, ahead))
+
+
+def load_goal_head(path: Path, d_model: int) -> GoalHead:
+    """The head `spt` wrote beside a run's checkpoint (goal_head.safetensors), checked
+    against the map module's width."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(
+            f"--goal-head: no file {path} (a map stage with --goal-loss-weight writes one)"
+        )
+    head = GoalHead(d_model)
+    try:
+        head.load_state_dict(load_file(path))
+    except RuntimeError as err:
+        first = str(err).splitlines()[0]
+        raise ValueError(
+            f"--goal-head {path}: not a goal head of this map module: {first}"
+        ) from None
+    return head.eval()
 
 
 def goal_targets(bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -33,7 +33,12 @@ simulator's `ground_truth_bev()`; the expert's chunk is the collection's label
    of each codebook entry to its nearest other entry;
 5. first-action agreement of the policy with the expert's first action given the generated
    map (as served), the GT map's tokens, another state's generated map (shuffled) and the
-   most-frequent-code map (constant).
+   most-frequent-code map (constant);
+6. with --goal-head (the map stage's goal head, `spt --goal-loss-weight`): the head on the
+   map module's BOS state, which has read the instruction, history and current frame and no
+   map token, as served and with another episode's instruction: how often it puts the goal
+   within 45 deg of the GT map's direction, and on an opening turn's side. It tells whether
+   the module's prefix knows where the goal is, whatever its map tokens draw.
 
 A no-map checkpoint (config.use_map False) skips the map figures and says so.
 """
@@ -66,7 +71,10 @@ from mapdream_trainer.evaluate import (
     load_episodes,
     load_model,
 )
+from mapdream_trainer.goal_head import GoalHead, load_goal_head
 from mapdream_trainer.probe_metrics import (
+    WITHIN_DEG,
+    angle_deg,
     donor_rows,
     free_everywhere,
     goal_direction_deg,
@@ -98,6 +106,8 @@ FIGURES_HELP = """figures (see docs/training.md, "The probe"):
                 frequent code's; codes in use and median cosine to the nearest other code
   first action  the policy's agreement with the expert's first action given generated,
                 GT, shuffled (another state's generated) and constant maps
+  goal head     (--goal-head) the map stage's goal head on the map module's BOS state:
+                goal within 45 deg as served and with another episode's instruction
   opening turn  at the first state of episodes whose instruction opens with a left or
                 right turn: how often the policy's first action turns that way, and how
                 often the generated map puts the goal on that side
@@ -115,6 +125,7 @@ class ProbeConfig:
     data_dir: Path | None = None  # read SPLIT.json.gz from here when present
     out: Path | None = None  # also write probe.json and probe.md here
     seed: int = 0  # the donor derangement of the input swaps
+    goal_head: Path | None = None  # the map stage's goal_head.safetensors (figure 6)
     batch: int = 32  # episodes served in lock-step, and states per analysis batch
     max_steps: int = 500
 
@@ -373,10 +384,56 @@ def instruction_effect(pixels: dict, goal_accuracy: dict) -> dict:
     return out
 
 
-def analyse(
-    cfg: ProbeConfig, model: MapDreamModel, states: list[ProbeState], served: list[Served]
+@torch.inference_mode()
+def goal_head_figures(
+    model: MapDreamModel,
+    head: GoalHead,
+    states: list[ProbeState],
+    served: list[Served],
+    gt_tokens: torch.Tensor,
+    donors: np.ndarray,
+    batch: int,
 ) -> dict:
-    """The report (the JSON document) from the probed states."""
+    """Figure 6: the goal head on the map module's BOS state (position 0 of `hidden`, which
+    reads no map token), as served and with another episode's instruction."""
+    degrees: dict[str, list[torch.Tensor]] = {"as_served": [], "instruction_swapped": []}
+    for rows in _batches(len(states), batch):
+        ctx = StepContext.cat([s.ctx for s in served[rows]])
+        variants = input_variants(ctx, StepContext.cat([served[i].ctx for i in donors[rows]]))
+        for name, v in (("as_served", ctx), ("instruction_swapped", variants["instruction"])):
+            degrees[name].append(head.degrees(model.map_module.hidden(v, gt_tokens[rows])[:, 0]))
+    m_per_px = BEVSpec(size_px=states[0].gt_bev.shape[0]).m_per_px
+    wants = [goal_direction_deg(s.gt_bev[..., 1], m_per_px) for s in states]
+    accuracy = {}
+    for name, parts in degrees.items():
+        got = torch.cat(parts).tolist()
+        pairs = [(g, w) for g, w in zip(got, wants, strict=True) if w is not None]
+        hits = [angle_deg(g, w) <= WITHIN_DEG for g, w in pairs]
+        accuracy[name] = float(np.mean(hits)) if hits else None
+    served_deg = torch.cat(degrees["as_served"]).tolist()
+    sides = [
+        (served_deg[i] < 0) == (side == "left")
+        for i, s in enumerate(states)
+        if s.t == 0 and (side := opening_side(s.instruction)) is not None
+    ]
+    a, b = accuracy["as_served"], accuracy["instruction_swapped"]
+    return {
+        "states": sum(w is not None for w in wants),
+        "accuracy": accuracy,
+        "instruction_swapped_points": 100 * (b - a) if a is not None and b is not None else None,
+        "opening_turn_episodes": len(sides),
+        "opening_turn_on_that_side": float(np.mean(sides)) if sides else None,
+    }
+
+
+def analyse(
+    cfg: ProbeConfig,
+    model: MapDreamModel,
+    states: list[ProbeState],
+    served: list[Served],
+    head: GoalHead | None = None,
+) -> dict:
+    """The report (the JSON document) from the probed states (`head`: figure 6)."""
     use_map = model.config.use_map
     gt_tokens = None
     if use_map:
@@ -407,6 +464,7 @@ def analyse(
         "instruction_effect": None,
         "opening_turn": opening_turn(states, served),
         "first_action_agreement": agree,
+        "goal_head": None,
         "skipped": [],
     }
     if not use_map:
@@ -418,6 +476,10 @@ def analyse(
         return report
     for kind in ("gt", "shuffled", "constant"):
         agree[kind] = float(np.mean(per[f"first_action/{kind}"] == expert_first))
+    if head is not None:
+        report["goal_head"] = goal_head_figures(
+            model, head, states, served, gt_tokens, donors, cfg.batch
+        )
     return report | map_figures(model, states, served, gt_tokens, per, cfg.batch)
 
 
@@ -448,12 +510,17 @@ def opening_turn(states: list[ProbeState], served: list[Served]) -> dict:
 def probe(cfg: ProbeConfig, progress: bool = True) -> dict:
     """Run the probe; writes OUT/probe.json and OUT/probe.md when `out` is set."""
     ecfg = cfg.eval_config()
-    model = load_model(ecfg)  # fails before any rendering
+    model = load_model(ecfg)  # fails before any rendering, as does a bad --goal-head
+    goal_head = None
+    if cfg.goal_head is not None:
+        if not model.config.use_map:
+            raise ValueError("--goal-head: this checkpoint has no map module (use_map False)")
+        goal_head = load_goal_head(cfg.goal_head, model.config.map_module.d_model)
     torch.manual_seed(cfg.seed)
     t0 = time.perf_counter()
     states, served = collect(cfg, model, progress)
     head = {"checkpoint": str(ecfg.checkpoint_path()), "model_version": model.version}
-    report = head | analyse(cfg, model, states, served)
+    report = head | analyse(cfg, model, states, served, goal_head)
     report["wall_s"] = round(time.perf_counter() - t0, 1)
     if cfg.out is not None:
         cfg.out.mkdir(parents=True, exist_ok=True)
@@ -551,6 +618,18 @@ def format_markdown(r: dict) -> str:
         "|---|" + "---|" * len(a),
         "| with the expert | " + " | ".join(fmt_num(v) for v in a.values()) + " |",
     ]
+    h = r.get("goal_head")
+    if h is not None:
+        acc = h["accuracy"]
+        out += [
+            "",
+            f"goal head on the map module's BOS state ({h['states']} states): goal within 45 "
+            f"deg {fmt_pct(acc['as_served'])} as served, {fmt_pct(acc['instruction_swapped'])} "
+            f"with another episode's instruction "
+            f"({fmt_num(h['instruction_swapped_points'], 1, signed=True)} points); on an opening "
+            f"turn's side {fmt_pct(h['opening_turn_on_that_side'])} of "
+            f"{h['opening_turn_episodes']} episodes",
+        ]
     out += [f"\nskipped: {s}" for s in r["skipped"]]
     return "\n".join(out)
 
@@ -579,6 +658,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="also write probe.json and probe.md here")
     p.add_argument(
         "--seed", type=int, default=d.seed, help="seed of the input swaps' donors (default 0)"
+    )
+    p.add_argument(
+        "--goal-head",
+        type=Path,
+        metavar="FILE",
+        help="also probe the map stage's goal head (a run's goal_head.safetensors, written "
+        "by `spt --goal-loss-weight`) on the map module's BOS state",
     )
     p.add_argument(
         "--batch",

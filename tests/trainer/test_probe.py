@@ -11,9 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import save_file
 
 from mapdream.model.context import StepContext
-from mapdream.model.mapdream_model import build_model
+from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.sim.bev import BEVSpec
 from mapdream.sim.env import MiniWorldSimulator
 from mapdream.sim.episode import Action
@@ -21,6 +22,7 @@ from mapdream.sim.simulator import SimConfig
 from mapdream_trainer import evaluate as ev
 from mapdream_trainer import probe_metrics as pm
 from mapdream_trainer.cli import main
+from mapdream_trainer.goal_head import GoalHead
 from mapdream_trainer.probe import replay, serve
 from tests.tiny_models import random_context, tiny_config
 
@@ -317,6 +319,46 @@ def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path
     assert report["skipped"] == []
     again = _run(capsys, *argv, "--every", "6")  # deterministic
     assert {**again, "wall_s": 0} == {**report, "wall_s": 0}
+
+
+def _straight_ahead_head(path: Path, d_model: int) -> Path:
+    """A goal head that always says "straight ahead": (right, ahead) = (0, 1)."""
+    head = GoalHead(d_model)
+    with torch.no_grad():
+        head.net[2].weight.zero_()
+        head.net[2].bias.copy_(torch.tensor([0.0, 1.0]))
+    save_file(head.state_dict(), path)
+    return path
+
+
+def test_goal_head_figures_on_a_head_that_always_says_ahead(
+    checkpoint, data_dir, pairs, tmp_path, capsys
+):
+    d_model = MapDreamModel.load(checkpoint).config.map_module.d_model
+    head = _straight_ahead_head(tmp_path / "goal_head.safetensors", d_model)
+    argv = ["--checkpoint", str(checkpoint), "--data-dir", str(data_dir), "--episodes", "2"]
+    report = _run(capsys, *argv, "--every", "6", "--goal-head", str(head), "--out", str(tmp_path))
+    h, goal = report["goal_head"], report["goal_direction"]
+    assert h["states"] == goal["states"]
+    ahead = goal["accuracy"]["straight_ahead"]
+    assert h["accuracy"] == {"as_served": ahead, "instruction_swapped": ahead}
+    assert h["instruction_swapped_points"] == 0
+    sides = [pm.opening_side(e.instruction_text) for e, _ in pairs]
+    assert h["opening_turn_episodes"] == report["opening_turn"]["episodes"] > 0
+    right = [s for s in sides if s is not None]  # 0 deg is not left of ahead: right only
+    assert h["opening_turn_on_that_side"] == right.count("right") / len(right)
+    assert "goal head on the map module's BOS state" in (tmp_path / "probe.md").read_text()
+    plain = _run(capsys, *argv, "--every", "6")
+    assert plain["goal_head"] is None
+
+
+def test_goal_head_that_does_not_fit_fails_cleanly(checkpoint, tmp_path):
+    argv = ["probe", "--checkpoint", str(checkpoint), "--episodes", "1", "--goal-head"]
+    with pytest.raises(SystemExit, match="no file .*goal-loss-weight"):
+        main([*argv, str(tmp_path / "missing.safetensors")])
+    wrong = _straight_ahead_head(tmp_path / "wide.safetensors", 7)
+    with pytest.raises(SystemExit, match="not a goal head of this map module"):
+        main([*argv, str(wrong)])
 
 
 def test_probe_table_puts_reports_side_by_side(checkpoint, data_dir, tmp_path, capsys):
