@@ -22,7 +22,9 @@ from safetensors.torch import load_file
 from torch import nn
 
 from mapdream.sim.bev import BEVSpec
-from mapdream_trainer.probe_metrics import goal_direction_deg
+from mapdream_trainer.probe_metrics import GOAL_RADIUS_M, goal_direction_deg
+
+SOFT_GOAL_TEMPERATURE = 0.01  # in units of the distance plane's 0..1 range: 0.25 m of it
 
 
 class GoalHead(nn.Module):
@@ -88,3 +90,21 @@ def goal_hits(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> 
         return float("nan")
     cos = F.cosine_similarity(pred[valid], target[valid], dim=-1)
     return float((cos >= math.cos(math.radians(45))).float().mean())
+
+
+def soft_goal_direction(distance: torch.Tensor, traversable: torch.Tensor) -> torch.Tensor:
+    """The goal direction that a distance plane draws, differentiably: (B, S, S) values in
+    0..1 (higher = nearer the goal) and where the agent can stand -> (B, 2) (right, ahead).
+
+    The probe's direction (`goal_direction_deg`) is the centroid of the brightest
+    traversable pixels within GOAL_RADIUS_M of the agent (image centre, facing up); this
+    is its soft version, the centroid under a softmax of those pixels' values.
+    """
+    s = distance.shape[-1]
+    centre = torch.arange(s, device=distance.device) + 0.5 - s / 2
+    right, ahead = centre[None, :].expand(s, s), -centre[:, None].expand(s, s)
+    m_per_px = BEVSpec(size_px=s).m_per_px
+    near = torch.hypot(right, ahead) * m_per_px <= GOAL_RADIUS_M
+    logits = (distance / SOFT_GOAL_TEMPERATURE).masked_fill(~(near & traversable), -1e9)
+    w = logits.flatten(1).softmax(-1).view_as(distance)
+    return torch.stack([(w * right).sum((1, 2)), (w * ahead).sum((1, 2))], -1)

@@ -13,7 +13,8 @@ Four stages, each a plain loop (AdamW, warm-up + cosine LR, grad clipping), run 
    remedy for exposure bias) and a pixel-space loss through the frozen BEV decoder (the
    expected code under the predicted distribution, so near-identical codes are near-right);
    optionally an auxiliary goal-direction loss (`goal_head`, --goal-loss-weight; the head
-   is written beside the run's checkpoint for `probe --goal-head`);
+   is written beside the run's checkpoint for `probe --goal-head`), and a loss on the goal
+   direction that the decoded map itself draws (--map-goal-weight);
 4. policy: the map of every sample the stage will draw is generated once (greedy) by the
    trained map module and cached; the policy learns L_Action = cross-entropy over the
    expert's 3 actions + <END> given those imperfect maps ("the generated BEV maps are then
@@ -58,7 +59,13 @@ from mapdream.model.frame_pretrain import FrameTargetHeads, pretrain_loss
 from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.model.text_tokenizer import TextTokenizer, train_default_tokenizer
 from mapdream_trainer import train_utils as tu
-from mapdream_trainer.goal_head import GoalHead, goal_hits, goal_loss, goal_targets
+from mapdream_trainer.goal_head import (
+    GoalHead,
+    goal_hits,
+    goal_loss,
+    goal_targets,
+    soft_goal_direction,
+)
 from mapdream_trainer.sample_table import (
     Part,
     SampleTable,
@@ -112,6 +119,11 @@ class SPTConfig:
     goal_loss_weight: float = _f(
         0.0, "weight of the map stage's auxiliary goal-direction loss from the map module's"
         " BOS state (trainer/goal_head.py): a gradient only the instruction can explain",
+    )  # fmt: skip
+    map_goal_weight: float = _f(
+        0.0, "weight of a loss on the goal direction that the map's decoded distance channel"
+        " draws near the agent (a soft version of the probe's), against the GT map's: the"
+        " goal head asks the map module's prefix where the goal is, this asks its map tokens",
     )  # fmt: skip
     counterfactual: float = _f(
         0.0, "share of the map and policy stages' samples that take another episode of their"
@@ -233,11 +245,22 @@ def map_loss(
         goal = goal_loss(pred, want, valid)
         total = total + cfg.goal_loss_weight * goal
         parts |= {"map_goal": goal.item(), "map_goal_hits": goal_hits(pred, want, valid)}
-    if cfg.pixel_loss_weight > 0:
+    if cfg.pixel_loss_weight > 0 or cfg.map_goal_weight > 0:
         expected = F.normalize(logits.softmax(-1) @ tok.quantizer.codebook, dim=-1)
-        pixel, _ = tok.planes_loss(tok.decode_planes(expected), bev, cfg.map_distance_weight)
+        planes = tok.decode_planes(expected)
+    if cfg.pixel_loss_weight > 0:
+        pixel, _ = tok.planes_loss(planes, bev, cfg.map_distance_weight)
         total = total + cfg.pixel_loss_weight * pixel
         parts["map_pixel"] = pixel.item()
+    if cfg.map_goal_weight > 0:
+        drawn = soft_goal_direction(torch.sigmoid(planes[:, 3]), bev[..., 1] > 0)
+        want, valid = goal_targets(bev)
+        goal = goal_loss(drawn, want, valid)
+        total = total + cfg.map_goal_weight * goal
+        parts |= {
+            "map_drawn_goal": goal.item(),
+            "map_drawn_goal_hits": goal_hits(drawn, want, valid),
+        }
     return total, parts
 
 

@@ -18,7 +18,8 @@ from mapdream.data.samples import FORMAT, MANIFEST, Rollout, SampleShards, Shard
 from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.pipeline import new_session, step, step_context
 from mapdream_trainer.cli import main
-from mapdream_trainer.goal_head import GoalHead, goal_loss, goal_targets
+from mapdream_trainer.goal_head import GoalHead, goal_loss, goal_targets, soft_goal_direction
+from mapdream_trainer.probe_metrics import goal_direction_deg
 from mapdream_trainer.sample_table import SampleTable, TrunkFeatures
 from mapdream_trainer.spt import (
     GOAL_HEAD_FILE,
@@ -194,6 +195,52 @@ def test_goal_loss_trains_a_head_on_the_bos_state(samples, tokenizer):
     none = torch.zeros(2, dtype=torch.bool)
     zero = goal_loss(torch.ones(2, 2, requires_grad=True), torch.ones(2, 2), none)
     assert zero.item() == 0 and zero.requires_grad
+
+
+def goal_field(goal_deg: float, s: int = 96, m_per_px: float = 0.1) -> np.ndarray:
+    """A distance channel falling away from a goal 4 m off in direction goal_deg."""
+    v, u = np.mgrid[0:s, 0:s] + 0.5
+    right, ahead = (u - s / 2) * m_per_px, (s / 2 - v) * m_per_px
+    a = np.radians(goal_deg)
+    d = np.hypot(right - 4 * np.sin(a), ahead - 4 * np.cos(a))
+    return np.clip(np.round(128 + 127 * (4 - d) / 5), 1, 255)
+
+
+@pytest.mark.parametrize("goal_deg", [0.0, 60.0, -135.0, 180.0])
+def test_soft_goal_direction_agrees_with_the_probes(goal_deg):
+    """A distance field falling away from a goal 4 m off: both directions point at it."""
+    m_per_px = 0.1
+    field = goal_field(goal_deg)
+    field[:, :10] = 0  # a wall: not traversable
+    probe = goal_direction_deg(field, m_per_px)
+    plane = torch.from_numpy((field - 1).clip(min=0) / 254)[None].float()
+    right_ahead = soft_goal_direction(plane, torch.from_numpy(field > 0)[None])[0]
+    soft = float(np.degrees(np.arctan2(*right_ahead.tolist())))
+    assert abs((soft - goal_deg + 180) % 360 - 180) < 10, soft
+    assert abs((probe - goal_deg + 180) % 360 - 180) < 10, probe
+
+
+def test_map_goal_loss_trains_the_map_tokens_toward_the_gt_direction(samples, tokenizer):
+    cfg = smoke(samples, Path("unused"), map_goal_weight=1.0, pixel_loss_weight=0.0)
+    model = build_model(model_config(cfg, 96, 96), tokenizer, seed=0)
+    table = SampleTable(str(samples), model.config.history_frames, progress=False)
+    features = TrunkFeatures.compute(model.frame_encoder, table, torch.device("cpu"))
+    idx = torch.arange(8)
+    bev = table.bev()[idx].clone()
+    bev[..., 0] = 255  # free everywhere, the goal somewhere else in each map
+    bev[..., 1] = torch.from_numpy(np.stack([goal_field(45.0 * i) for i in range(8)]))
+    targets = model.bev_tokenizer.encode(bev)
+    opt = torch.optim.AdamW(model.map_module.parameters(), lr=3e-3)
+    drawn = []
+    for _ in range(30):
+        ctx = features.context(model, table, idx, torch.device("cpu"))
+        loss, parts = map_loss(model, ctx, targets, bev, cfg)
+        assert set(parts) == {"map_ce", "map_drawn_goal", "map_drawn_goal_hits"}
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        drawn.append(parts["map_drawn_goal"])
+    assert drawn[-1] < 0.5 * drawn[0], drawn
 
 
 def test_batches_are_drawn_across_all_rollouts_and_repeat_by_step(samples):
