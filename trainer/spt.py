@@ -121,9 +121,10 @@ class SPTConfig:
         " BOS state (trainer/goal_head.py): a gradient only the instruction can explain",
     )  # fmt: skip
     map_goal_weight: float = _f(
-        0.0, "weight of a loss on the goal direction that the map's decoded distance channel"
-        " draws near the agent (a soft version of the probe's), against the GT map's: the"
-        " goal head asks the map module's prefix where the goal is, this asks its map tokens",
+        0.0, "weight of a loss on the goal direction that the decoded distance channel of the"
+        " module's own free-running map draws near the agent (a soft version of the probe's),"
+        " against the GT map's: the goal head asks the map module's prefix where the goal is,"
+        " this asks the map tokens it generates",
     )  # fmt: skip
     counterfactual: float = _f(
         0.0, "share of the map and policy stages' samples that take another episode of their"
@@ -245,15 +246,22 @@ def map_loss(
         goal = goal_loss(pred, want, valid)
         total = total + cfg.goal_loss_weight * goal
         parts |= {"map_goal": goal.item(), "map_goal_hits": goal_hits(pred, want, valid)}
-    if cfg.pixel_loss_weight > 0 or cfg.map_goal_weight > 0:
-        expected = F.normalize(logits.softmax(-1) @ tok.quantizer.codebook, dim=-1)
-        planes = tok.decode_planes(expected)
     if cfg.pixel_loss_weight > 0:
-        pixel, _ = tok.planes_loss(planes, bev, cfg.map_distance_weight)
+        expected = F.normalize(logits.softmax(-1) @ tok.quantizer.codebook, dim=-1)
+        pixel, _ = tok.planes_loss(tok.decode_planes(expected), bev, cfg.map_distance_weight)
         total = total + cfg.pixel_loss_weight * pixel
         parts["map_pixel"] = pixel.item()
     if cfg.map_goal_weight > 0:
-        drawn = soft_goal_direction(torch.sigmoid(planes[:, 3]), bev[..., 1] > 0)
+        # on the module's own free-running map: teacher forced, the GT tokens above the
+        # agent already give the distance gradient near it (95% of the drawn directions were
+        # right on training batches, 75% of the generated ones on val_unseen)
+        with torch.no_grad():
+            free = mm.generate(ctx).tokens
+        own = mm.code_logits(mm.hidden(ctx, free))
+        drawn_planes = tok.decode_planes(
+            F.normalize(own.softmax(-1) @ tok.quantizer.codebook, dim=-1)
+        )
+        drawn = soft_goal_direction(torch.sigmoid(drawn_planes[:, 3]), bev[..., 1] > 0)
         want, valid = goal_targets(bev)
         goal = goal_loss(drawn, want, valid)
         total = total + cfg.map_goal_weight * goal
