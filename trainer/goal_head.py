@@ -7,7 +7,11 @@ cross-entropy, so the trunk learns the visual part first and stops there. This h
 the map module's hidden state at BOS, which has seen (I, O_t, o_t) and no map token, and
 regresses the goal direction that the GT map's distance channel gives (the probe's
 definition): a dense, direct gradient from "where does the instruction lead" into the
-instruction and frame tokens. It is a training aid: the checkpoint does not keep it.
+instruction and frame tokens. It is a training aid: the checkpoint does not keep it (the
+run keeps it beside, for `probe --goal-head`).
+
+`soft_goal_direction` is the probe's goal direction made differentiable, so that a loss can
+ask the generated map itself for it (`spt --map-goal-weight`).
 """
 
 from __future__ import annotations

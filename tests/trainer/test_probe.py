@@ -352,13 +352,18 @@ def test_goal_head_figures_on_a_head_that_always_says_ahead(
     assert plain["goal_head"] is None
 
 
-def test_goal_head_that_does_not_fit_fails_cleanly(checkpoint, tmp_path):
+def test_goal_head_that_does_not_fit_fails_cleanly(
+    checkpoint, tmp_path, tmp_path_factory, tokenizer
+):
     argv = ["probe", "--checkpoint", str(checkpoint), "--episodes", "1", "--goal-head"]
     with pytest.raises(SystemExit, match="no file .*goal-loss-weight"):
         main([*argv, str(tmp_path / "missing.safetensors")])
     wrong = _straight_ahead_head(tmp_path / "wide.safetensors", 7)
     with pytest.raises(SystemExit, match="not a goal head of this map module"):
         main([*argv, str(wrong)])
+    no_map = _save(tmp_path_factory, tokenizer, "tiny-no-map-head", use_map=False)
+    with pytest.raises(SystemExit, match="no map module"):
+        main(["probe", "--checkpoint", str(no_map), "--episodes", "1", "--goal-head", str(wrong)])
 
 
 def test_probe_table_puts_reports_side_by_side(checkpoint, data_dir, tmp_path, capsys):
