@@ -226,8 +226,9 @@ def map_loss(
     generator: torch.Generator | None = None,
     goal_head: GoalHead | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """L_Map (cross-entropy over the GT codes) with scheduled sampling, plus the pixel loss
-    and the auxiliary goal-direction loss (with `goal_head`)."""
+    """L_Map (cross-entropy over the GT codes) with scheduled sampling, plus the pixel loss,
+    the auxiliary goal-direction loss (with `goal_head`) and the loss on the goal direction
+    the free-running map draws (`map_goal_weight`)."""
     mm, tok = model.map_module, model.bev_tokenizer
     inputs = targets
     if cfg.scheduled_sampling > 0:
@@ -240,15 +241,16 @@ def map_loss(
     ce = F.cross_entropy(logits.flatten(0, 1), targets.flatten())
     parts = {"map_ce": ce.item()}
     total = ce
-    if goal_head is not None and cfg.goal_loss_weight > 0:
-        pred = goal_head(h[:, 0])
+    head_on = goal_head is not None and cfg.goal_loss_weight > 0
+    if head_on or cfg.map_goal_weight > 0:
         want, valid = goal_targets(bev)
+    if head_on:
+        pred = goal_head(h[:, 0])
         goal = goal_loss(pred, want, valid)
         total = total + cfg.goal_loss_weight * goal
         parts |= {"map_goal": goal.item(), "map_goal_hits": goal_hits(pred, want, valid)}
     if cfg.pixel_loss_weight > 0:
-        expected = F.normalize(logits.softmax(-1) @ tok.quantizer.codebook, dim=-1)
-        pixel, _ = tok.planes_loss(tok.decode_planes(expected), bev, cfg.map_distance_weight)
+        pixel, _ = tok.planes_loss(tok.decode_expected(logits), bev, cfg.map_distance_weight)
         total = total + cfg.pixel_loss_weight * pixel
         parts["map_pixel"] = pixel.item()
     if cfg.map_goal_weight > 0:
@@ -257,12 +259,8 @@ def map_loss(
         # right on training batches, 75% of the generated ones on val_unseen)
         with torch.no_grad():
             free = mm.generate(ctx).tokens
-        own = mm.code_logits(mm.hidden(ctx, free))
-        drawn_planes = tok.decode_planes(
-            F.normalize(own.softmax(-1) @ tok.quantizer.codebook, dim=-1)
-        )
+        drawn_planes = tok.decode_expected(mm.logits(ctx, free))
         drawn = soft_goal_direction(torch.sigmoid(drawn_planes[:, 3]), bev[..., 1] > 0)
-        want, valid = goal_targets(bev)
         goal = goal_loss(drawn, want, valid)
         total = total + cfg.map_goal_weight * goal
         parts |= {

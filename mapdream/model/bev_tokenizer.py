@@ -299,6 +299,11 @@ class BEVTokenizer(nn.Module):
         g = self.config.grid
         return self.decoder(codes.reshape(-1, g, g, codes.shape[-1]).permute(0, 3, 1, 2))
 
+    def decode_expected(self, logits: torch.Tensor) -> torch.Tensor:
+        """Logits over the codes (B, n_tokens, K) -> output planes of the expected (unit) code
+        vector under their softmax (B, 6, S, S), differentiable (`decode_planes`)."""
+        return self.decode_planes(F.normalize(logits.softmax(-1) @ self.quantizer.codebook, dim=-1))
+
     def loss(self, bev: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss on uint8 (B, S, S, 3): total, and its parts as floats."""
         bev = self.keep_channels(bev)  # a left-out channel is learned as its constant
