@@ -171,6 +171,11 @@ class SPTConfig:
         False, "with --init-from: the policy stage starts from its trained policy (a longer"
         " policy stage in a second run; give another --seed so that it draws other batches)",
     )  # fmt: skip
+    policy_from: str = _f(
+        "", "the policy stage starts from this run's trained policy (its state or checkpoint;"
+        " the same model config): --init-policy for a policy trained beside another map"
+        " module, e.g. the shipped policy fine-tuned on a retrained map module's maps",
+    )  # fmt: skip
     until: str = _f("policy", "the last stage to train; the checkpoint is written after it")
     init_map_text: str = _f(
         "", "a fresh map stage starts its instruction embedding and transformer from this file"
@@ -620,7 +625,19 @@ def _init_weights(
     return {k: v for k, v in weights.items() if k.startswith(shared)}
 
 
-def _source_weights(run: str) -> tuple[dict[str, torch.Tensor], dict, list[str]]:
+def _policy_weights(run: str, config: ModelConfig) -> dict[str, torch.Tensor]:
+    """The trained policy of a run (--policy-from), checked against `config`."""
+    weights, their_config, their_done = _source_weights(run, "--policy-from")
+    if "policy" not in their_done:
+        raise ValueError(f"--policy-from {run}: its policy stage is not done")
+    if their_config != json.loads(config.to_json()):
+        raise ValueError(f"--policy-from {run}: saved with another model config")
+    return {k: v for k, v in weights.items() if k.startswith(_stage_prefixes(["policy"]))}
+
+
+def _source_weights(
+    run: str, flag: str = "--init-from"
+) -> tuple[dict[str, torch.Tensor], dict, list[str]]:
     """(state dict, model config, stages done) of an --init-from run: its training state,
     or, where the state is gone (a model restored from git by scripts/restore_spt.sh), its
     checkpoint, taken as fully trained."""
@@ -629,11 +646,11 @@ def _source_weights(run: str) -> tuple[dict[str, torch.Tensor], dict, list[str]]
         files, scalars = state
         if not {"tokenizer", "frame", "map"} <= set(scalars["done"]):
             done = scalars["done"]
-            raise ValueError(f"--init-from {run}: its map stage is not done (done: {done})")
+            raise ValueError(f"{flag} {run}: its map stage is not done (done: {done})")
         return files["model.safetensors"], scalars["model_config"], list(scalars["done"])
     checkpoint = Path(run) / "checkpoint"
     if not (checkpoint / "manifest.json").is_file():
-        raise FileNotFoundError(f"--init-from {run}: neither {run}/state nor {checkpoint}")
+        raise FileNotFoundError(f"{flag} {run}: neither {run}/state nor {checkpoint}")
     model = MapDreamModel.load(checkpoint)
     return model.state_dict(), json.loads(model.config.to_json()), list(STAGES)
 
@@ -696,6 +713,8 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         init_stages(cfg)
     elif cfg.init_policy:
         raise ValueError("--init-policy starts the policy from --init-from's: give --init-from")
+    if cfg.init_policy and cfg.policy_from:
+        raise ValueError("--init-policy and --policy-from both say where the policy starts")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -729,6 +748,8 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
             wanted = [k for k in model.state_dict() if k.startswith(_stage_prefixes(done))]
             if any(k in missing for k in wanted):
                 raise ValueError(f"--init-from {cfg.init_from}: weights missing: {missing}")
+        if cfg.policy_from:
+            model.load_state_dict(_policy_weights(cfg.policy_from, model.config), strict=False)
         if cfg.init_map_text:
             if "map" in done:
                 raise ValueError("--init-map-text starts a fresh map stage: not with map kept")

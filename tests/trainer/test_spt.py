@@ -362,6 +362,26 @@ def test_init_policy_continues_the_source_runs_policy(full_run, samples, tmp_pat
         run_spt(smoke(samples, tmp_path / "c", init_from=str(half), init_policy=True))
 
 
+def test_policy_from_starts_the_policy_from_another_runs(full_run, samples, tmp_path):
+    half = tmp_path / "half"
+    run_spt(smoke(samples, half, until="map", seed=2))
+    model = run_spt(smoke(samples, tmp_path / "a", init_from=str(half),
+                          policy_from=str(full_run), seed=1, policy_steps=2))  # fmt: skip
+    source = MapDreamModel.load(full_run / "checkpoint").state_dict()
+    mapper = MapDreamModel.load(half / "checkpoint").state_dict()
+    fresh = build_model(model.config, model.tokenizer, seed=1).state_dict()
+    mine = model.state_dict()
+    for name in [k for k in mine if k.startswith("policy.")]:
+        assert (mine[name] - source[name]).norm() <= (mine[name] - fresh[name]).norm(), name
+    for name in [k for k in mine if k.startswith("map_module.")]:
+        assert torch.equal(mine[name], mapper[name]), name  # the map module is the other run's
+    with pytest.raises(ValueError, match="policy stage is not done"):
+        run_spt(smoke(samples, tmp_path / "b", init_from=str(half), policy_from=str(half)))
+    with pytest.raises(ValueError, match="both say"):
+        run_spt(smoke(samples, tmp_path / "c", init_from=str(full_run), init_policy=True,
+                      policy_from=str(full_run)))  # fmt: skip
+
+
 @pytest.mark.parametrize("fine_tune", [False, True])
 def test_init_keep_retrains_the_map_stage_and_until_stops_after_it(
     full_run, samples, tmp_path, fine_tune
