@@ -99,11 +99,16 @@ class SampleTable:
         step: int,
         rank: int,
         counterfactual: float = 0.0,
+        start: float = 0.0,
     ) -> torch.Tensor:
         """Sample indices of one batch, uniform over all collected samples (a seed per step),
-        each replaced by its counterfactual row with probability `counterfactual`."""
+        each replaced by its rollout's first state with probability `start`, then by its
+        counterfactual row with probability `counterfactual`."""
         g = torch.Generator().manual_seed(hash_seed(seed, stage, step, rank))
         idx = torch.randint(self.n_real, (batch_size,), generator=g)
+        if start > 0:
+            first = self.rollout_first[self.rollout[idx]]
+            idx = torch.where(torch.rand(batch_size, generator=g) < start, first, idx)
         if counterfactual > 0:
             if not self._cf:
                 raise ValueError("counterfactual draws need SampleTable(counterfactual=True)")

@@ -252,6 +252,20 @@ def test_batches_are_drawn_across_all_rollouts_and_repeat_by_step(samples):
     assert len(seen) == table.index.n_rollouts  # 160 draws reach every rollout
 
 
+def test_start_share_draws_first_states_and_leaves_plain_draws_alone(samples, tmp_path):
+    table = SampleTable(str(samples), 4, progress=False)
+    plain = table.draw(64, seed=0, stage=2, step=1, rank=0)
+    assert torch.equal(plain, table.draw(64, seed=0, stage=2, step=1, rank=0, start=0.0))
+    starts = table.draw(64, seed=0, stage=2, step=1, rank=0, start=1.0)
+    assert torch.equal(starts, table.rollout_first[table.rollout[plain]])
+    assert (table.t[starts] == 0).all()
+    some = table.draw(64, seed=0, stage=2, step=1, rank=0, start=0.5)
+    moved = some != plain
+    assert 0 < moved.sum() < 64 and (table.t[some[moved]] == 0).all()
+    with pytest.raises(ValueError, match="map-start-share"):
+        run_spt(smoke(samples, tmp_path / "bad", map_start_share=1.5))
+
+
 def test_resume_continues_and_matches_an_uninterrupted_run(samples, full_run, tmp_path):
     out = tmp_path / "run"
     assert run_spt(smoke(samples, out, stop_after_steps=27)) is None  # 12 + 12 frame + 3 map
