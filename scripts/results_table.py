@@ -21,6 +21,10 @@ outside the success distance (split by whether the agent had come within it befo
 route, or a goal passed and left), or at the step budget, there either still walking or turning
 in place (no forward move in the last `TURN_LOOP_ACTIONS` actions: greedy decoding caught in
 a left/right cycle such as LLL, RRR, LLL, ...).
+`--routes` then looks at the wrong STOPs never near the goal: how many started toward it
+(nearer after the first `EARLY_ACTIONS` actions than at the start: the agent read the opening
+right and went wrong later), how near they came, and how long their path was against the
+reference path.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +40,7 @@ from mapdream.sim.metrics import read_records, summarize
 
 PERCENT = ("sr", "spl", "osr", "ndtw", "sdtw")
 TURN_LOOP_ACTIONS = 30  # ten chunks without a forward move: no longer going anywhere
+EARLY_ACTIONS = 20  # about the opening leg: a turn and a few metres
 ENDINGS = (
     "success",
     "wrong STOP, never near the goal",
@@ -141,6 +147,26 @@ def endings(directory: Path, episodes: int | None = None) -> str:
     return f"| {label(directory)} | {len(records)} | " + " | ".join(map(str, counts)) + " |"
 
 
+def routes(directory: Path, episodes: int | None = None) -> str:
+    """One row on the wrong STOPs never near the goal: how many there are, the share that
+    started toward the goal, the median closest approach and path / reference length."""
+    lost = [r for r in records_by_id(directory)[:episodes] if ending(r) == ENDINGS[1]]
+    if not lost:
+        return f"| {label(directory)} | 0 | - | - | - |"
+    early = [r["distances_m"][min(EARLY_ACTIONS, len(r["distances_m"]) - 1)] for r in lost]
+    started = sum(d < r["distances_m"][0] for d, r in zip(early, lost, strict=True))
+    closest = statistics.median(min(r["distances_m"]) for r in lost)
+    ratio = statistics.median(r["path_length_m"] / reference_length(r) for r in lost)
+    share = 100 * started / len(lost)
+    return f"| {label(directory)} | {len(lost)} | {share:.1f}% | {closest:.2f} | {ratio:.2f} |"
+
+
+def reference_length(record: dict[str, Any]) -> float:
+    """Length of the episode's reference path (its `gt_locations`), in metres."""
+    points = record["gt_locations"]
+    return sum(math.dist(a, b) for a, b in zip(points, points[1:])) or float("nan")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dirs", nargs="+", type=Path, help="eval output directories")
@@ -159,6 +185,11 @@ def main() -> None:
     parser.add_argument(
         "--endings", action="store_true",
         help="then count how each directory's episodes end (STOP, out of steps, turn loop)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--routes", action="store_true",
+        help="then, of the wrong STOPs never near the goal: how many started toward it, how"
+        " near they came, their path against the reference's length",
     )  # fmt: skip
     args = parser.parse_args()
     for d in args.dirs:
@@ -186,6 +217,12 @@ def main() -> None:
         print("|" + "---|" * (len(ENDINGS) + 2))
         for d in args.dirs:
             print(endings(d, args.episodes))
+    if args.routes:
+        print(f"\n| agent | {ENDINGS[1]} | started toward the goal (first {EARLY_ACTIONS} actions)"
+              " | closest approach, median (m) | path / reference length, median |")  # fmt: skip
+        print("|---|---|---|---|---|")
+        for d in args.dirs:
+            print(routes(d, args.episodes))
 
 
 if __name__ == "__main__":

@@ -59,6 +59,27 @@ def test_endings_row_counts_episodes_in_id_order(table, tmp_path: Path) -> None:
     assert table.endings(run, episodes=1) == "| run | 1 | 1 | 0 | 0 | 0 | 0 |"  # id 1 only
 
 
+def walked(episode_id: int, xs: list[float]) -> dict:
+    """An episode through the positions (x, 0, 0) of `xs`, one action each, STOP last."""
+    positions = [(x, 0.0, 0.0) for x in xs]
+    actions = [F] * (len(xs) - 2) + [S]
+    return build_record(episode_id, positions, [math.dist(p, GOAL) for p in positions],
+                        actions, GT, 4.0)  # fmt: skip
+
+
+def test_routes_split_the_lost_episodes_by_their_opening(table, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    still = walked(1, [0.0, 0.0])  # never moves: 4 m away throughout
+    opened = walked(2, [0.0] + [0.5] * 20 + [-2.0, -2.0])  # 3.5 m after 20 actions, then away
+    assert table.ending(still) == table.ending(opened) == table.ENDINGS[1]
+    write_records(run / "episodes.jsonl", [still, opened, record(3, [F, F, S])])  # 3: success
+    # one of the two started toward the goal; closest 4.0 and 3.5 m; paths 0 and 3 m of 4
+    assert table.routes(run) == "| run | 2 | 50.0% | 3.75 | 0.38 |"
+    assert table.routes(run, episodes=1) == "| run | 1 | 0.0% | 4.00 | 0.00 |"
+    assert table.routes(run, episodes=0) == "| run | 0 | - | - | - |"
+
+
 def test_mcnemar_exact_p_by_hand(table) -> None:
     assert table.mcnemar_exact_p(0, 0) == 1.0
     assert table.mcnemar_exact_p(3, 0) == pytest.approx(2 * 1 / 8)  # 2 * P(X <= 0), n = 3
