@@ -30,6 +30,7 @@ reference path.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import statistics
@@ -164,7 +165,7 @@ def routes(directory: Path, episodes: int | None = None) -> str:
 def reference_length(record: dict[str, Any]) -> float:
     """Length of the episode's reference path (its `gt_locations`), in metres."""
     points = record["gt_locations"]
-    return sum(math.dist(a, b) for a, b in zip(points, points[1:])) or float("nan")
+    return sum(math.dist(a, b) for a, b in itertools.pairwise(points)) or float("nan")
 
 
 def main() -> None:
