@@ -26,6 +26,7 @@ from mapdream.model.context import StepContext
 from mapdream.model.frame_encoder import FrameEncoder, resize_frames
 from mapdream.model.mapdream_model import MapDreamModel
 from mapdream.pipeline import history_slots, pack_history, pack_poses
+from mapdream.sim.episode import Action
 from mapdream_trainer.counterfactual import Counterfactuals
 
 
@@ -61,6 +62,7 @@ class SampleTable:
         self.n_real = len(self.rollout)
         self.progress = progress
         self._bev: torch.Tensor | None = None
+        self._turns: torch.Tensor | None = None
         self._cf: list[Counterfactuals] = []
         if counterfactual:
             self._add_counterfactuals()
@@ -100,21 +102,40 @@ class SampleTable:
         rank: int,
         counterfactual: float = 0.0,
         start: float = 0.0,
+        turn: float = 0.0,
     ) -> torch.Tensor:
         """Sample indices of one batch, uniform over all collected samples (a seed per step),
-        each replaced by its rollout's first state with probability `start`, then by its
-        counterfactual row with probability `counterfactual`."""
+        each replaced by its rollout's first state with probability `start`, or else by a
+        turning state (`turn_rows`) with probability `turn`, then by its counterfactual row
+        with probability `counterfactual`."""
         g = torch.Generator().manual_seed(hash_seed(seed, stage, step, rank))
         idx = torch.randint(self.n_real, (batch_size,), generator=g)
         if start > 0:
             first = self.rollout_first[self.rollout[idx]]
             idx = torch.where(torch.rand(batch_size, generator=g) < start, first, idx)
+        if turn > 0:
+            rows = self.turn_rows()
+            if len(rows) == 0:
+                raise ValueError("turning-state draws: no sample whose expert turns next")
+            pick = rows[torch.randint(len(rows), (batch_size,), generator=g)]
+            flip = (torch.rand(batch_size, generator=g) < turn) & (self.t[idx] > 0)
+            idx = torch.where(flip, pick, idx)
         if counterfactual > 0:
             if not self._cf:
                 raise ValueError("counterfactual draws need SampleTable(counterfactual=True)")
             flip = (torch.rand(batch_size, generator=g) < counterfactual) & self.cf_valid[idx]
             idx = torch.where(flip, idx + self.n_real, idx)
         return idx
+
+    def turn_rows(self) -> torch.Tensor:
+        """The collected rows past a rollout's start whose expert turns next: the route's
+        bends, where the way so far does not say the way on."""
+        if self._turns is None:
+            turning = (self.labels[: self.n_real, 0] == Action.TURN_LEFT) | (
+                self.labels[: self.n_real, 0] == Action.TURN_RIGHT
+            )
+            self._turns = torch.nonzero(turning & (self.t[: self.n_real] > 0)).flatten()
+        return self._turns
 
     def bev(self) -> torch.Tensor:
         """Every sample's GT BEV map, (N, S, S, 3) uint8, decoded once."""

@@ -137,6 +137,11 @@ class SPTConfig:
         " history yet, so only the instruction says which way the goal lies (the probe at"
         " --every 1000: the BOS state knows it there, the drawn map hardly)",
     )  # fmt: skip
+    map_turn_share: float = _f(
+        0.0, "share of the map stage's samples (past a rollout's start) replaced by a state"
+        " where the expert turns next: the route's bends, where the way so far does not say"
+        " the way on and only the instruction can",
+    )  # fmt: skip
     no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
     codebook_size: int = _f(
         0, "BEV tokenizer codes (0: the model's default, 256; the codebook ablation's 1024)"
@@ -505,8 +510,8 @@ def run_stage(
     parts: dict[str, float] = {}
     while step < total and done_here < budget:
         share = cfg.counterfactual if stage in ("map", "policy") else 0.0
-        start = cfg.map_start_share if stage == "map" else 0.0
-        idx = data.table.draw(cfg.batch_size, cfg.seed, i, step, d.rank, share, start)
+        start, turn = (cfg.map_start_share, cfg.map_turn_share) if stage == "map" else (0, 0)
+        idx = data.table.draw(cfg.batch_size, cfg.seed, i, step, d.rank, share, start, turn)
         lr = tu.cosine_lr(step, total, base_lr, warmup, cfg.min_lr_frac)
         for g in opt.param_groups:
             g["lr"] = lr
@@ -729,8 +734,10 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         raise FileExistsError(f"{out} holds a run: pass --resume to continue it, or a new --out")
     if not 0.0 <= cfg.counterfactual < 1.0:
         raise ValueError(f"--counterfactual must be in [0, 1), got {cfg.counterfactual}")
-    if not 0.0 <= cfg.map_start_share <= 1.0:
-        raise ValueError(f"--map-start-share must be in [0, 1], got {cfg.map_start_share}")
+    for name in ("map_start_share", "map_turn_share"):
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            flag = "--" + name.replace("_", "-")
+            raise ValueError(f"{flag} must be in [0, 1], got {getattr(cfg, name)}")
     table = SampleTable(cfg.data, 1, d.is_main, counterfactual=cfg.counterfactual > 0)
     mc = model_config(cfg, table.index.frame(0, 0).shape[0], table.index.bev(0, 0).shape[0])
     table.history_frames = mc.history_frames

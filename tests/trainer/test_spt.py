@@ -266,6 +266,20 @@ def test_start_share_draws_first_states_and_leaves_plain_draws_alone(samples, tm
         run_spt(smoke(samples, tmp_path / "bad", map_start_share=1.5))
 
 
+def test_turn_share_draws_states_where_the_expert_turns(samples, tmp_path):
+    table = SampleTable(str(samples), 4, progress=False)
+    rows = table.turn_rows()
+    assert len(rows) > 0 and (table.t[rows] > 0).all()
+    assert torch.isin(table.labels[rows, 0], torch.tensor([2, 3])).all()  # TURN_LEFT, RIGHT
+    plain = table.draw(64, seed=0, stage=2, step=1, rank=0)
+    turned = table.draw(64, seed=0, stage=2, step=1, rank=0, turn=1.0)
+    starts = table.t[plain] == 0
+    assert torch.equal(turned[starts], plain[starts])  # a rollout's first state stays
+    assert torch.isin(turned[~starts], rows).all()
+    with pytest.raises(ValueError, match="map-turn-share"):
+        run_spt(smoke(samples, tmp_path / "bad", map_turn_share=-0.1))
+
+
 def test_resume_continues_and_matches_an_uninterrupted_run(samples, full_run, tmp_path):
     out = tmp_path / "run"
     assert run_spt(smoke(samples, out, stop_after_steps=27)) is None  # 12 + 12 frame + 3 map
