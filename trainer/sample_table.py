@@ -128,13 +128,15 @@ class SampleTable:
         return idx
 
     def turn_rows(self) -> torch.Tensor:
-        """The collected rows past a rollout's start whose expert turns next: the route's
-        bends, where the way so far does not say the way on."""
+        """The collected rows where the route bends: past a rollout's start, the expert
+        turns next after it would have gone forward at the state before (where the way so
+        far does not say the way on)."""
         if self._turns is None:
-            turning = (self.labels[: self.n_real, 0] == Action.TURN_LEFT) | (
-                self.labels[: self.n_real, 0] == Action.TURN_RIGHT
-            )
-            self._turns = torch.nonzero(turning & (self.t[: self.n_real] > 0)).flatten()
+            now = self.labels[: self.n_real, 0]
+            before = torch.cat([now.new_zeros(1), now[:-1]])  # the previous row's label
+            turning = (now == Action.TURN_LEFT) | (now == Action.TURN_RIGHT)
+            onset = turning & (before == Action.MOVE_FORWARD) & (self.t[: self.n_real] > 0)
+            self._turns = torch.nonzero(onset).flatten()
         return self._turns
 
     def bev(self) -> torch.Tensor:

@@ -271,6 +271,7 @@ def test_turn_share_draws_states_where_the_expert_turns(samples, tmp_path):
     rows = table.turn_rows()
     assert len(rows) > 0 and (table.t[rows] > 0).all()
     assert torch.isin(table.labels[rows, 0], torch.tensor([2, 3])).all()  # TURN_LEFT, RIGHT
+    assert (table.labels[rows - 1, 0] == 1).all()  # MOVE_FORWARD at the state before
     plain = table.draw(64, seed=0, stage=2, step=1, rank=0)
     turned = table.draw(64, seed=0, stage=2, step=1, rank=0, turn=1.0)
     starts = table.t[plain] == 0
