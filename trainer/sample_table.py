@@ -106,8 +106,8 @@ class SampleTable:
     ) -> torch.Tensor:
         """Sample indices of one batch, uniform over all collected samples (a seed per step),
         each replaced by its rollout's first state with probability `start`, or else by a
-        turning state (`turn_rows`) with probability `turn`, then by its counterfactual row
-        with probability `counterfactual`."""
+        bend of a route (`turn_rows`) with probability `turn`, then by its counterfactual
+        row with probability `counterfactual`."""
         g = torch.Generator().manual_seed(hash_seed(seed, stage, step, rank))
         idx = torch.randint(self.n_real, (batch_size,), generator=g)
         if start > 0:
@@ -116,7 +116,7 @@ class SampleTable:
         if turn > 0:
             rows = self.turn_rows()
             if len(rows) == 0:
-                raise ValueError("turning-state draws: no sample whose expert turns next")
+                raise ValueError("bend draws: no sample where the expert turns after going forward")
             pick = rows[torch.randint(len(rows), (batch_size,), generator=g)]
             flip = (torch.rand(batch_size, generator=g) < turn) & (self.t[idx] > 0)
             idx = torch.where(flip, pick, idx)

@@ -138,9 +138,9 @@ class SPTConfig:
         " --every 1000: the BOS state knows it there, the drawn map hardly)",
     )  # fmt: skip
     map_turn_share: float = _f(
-        0.0, "share of the map stage's samples (past a rollout's start) replaced by a state"
-        " where the expert turns next: the route's bends, where the way so far does not say"
-        " the way on and only the instruction can",
+        0.0, "share of the map stage's samples (past a rollout's start) replaced by a bend of"
+        " a route, where the expert turns after it would have gone forward: there the way so"
+        " far does not say the way on, and only the instruction can",
     )  # fmt: skip
     no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
     codebook_size: int = _f(
