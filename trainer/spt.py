@@ -649,7 +649,7 @@ def _policy_weights(run: str, config: ModelConfig) -> dict[str, torch.Tensor]:
 def _source_weights(
     run: str, flag: str = "--init-from"
 ) -> tuple[dict[str, torch.Tensor], dict, list[str]]:
-    """(state dict, model config, stages done) of an --init-from run: its training state,
+    """(state dict, model config, stages done) of a run (`flag`): its training state,
     or, where the state is gone (a model restored from git by scripts/restore_spt.sh), its
     checkpoint, taken as fully trained."""
     state = tu.load_state(Path(run) / "state")
