@@ -40,6 +40,12 @@ simulator's `ground_truth_bev()`; the expert's chunk is the collection's label
    within 45 deg of the GT map's direction, and on an opening turn's side. It tells whether
    the module's prefix knows where the goal is, whatever its map tokens draw.
 
+7. opening turn and bends: at the first state of episodes whose instruction opens with a
+   left or right turn, and at the bends of the GT route (past the start, a turn right after
+   going forward: `bend_onset`), how often the policy turns that way and the generated map
+   puts the goal on that side. `--bends` probes the bends alone, so that every figure
+   above is the bends' own: where the way so far does not say the way on.
+
 A no-map checkpoint (config.use_map False) skips the map figures and says so.
 """
 
@@ -88,6 +94,7 @@ from mapdream_trainer.probe_metrics import (
     pixel_sets,
     straight_ahead_hits,
 )
+from mapdream_trainer.sample_table import bend_onset
 
 FIGURES_HELP = """figures (see docs/training.md, "The probe"):
   sensitivity   mean NLL of the GT map's tokens (map module, teacher forced) and of the
@@ -111,6 +118,8 @@ FIGURES_HELP = """figures (see docs/training.md, "The probe"):
   opening turn  at the first state of episodes whose instruction opens with a left or
                 right turn: how often the policy's first action turns that way, and how
                 often the generated map puts the goal on that side
+  bends         the same at the GT route's bends (a turn right after going forward, past
+                the start), with the expert's turn; --bends probes only these states
 """
 
 
@@ -122,6 +131,7 @@ class ProbeConfig:
     split: str = "val_unseen"
     episodes: int = 40  # the split's first N episodes
     every: int = 4  # probe every K-th state of each oracle replay (state 0 first)
+    bends: bool = False  # probe the replays' bends instead (`bend_onset`); `every` unused
     data_dir: Path | None = None  # read SPLIT.json.gz from here when present
     out: Path | None = None  # also write probe.json and probe.md here
     seed: int = 0  # the donor derangement of the input swaps
@@ -157,6 +167,7 @@ class ProbeState:
     view_bev: np.ndarray  # (S, S, 3) uint8, the GT map of the current pose's view alone
     expert_chunk: tuple[int, ...]  # the expert's next N actions (the training label)
     t: int = 0  # the state's step in the replay
+    bend: bool = False  # the GT route bends here (`bend_onset`)
 
 
 @dataclass
@@ -169,25 +180,41 @@ class Served:
     first_action: int
 
 
-def replay(sim, episode: Episode, gt: EpisodeGT, every: int, chunk: int) -> list[ProbeState]:
-    """Every `every`-th state of the episode's GT actions replayed by the evaluator's run."""
+def bends_of(actions: tuple[int, ...] | list[int]) -> np.ndarray:
+    """Per step of a GT action sequence, whether the route bends there (`bend_onset`)."""
+    now = np.asarray(actions, dtype=np.int64)
+    before = np.concatenate([[int(Action.STOP)], now[:-1]]) if len(now) else now
+    return bend_onset(now, before, np.arange(len(now)))
+
+
+def replay(
+    sim, episode: Episode, gt: EpisodeGT, every: int, chunk: int, bends: bool = False
+) -> list[ProbeState]:
+    """Every `every`-th state of the episode's GT actions replayed by the evaluator's run, or
+    with `bends` its bends alone; each state's frames are all those since the last one."""
     run = EpisodeRun(sim, episode, gt)
     gx, _, gz = episode.goal_position
     expert = ShortestPathExpert.toward(sim.grid, gx, gz, motion=sim.motion)
     labeler = ExpertLabeler(expert, sim.grid, sim.motion)
-    states, t = [], 0
+    bend = bends_of(gt.actions)
+    states: list[ProbeState] = []
+    frames, poses, t = [], [], 0
     while not run.done:
-        label = tuple(int(a) for a in labeler.chunk(sim.pose, chunk))
-        frames = [o.rgb for o in run.pending]
-        poses = [o.pose.odometry() for o in run.pending]
-        bev, view = sim.ground_truth_bev(), sim.current_view_bev()
-        states.append(
-            ProbeState(
-                episode.episode_id, episode.instruction_text, frames, poses, bev, view, label, t
-            )
-        )
-        run.execute(list(gt.actions[t : t + every]))  # an empty chunk is STOP
-        t += every
+        frames += [o.rgb for o in run.pending]
+        poses += [o.pose.odometry() for o in run.pending]
+        at_bend = t < len(bend) and bool(bend[t])
+        if at_bend if bends else t % every == 0:
+            label = tuple(int(a) for a in labeler.chunk(sim.pose, chunk))
+            bev, view = sim.ground_truth_bev(), sim.current_view_bev()
+            states.append(
+                ProbeState(
+                    episode.episode_id, episode.instruction_text, frames, poses, bev, view,
+                    label, t, at_bend,
+                )
+            )  # fmt: skip
+            frames, poses = [], []
+        run.execute(list(gt.actions[t : t + 1]))  # an empty chunk is STOP
+        t += 1
     return states
 
 
@@ -246,7 +273,7 @@ def collect(
         for lo in range(0, len(pairs), cfg.batch):
             group: list[ProbeState] = []
             for episode, gt in pairs[lo : lo + cfg.batch]:
-                group += replay(sim, episode, gt, cfg.every, mc.chunk_actions)
+                group += replay(sim, episode, gt, cfg.every, mc.chunk_actions, cfg.bends)
                 bar.update(1)
             served += serve(model, group)
             for s in group:
@@ -449,7 +476,8 @@ def analyse(
     report = {
         "split": cfg.split,
         "episodes": len({s.episode_id for s in states}),
-        "every": cfg.every,
+        "every": None if cfg.bends else cfg.every,
+        "bends": cfg.bends,
         "states": len(states),
         "seed": cfg.seed,
         "use_map": use_map,
@@ -463,6 +491,7 @@ def analyse(
         "tokens": None,
         "instruction_effect": None,
         "opening_turn": opening_turn(states, served),
+        "bend_turn": bend_turn(states, served),
         "first_action_agreement": agree,
         "goal_head": None,
         "skipped": [],
@@ -507,6 +536,31 @@ def opening_turn(states: list[ProbeState], served: list[Served]) -> dict:
     }
 
 
+def bend_turn(states: list[ProbeState], served: list[Served]) -> dict:
+    """At the probed bends (`ProbeState.bend`), where the way so far does not say the way
+    on: the share where the policy's first action turns the expert's way, and where the
+    generated map's goal direction lies on that side."""
+    m_per_px = BEVSpec().m_per_px
+    rows = []
+    for s, sv in zip(states, served, strict=True):
+        if not s.bend:
+            continue
+        turn = s.expert_chunk[0]
+        deg = goal_direction_deg(sv.bev[..., 1], m_per_px) if sv.bev is not None else None
+        on_side = None if deg is None else (deg < 0) == (turn == Action.TURN_LEFT)
+        rows.append(
+            (sv.first_action == turn, on_side, turn in (Action.TURN_LEFT, Action.TURN_RIGHT))
+        )
+    turning = [r for r in rows if r[2]]  # the expert's label turns (the GT route may differ)
+    maps = [r[1] for r in turning if r[1] is not None]
+    return {
+        "states": len(rows),
+        "expert_turns": len(turning),
+        "policy_turns_that_way": float(np.mean([r[0] for r in turning])) if turning else None,
+        "map_goal_on_that_side": float(np.mean(maps)) if maps else None,
+    }
+
+
 def probe(cfg: ProbeConfig, progress: bool = True) -> dict:
     """Run the probe; writes OUT/probe.json and OUT/probe.md when `out` is set."""
     ecfg = cfg.eval_config()
@@ -543,9 +597,10 @@ def fmt_pct(x: float | None) -> str:
 
 def format_markdown(r: dict) -> str:
     """The report as markdown tables."""
+    at = "their bends" if r.get("bends") else f"every {r['every']}th"
     out = [
         f"probe of {r['model_version']} on {r['split']}: {r['states']} states of "
-        f"{r['episodes']} oracle replays (every {r['every']}th), {r['wall_s']} s",
+        f"{r['episodes']} oracle replays ({at}), {r['wall_s']} s",
         "",
         "| NLL (nats) | as served | instruction swapped | current swapped | history swapped "
         "| no history |",
@@ -611,6 +666,15 @@ def format_markdown(r: dict) -> str:
         f"map puts the goal on that side {fmt_pct(o['map_goal_on_that_side'])} (the expert "
         f"turns that way {fmt_pct(o['expert_turns_that_way'])})",
     ]
+    b = r.get("bend_turn")
+    if b is not None and b["states"]:
+        out += [
+            "",
+            f"bends of the GT route ({b['states']} probed, the expert turns at "
+            f"{b['expert_turns']}): the policy turns the expert's way "
+            f"{fmt_pct(b['policy_turns_that_way'])}, the generated map puts the goal on that "
+            f"side {fmt_pct(b['map_goal_on_that_side'])}",
+        ]
     a = r["first_action_agreement"]
     out += [
         "",
@@ -647,12 +711,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=d.episodes,
         help=f"the split's first N episodes (default {d.episodes})",
     )
-    p.add_argument(
+    at = p.add_mutually_exclusive_group()
+    at.add_argument(
         "--every",
         type=int,
         default=d.every,
         metavar="K",
         help=f"probe every K-th state of each oracle replay (default {d.every})",
+    )
+    at.add_argument(
+        "--bends",
+        action="store_true",
+        help="probe only the bends of each oracle replay: past the start, where the GT "
+        "route turns after going forward (the way so far does not say the way on)",
     )
     p.add_argument("--data-dir", type=Path, help="read the split's json.gz from here if written")
     p.add_argument("--out", type=Path, help="also write probe.json and probe.md here")

@@ -30,6 +30,16 @@ from mapdream.sim.episode import Action
 from mapdream_trainer.counterfactual import Counterfactuals
 
 
+def bend_onset(
+    now: np.ndarray | torch.Tensor, before: np.ndarray | torch.Tensor, t: np.ndarray | torch.Tensor
+) -> np.ndarray | torch.Tensor:
+    """Where a route bends: past the start (t > 0), the action is a turn and the action
+    before it went forward. Elementwise on numpy arrays or tensors of the same shape; the
+    one definition of a bend that the bend draws (`turn_rows`) and `probe --bends` share."""
+    turning = (now == Action.TURN_LEFT) | (now == Action.TURN_RIGHT)
+    return turning & (before == Action.MOVE_FORWARD) & (t > 0)
+
+
 class SampleTable:
     """Per sample: rollout, state index, pose, expert labels; per rollout: instruction, kind.
 
@@ -134,9 +144,7 @@ class SampleTable:
         if self._turns is None:
             now = self.labels[: self.n_real, 0]
             before = torch.cat([now.new_zeros(1), now[:-1]])  # the previous row's label
-            turning = (now == Action.TURN_LEFT) | (now == Action.TURN_RIGHT)
-            onset = turning & (before == Action.MOVE_FORWARD) & (self.t[: self.n_real] > 0)
-            self._turns = torch.nonzero(onset).flatten()
+            self._turns = torch.nonzero(bend_onset(now, before, self.t[: self.n_real])).flatten()
         return self._turns
 
     def bev(self) -> torch.Tensor:

@@ -23,7 +23,7 @@ from mapdream_trainer import evaluate as ev
 from mapdream_trainer import probe_metrics as pm
 from mapdream_trainer.cli import main
 from mapdream_trainer.goal_head import GoalHead
-from mapdream_trainer.probe import replay, serve
+from mapdream_trainer.probe import bends_of, replay, serve
 from tests.tiny_models import random_context, tiny_config
 
 PROBE_TABLE = Path(__file__).resolve().parents[2] / "scripts" / "probe_table.py"
@@ -262,6 +262,31 @@ def test_serve_gives_the_contexts_the_step_conditioned_on(pairs, tiny_model):
         assert sv.bev.shape == (96, 96, 3)
 
 
+def test_bends_are_turns_right_after_going_forward_past_the_start():
+    f, left, right, stop = (int(a) for a in (Action.MOVE_FORWARD, Action.TURN_LEFT,
+                                            Action.TURN_RIGHT, Action.STOP))  # fmt: skip
+    actions = (left, f, f, right, right, f, left, left, f, stop)
+    assert bends_of(actions).tolist() == [False, False, False, True, False, False, True, False,
+                                          False, False]  # fmt: skip
+    assert bends_of(()).tolist() == []
+
+
+def test_replay_at_bends_keeps_every_frame_since_the_last_bend(pairs, tiny_model):
+    cfg = tiny_model.config
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32), bev_spec=BEVSpec())
+    e, g = next((e, g) for e, g in pairs if bends_of(g.actions).sum() >= 2)
+    states = replay(sim, e, g, 4, cfg.chunk_actions, bends=True)
+    every = replay(sim, e, g, 1, cfg.chunk_actions)
+    sim.close()
+    at = np.flatnonzero(bends_of(g.actions)).tolist()
+    assert [s.t for s in states] == at and all(s.bend for s in states)
+    # the first bend's history holds frame 0 on: no frame is lost between probed states
+    assert [len(s.frames) for s in states] == [at[0] + 1, *np.diff(at).tolist()]
+    for s in states:  # the same state as a replay of every step reaches
+        assert (s.gt_bev == every[s.t].gt_bev).all() and s.expert_chunk == every[s.t].expert_chunk
+        assert (s.frames[-1] == every[s.t].frames[-1]).all() and every[s.t].bend
+
+
 # --- the command -----------------------------------------------------------------------
 
 
@@ -319,6 +344,24 @@ def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path
     assert report["skipped"] == []
     again = _run(capsys, *argv, "--every", "6")  # deterministic
     assert {**again, "wall_s": 0} == {**report, "wall_s": 0}
+
+
+def test_cli_at_bends_reports_the_bends_alone(checkpoint, data_dir, pairs, tmp_path, capsys):
+    argv = ["--checkpoint", str(checkpoint), "--data-dir", str(data_dir), "--episodes", "2"]
+    report = _run(capsys, *argv, "--bends", "--out", str(tmp_path))
+    bends = sum(int(bends_of(g.actions).sum()) for _, g in pairs)
+    assert (report["bends"], report["every"], report["states"]) == (True, None, bends)
+    b = report["bend_turn"]
+    assert b["states"] == bends and 0 < b["expert_turns"] <= bends
+    for key in ("policy_turns_that_way", "map_goal_on_that_side"):
+        assert 0.0 <= b[key] <= 1.0
+    assert report["goal_direction"]["states"] + report["goal_direction"]["skipped"] == bends
+    md = (tmp_path / "probe.md").read_text()
+    assert "(their bends)" in md and "bends of the GT route" in md
+    plain = _run(capsys, *argv, "--every", "6")  # bends among every 6th state, if any
+    assert plain["bends"] is False and plain["bend_turn"]["states"] <= bends
+    with pytest.raises(SystemExit):  # one way to pick the states
+        main(["probe", *argv, "--bends", "--every", "2"])
 
 
 def _straight_ahead_head(path: Path, d_model: int) -> Path:
