@@ -52,6 +52,7 @@ class EvalConfig:
     seed: int = 0
     max_steps: int = 500
     batch: int = 1  # model agent: episodes each process runs in lock-step (batched steps)
+    map_guidance: float | None = None  # the map's guidance weight; None: the checkpoint's
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -68,6 +69,10 @@ class EvalConfig:
             raise ValueError("--batch batches the model's steps: it needs the model agent")
         if self.gt_maps and self.agent != "model":
             raise ValueError("--gt-maps needs the model agent")
+        if self.map_guidance is not None and (self.agent != "model" or self.map_guidance < 0):
+            raise ValueError(
+                f"--map-guidance needs the model agent and W >= 0, got {self.map_guidance}"
+            )
 
     def checkpoint_path(self) -> Path:
         """The checkpoint to evaluate; raises FileNotFoundError with how to make one."""
@@ -361,6 +366,8 @@ def load_model(cfg: EvalConfig):
     model = MapDreamModel.load(cfg.checkpoint_path())
     if cfg.gt_maps and not model.config.use_map:
         raise ValueError("--gt-maps needs a model with a map (this checkpoint is no-map)")
+    if cfg.map_guidance is not None:
+        model.set_map_guidance(cfg.map_guidance)
     return model
 
 
@@ -431,6 +438,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "checkpoint": None if model is None else str(cfg.checkpoint_path()),
         "model_version": None if model is None else model.version,
         "gt_maps": cfg.gt_maps,
+        "map_guidance": None if model is None else model.config.map_guidance,
         "seed": cfg.seed,
         "skip_episodes": cfg.skip_episodes,
         "decisions": sum(r.decisions for r in results),
@@ -456,6 +464,19 @@ def format_table(summary: dict) -> str:
     return "\n".join([head, *(f"  {k:<18}{summary[k]:>10.3f}" for k in keys)])
 
 
+def add_guidance_argument(p: argparse.ArgumentParser) -> None:
+    """--map-guidance, shared by `eval` and `probe`."""
+    p.add_argument(
+        "--map-guidance",
+        type=float,
+        metavar="W",
+        help="decode the map with classifier-free guidance of weight W (each token from "
+        "l + W (l - l without the instruction); 0: plain) instead of the checkpoint's "
+        "config.map_guidance; its map stage must have seen masked instructions "
+        "(spt --map-drop-instruction)",
+    )
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The `eval` flags."""
     d = EvalConfig()
@@ -479,6 +500,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--pictures", type=int, default=0, help="PNGs for the first N episodes")
     p.add_argument("--gt-maps", action="store_true", help="feed the policy GT map tokens")
+    add_guidance_argument(p)
     p.add_argument("--seed", type=int, default=d.seed, help="seed (random agent, sampling)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

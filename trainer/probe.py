@@ -74,6 +74,7 @@ from mapdream_trainer.evaluate import (
     DEFAULT_CHECKPOINT,
     EpisodeRun,
     EvalConfig,
+    add_guidance_argument,
     load_episodes,
     load_model,
 )
@@ -138,6 +139,7 @@ class ProbeConfig:
     goal_head: Path | None = None  # the map stage's goal_head.safetensors (figure 6)
     batch: int = 32  # episodes served in lock-step, and states per analysis batch
     max_steps: int = 500
+    map_guidance: float | None = None  # the map's guidance weight; None: the checkpoint's
 
     def __post_init__(self) -> None:
         if self.every < 1 or self.batch < 1:
@@ -152,6 +154,7 @@ class ProbeConfig:
             episodes=self.episodes,
             data_dir=self.data_dir,
             max_steps=self.max_steps,
+            map_guidance=self.map_guidance,
         )
 
 
@@ -743,6 +746,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=d.batch,
         help=f"episodes served in lock-step (default {d.batch})",
     )
+    add_guidance_argument(p)
     p.add_argument(
         "--json", action="store_true", help="print the JSON report instead of the tables"
     )

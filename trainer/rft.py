@@ -336,6 +336,12 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
     model = MapDreamModel.load(cfg.init).to(d.device).eval()
     if cfg.freeze_policy and not model.config.use_map:
         raise ValueError("--freeze-policy: this checkpoint has no map module to train")
+    if model.config.map_guidance and not cfg.freeze_map:
+        # GRPO's ratio needs the sampled maps' log-probs teacher forced: guided ones are not
+        raise ValueError(
+            f"{cfg.init} decodes maps with guidance {model.config.map_guidance}: RFT can train "
+            "its map module only unguided (pass --freeze-map)"
+        )
     ref = JointLogprobs(copy.deepcopy(model).requires_grad_(False), cfg) if cfg.kl_coef else None
     model.requires_grad_(False)
     if not cfg.freeze_policy:

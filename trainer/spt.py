@@ -142,6 +142,11 @@ class SPTConfig:
         " a route, where the expert turns after it would have gone forward: there the way so"
         " far does not say the way on, and only the instruction can",
     )  # fmt: skip
+    map_drop_instruction: float = _f(
+        0.0, "share of the map stage's samples whose instruction is masked whole (positions"
+        " kept): the unconditional map that classifier-free guidance (ModelConfig.map_guidance,"
+        " `eval --map-guidance`) subtracts, so that the instruction's effect can be amplified",
+    )  # fmt: skip
     no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
     codebook_size: int = _f(
         0, "BEV tokenizer codes (0: the model's default, 256; the codebook ablation's 1024)"
@@ -245,6 +250,10 @@ def map_loss(
     the auxiliary goal-direction loss (with `goal_head`) and the loss on the goal direction
     the free-running map draws (`map_goal_weight`)."""
     mm, tok = model.map_module, model.bev_tokenizer
+    if cfg.map_drop_instruction > 0:
+        drop = torch.rand(ctx.batch_size, generator=generator) < cfg.map_drop_instruction
+        mask = ctx.instr_mask & ~drop.to(ctx.instr_mask.device)[:, None]
+        ctx = dataclasses.replace(ctx, instr_mask=mask)
     inputs = targets
     if cfg.scheduled_sampling > 0:
         with torch.no_grad():
@@ -734,6 +743,10 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         raise FileExistsError(f"{out} holds a run: pass --resume to continue it, or a new --out")
     if not 0.0 <= cfg.counterfactual < 1.0:
         raise ValueError(f"--counterfactual must be in [0, 1), got {cfg.counterfactual}")
+    if not 0.0 <= cfg.map_drop_instruction < 1.0:
+        raise ValueError(
+            f"--map-drop-instruction must be in [0, 1), got {cfg.map_drop_instruction}"
+        )
     for name in ("map_start_share", "map_turn_share"):
         if not 0.0 <= getattr(cfg, name) <= 1.0:
             flag = "--" + name.replace("_", "-")

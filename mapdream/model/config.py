@@ -89,6 +89,10 @@ class ModelConfig:
     # tokens (odometry from the robot, else dead-reckoned); False: RGB alone, as the paper.
     # Off by default so that configs written before it existed load as what they were.
     use_poses: bool = False
+    # classifier-free guidance of the map module's decoding: each token from
+    # l + w (l - l_no_instruction), the instruction's effect amplified; 0: plain decoding.
+    # The map stage must have seen masked instructions (`spt --map-drop-instruction`).
+    map_guidance: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists)."""

@@ -78,11 +78,16 @@ def generate(
     sampling: SamplingConfig = GREEDY,
     generator: torch.Generator | None = None,
     start: PrefixKV | None = None,
+    guidance: float = 0.0,
 ) -> Generated:
     """Emit `n_tokens` after prefix (B, P, C) + bos (1, 1, C), with a KV cache.
 
     `start` holds the keys and values of tokens that come before `prefix` (the instruction,
     cached per episode); without it `prefix` is the whole sequence.
+
+    `guidance` w > 0 (classifier-free guidance): the batch holds 2B rows, B conditional ones
+    and then their B unconditional twins; each token is chosen from l_c + w (l_c - l_u) and
+    fed to both twins. Tokens and log-probabilities (B, n) are the guided distribution's.
     """
     b = prefix.shape[0]
     length = (0 if start is None else start.k.shape[3]) + prefix.shape[1] + n_tokens  # + bos - 1
@@ -96,11 +101,16 @@ def generate(
     ones = prefix_mask.new_ones(b, 1)
     tokens, logprobs = [], []
     for i in range(n_tokens):
-        token, lp = _choose(head(h), sampling, generator)
+        logits = head(h)
+        if guidance:
+            cond, uncond = logits.chunk(2)
+            logits = cond + guidance * (cond - uncond)
+        token, lp = _choose(logits, sampling, generator)
         tokens.append(token)
         logprobs.append(lp)
         if i + 1 < n_tokens:
-            h = net(embed(token[:, None]), ones, cache)[:, -1]
+            fed = torch.cat([token, token]) if guidance else token
+            h = net(embed(fed[:, None]), ones, cache)[:, -1]
     return Generated(torch.stack(tokens, 1), torch.stack(logprobs, 1))
 
 

@@ -36,6 +36,7 @@ class MapModule(nn.Module):
         self.codes = nn.Embedding(cfg.bev.codebook_size, tc.d_model)
         self.bos = nn.Parameter(torch.zeros(1, 1, tc.d_model))
         self.pose = PoseEmbedding(tc.d_model) if cfg.use_poses else None
+        self.guidance = cfg.map_guidance  # generate's default
         self.net = Transformer(tc)
         init_weights(self)
         needed = cfg.instruction_max_tokens + _frame_slots(cfg) + self.n_tokens
@@ -68,13 +69,32 @@ class MapModule(nn.Module):
         sampling: SamplingConfig = GREEDY,
         generator: torch.Generator | None = None,
         instruction_kv: PrefixKV | None = None,
+        guidance: float | None = None,
     ) -> Generated:
         """BEV tokens (B, n) and their log-probs, with a KV cache.
 
         `instruction_kv`: `instruction_kv(ctx.instr_ids, ctx.instr_mask)` computed earlier
         (the step caches it per episode); the same tokens as without it, to float error.
+        `guidance` w > 0: each token from l + w (l - l_no_instruction), the instruction's
+        effect amplified; "no instruction" is every instruction token masked (positions
+        kept), as `spt --map-drop-instruction` trains it. None: the model's
+        `config.map_guidance`.
         """
+        guidance = self.guidance if guidance is None else guidance
+        if guidance < 0:
+            raise ValueError(f"guidance must be >= 0, got {guidance}")
         prefix, mask = self._prefix(ctx, with_instruction=instruction_kv is None)
+        if guidance:
+            if instruction_kv is None:
+                bare = mask.clone()
+                bare[:, : ctx.instr_ids.shape[1]] = False
+            else:
+                bare = mask
+                blind = PrefixKV(
+                    instruction_kv.k, instruction_kv.v, instruction_kv.key_mask & False
+                )
+                instruction_kv = PrefixKV.cat([instruction_kv, blind])
+            prefix, mask = torch.cat([prefix, prefix]), torch.cat([mask, bare])
         return generate(
             self.net,
             prefix,
@@ -86,6 +106,7 @@ class MapModule(nn.Module):
             sampling,
             generator,
             instruction_kv,
+            guidance,
         )
 
     def log_softmax(

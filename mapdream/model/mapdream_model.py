@@ -7,6 +7,7 @@ either module) and a checkpoint can be checked file by file.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -55,6 +56,14 @@ class MapDreamModel(nn.Module):
         self.actions = ActionVocab(
             tokenizer.action_token_ids, tokenizer.end_id, config.chunk_actions
         )
+
+    def set_map_guidance(self, weight: float) -> None:
+        """Decode maps with classifier-free guidance of this weight from now on (the config
+        says so too, so that a saved checkpoint keeps it); 0: plain decoding."""
+        if weight < 0:
+            raise ValueError(f"map guidance must be >= 0, got {weight}")
+        self.config = dataclasses.replace(self.config, map_guidance=float(weight))
+        self.map_module.guidance = float(weight)
 
     def components(self) -> dict[str, nn.Module]:
         """The trainable parts by name (the checkpoint's file names)."""

@@ -158,3 +158,42 @@ def test_a_cached_instruction_gives_what_the_whole_prefix_gives(tiny_model):
     assert torch.allclose(whole.logprobs, cached.logprobs, atol=1e-5)
     assert torch.equal(act_whole.tokens, act_cached.tokens)
     assert torch.allclose(act_whole.logprobs, act_cached.logprobs, atol=1e-5)
+
+
+def _no_cache_guided(module: MapModule, ctx, w: float) -> torch.Tensor:
+    """Reference guidance: both sequences rerun whole per token, the instruction masked in
+    the second; each token the argmax of l_c + w (l_c - l_u)."""
+    cond = module._prefix(ctx)
+    bare = cond[1].clone()
+    bare[:, : ctx.instr_ids.shape[1]] = False
+    b = ctx.batch_size
+    xs = [torch.cat([cond[0], module.bos.expand(b, 1, -1)], dim=1)] * 2
+    tokens = []
+    for _ in range(module.n_tokens):
+        logits = []
+        for x, mask in zip(xs, (cond[1], bare), strict=True):
+            full = torch.cat([mask, mask.new_ones(b, x.shape[1] - mask.shape[1])], dim=1)
+            logits.append(module._head(module.net(x, full)[:, -1]))
+        best = (logits[0] + w * (logits[0] - logits[1])).argmax(-1)
+        tokens.append(best)
+        xs = [torch.cat([x, module.codes(best[:, None])], dim=1) for x in xs]
+    return torch.stack(tokens, 1)
+
+
+def test_guided_decoding_amplifies_the_instruction(tiny_model):
+    ctx = random_context(tiny_model.config, batch=3, seed=4)
+    module = tiny_model.map_module
+    with torch.no_grad():
+        plain, off = module.generate(ctx), module.generate(ctx, guidance=0.0)
+        guided = module.generate(ctx, guidance=3.0)
+        cached = module.generate(
+            ctx, instruction_kv=module.instruction_kv(ctx.instr_ids, ctx.instr_mask), guidance=3.0
+        )
+        want = _no_cache_guided(module, ctx, 3.0)
+    assert torch.equal(plain.tokens, off.tokens)
+    assert torch.equal(guided.tokens, want) and torch.equal(cached.tokens, want)
+    assert torch.allclose(guided.logprobs, cached.logprobs, atol=1e-5)
+    assert guided.tokens.shape == plain.tokens.shape
+    assert not torch.equal(guided.tokens, plain.tokens)  # w = 3 changes a random model's map
+    with pytest.raises(ValueError, match="guidance must be >= 0"):
+        module.generate(ctx, guidance=-1.0)

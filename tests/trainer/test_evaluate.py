@@ -17,7 +17,7 @@ from mapdream.sim.metrics import METRIC_UUIDS, read_records
 from mapdream.sim.simulator import SimConfig
 from mapdream_trainer import evaluate as ev
 from mapdream_trainer.cli import main
-from mapdream_trainer.evaluate import EvalConfig, ModelAgent, evaluate, run_episode
+from mapdream_trainer.evaluate import EvalConfig, ModelAgent, evaluate, load_model, run_episode
 from tests.tiny_models import tiny_config
 
 STOP, FORWARD, LEFT, RIGHT = (int(a) for a in Action)
@@ -175,6 +175,18 @@ def test_model_agent_sends_every_frame_and_gt_maps(monkeypatch, pairs, tiny_mode
 def test_gt_maps_run_end_to_end(data_dir, checkpoint, tmp_path):
     cfg = cfg_for(data_dir, tmp_path, checkpoint=checkpoint, gt_maps=True, episodes=1)
     assert evaluate(cfg, progress=False)["gt_maps"] is True
+
+
+def test_map_guidance_overrides_the_checkpoints(data_dir, checkpoint, tmp_path):
+    plain = evaluate(cfg_for(data_dir, tmp_path / "a", checkpoint=checkpoint), progress=False)
+    cfg = cfg_for(data_dir, tmp_path / "b", checkpoint=checkpoint, map_guidance=2.0)
+    assert load_model(cfg).config.map_guidance == 2.0
+    guided = evaluate(cfg, progress=False)
+    assert (plain["map_guidance"], guided["map_guidance"]) == (0.0, 2.0)
+    with pytest.raises(ValueError, match="--map-guidance needs the model agent and W >= 0"):
+        EvalConfig(map_guidance=-1.0)
+    with pytest.raises(ValueError, match="--map-guidance"):
+        EvalConfig(agent="expert", map_guidance=1.0)
 
 
 def test_cli_table_and_errors(data_dir, tmp_path, monkeypatch, capsys):

@@ -335,3 +335,12 @@ def test_start_trajectories_of_another_split_are_refused(init_checkpoint, tmp_pa
     with pytest.raises(SystemExit, match="needs an eval of split 'train'"):
         main(["rft", "--init", str(init_checkpoint), "--out", str(tmp_path / "x"),
               "--start-trajectories", str(out)])  # fmt: skip
+
+
+def test_a_guided_map_module_trains_only_frozen(tokenizer, tmp_path):
+    config = dataclasses.replace(tiny_config(tokenizer.vocab_size), map_guidance=1.5)
+    model = build_model(config, tokenizer, seed=0).eval()
+    guided = decisive(model).save(tmp_path / "guided", "spt-guided", "test")
+    assert MapDreamModel.load(guided).map_module.guidance == 1.5  # the config keeps it
+    with pytest.raises(SystemExit, match="guidance 1.5: RFT can train its map module only"):
+        main(["rft", "--init", str(guided), "--out", str(tmp_path / "x")])

@@ -571,3 +571,31 @@ def test_init_map_text_starts_a_fresh_map_stage_from_a_text_pretrained_reader(
     with pytest.raises(ValueError, match="not this map module's text"):
         run_spt(smoke(samples, tmp_path / "d", init_keep="tokenizer,frame", **common,
                       init_map_text=str(tmp_path / "wrong.safetensors")))  # fmt: skip
+
+
+def test_dropped_instructions_are_not_read_by_the_map_loss(tiny_model):
+    import dataclasses
+
+    from tests.tiny_models import random_context
+
+    model, n = tiny_model, tiny_model.config.bev.n_tokens
+    ctx = random_context(model.config, batch=4, seed=3)
+    other = dataclasses.replace(ctx, instr_ids=ctx.instr_ids.flip(0))  # other instructions
+    targets = torch.randint(model.config.bev.codebook_size, (4, n))
+    bev = torch.zeros(4, 96, 96, 3, dtype=torch.uint8)
+    plain = SPTConfig(scheduled_sampling=0.0, pixel_loss_weight=0.0)
+    drop = dataclasses.replace(plain, map_drop_instruction=0.999999)  # every row, in practice
+    with torch.no_grad():
+        kept = [map_loss(model, c, targets, bev, plain)[0] for c in (ctx, other)]
+        dropped = [
+            map_loss(model, c, targets, bev, drop, torch.Generator())[0] for c in (ctx, other)
+        ]
+        bare = dataclasses.replace(ctx, instr_mask=torch.zeros_like(ctx.instr_mask))
+        want = map_loss(model, bare, targets, bev, plain)[0]
+    assert not torch.allclose(kept[0], kept[1])  # the plain loss reads the instruction
+    assert torch.allclose(dropped[0], dropped[1]) and torch.allclose(dropped[0], want)
+
+
+def test_drop_instruction_share_must_be_below_one(samples, tmp_path):
+    with pytest.raises(ValueError, match="map-drop-instruction"):
+        run_spt(smoke(samples, tmp_path / "bad", map_drop_instruction=1.0))
