@@ -147,6 +147,11 @@ class SPTConfig:
         " kept): the unconditional map that classifier-free guidance (ModelConfig.map_guidance,"
         " `eval --map-guidance`) subtracts, so that the instruction's effect can be amplified",
     )  # fmt: skip
+    map_guidance: float = _f(
+        0.0, "the trained model decodes its maps with classifier-free guidance of this weight"
+        " (ModelConfig.map_guidance; the policy stage's maps too): its map stage must have"
+        " seen masked instructions (--map-drop-instruction)",
+    )  # fmt: skip
     no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
     codebook_size: int = _f(
         0, "BEV tokenizer codes (0: the model's default, 256; the codebook ablation's 1024)"
@@ -226,7 +231,7 @@ def model_config(cfg: SPTConfig, frame_px: int, bev_px: int) -> ModelConfig:
     use_map = cfg.variant != "no-map"
     return dataclasses.replace(
         mc, frame=frame, bev=bev, use_map=use_map, bev_channels=channels,
-        use_poses=not cfg.no_poses,
+        use_poses=not cfg.no_poses, map_guidance=cfg.map_guidance,
     )  # fmt: skip
 
 
@@ -613,6 +618,13 @@ def _stage_prefixes(stages: list[str]) -> tuple[str, ...]:
     return tuple(f"{name}." for stage in stages for name in TRAINABLE[stage])
 
 
+def same_weights(saved: dict, config: ModelConfig) -> bool:
+    """Whether a run's saved model config (a dict, maybe from before a field existed) is
+    `config` but for how maps are decoded (map_guidance): the same weights fit both."""
+    theirs = dataclasses.replace(ModelConfig.from_dict(saved), map_guidance=config.map_guidance)
+    return theirs == config
+
+
 def _init_weights(
     run: str,
     config: ModelConfig,
@@ -635,7 +647,7 @@ def _init_weights(
         theirs["use_poses"] = config.use_poses
     if "tokenizer" not in keep and not everything:  # a fresh tokenizer: another codebook
         theirs["bev"] = json.loads(config.to_json())["bev"]
-    if theirs != json.loads(config.to_json()):
+    if not same_weights(theirs, config):
         raise ValueError(f"--init-from {run}: saved with another model config")
     shared = ("bev_tokenizer.", "frame_encoder.", "map_module.")
     if not everything:
@@ -650,7 +662,7 @@ def _policy_weights(run: str, config: ModelConfig) -> dict[str, torch.Tensor]:
     weights, their_config, their_done = _source_weights(run, "--policy-from")
     if "policy" not in their_done:
         raise ValueError(f"--policy-from {run}: its policy stage is not done")
-    if their_config != json.loads(config.to_json()):
+    if not same_weights(their_config, config):
         raise ValueError(f"--policy-from {run}: saved with another model config")
     return {k: v for k, v in weights.items() if k.startswith(_stage_prefixes(["policy"]))}
 
@@ -743,6 +755,8 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         raise FileExistsError(f"{out} holds a run: pass --resume to continue it, or a new --out")
     if not 0.0 <= cfg.counterfactual < 1.0:
         raise ValueError(f"--counterfactual must be in [0, 1), got {cfg.counterfactual}")
+    if cfg.map_guidance < 0:
+        raise ValueError(f"--map-guidance must be >= 0, got {cfg.map_guidance}")
     if not 0.0 <= cfg.map_drop_instruction < 1.0:
         raise ValueError(
             f"--map-drop-instruction must be in [0, 1), got {cfg.map_drop_instruction}"
@@ -760,7 +774,7 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
     if state is not None:
         files, scalars = state
         if (
-            scalars["model_config"] != json.loads(model.config.to_json())
+            ModelConfig.from_dict(scalars["model_config"]) != model.config
             or scalars["world"] != d.world
         ):
             raise ValueError(f"{out}/state: saved with another model config or world size")

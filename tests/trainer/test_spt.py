@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -574,8 +575,6 @@ def test_init_map_text_starts_a_fresh_map_stage_from_a_text_pretrained_reader(
 
 
 def test_dropped_instructions_are_not_read_by_the_map_loss(tiny_model):
-    import dataclasses
-
     from tests.tiny_models import random_context
 
     model, n = tiny_model, tiny_model.config.bev.n_tokens
@@ -599,3 +598,31 @@ def test_dropped_instructions_are_not_read_by_the_map_loss(tiny_model):
 def test_drop_instruction_share_must_be_below_one(samples, tmp_path):
     with pytest.raises(ValueError, match="map-drop-instruction"):
         run_spt(smoke(samples, tmp_path / "bad", map_drop_instruction=1.0))
+
+
+def test_a_guided_policy_stage_starts_from_an_unguided_run(full_run, samples, tmp_path):
+    model = run_spt(smoke(samples, tmp_path / "g", init_from=str(full_run), map_guidance=1.5,
+                          policy_steps=2))  # fmt: skip
+    saved = MapDreamModel.load(tmp_path / "g" / "checkpoint")
+    assert saved.config.map_guidance == model.map_module.guidance == 1.5
+    cache = load_file(tmp_path / "g" / "map_cache" / "rank0of1.safetensors")
+    table = SampleTable(str(samples), model.config.history_frames, progress=False)
+    features = TrunkFeatures.compute(model.frame_encoder, table, torch.device("cpu"))
+    rows = cache["rows"][:16]
+    ctx = features.context(model, table, rows, torch.device("cpu"))
+    with torch.no_grad():  # (that guidance changes maps: tests/model/test_modules.py)
+        guided = model.map_module.generate(ctx, guidance=1.5).tokens
+    assert torch.equal(cache["tokens"][:16], guided)  # the policy read guided maps
+    with pytest.raises(ValueError, match="--map-guidance must be >= 0"):
+        run_spt(smoke(samples, tmp_path / "bad", map_guidance=-1.0))
+
+
+def test_same_weights_ignores_decoding_and_fields_from_later_versions(tokenizer):
+    from mapdream_trainer.spt import same_weights
+
+    config = model_config(SPTConfig(tiny_model=True), 32, 96)
+    old = json.loads(config.to_json())
+    del old["map_guidance"]  # a run saved before the field existed
+    assert same_weights(old, config)
+    assert same_weights(old, dataclasses.replace(config, map_guidance=2.0))
+    assert not same_weights(old, dataclasses.replace(config, use_poses=not config.use_poses))
