@@ -24,7 +24,9 @@ a left/right cycle such as LLL, RRR, LLL, ...).
 `--routes` then looks at the wrong STOPs never near the goal: how many started toward it
 (nearer after the first `EARLY_ACTIONS` actions than at the start: the agent read the opening
 right and went wrong later), how near they came, and how long their path was against the
-reference path.
+reference path, and where they left the reference path (first more than `OFF_PATH_M` from
+it): how far along it, and whether at a bend of it (within `NEAR_BEND_M` of a vertex turning
+more than `BEND_DEG`) more often than the share of the path that lies near a bend.
 """
 
 from __future__ import annotations
@@ -42,6 +44,9 @@ from mapdream.sim.metrics import read_records, summarize
 PERCENT = ("sr", "spl", "osr", "ndtw", "sdtw")
 TURN_LOOP_ACTIONS = 30  # ten chunks without a forward move: no longer going anywhere
 EARLY_ACTIONS = 20  # about the opening leg: a turn and a few metres
+OFF_PATH_M = 1.5  # farther than this from the reference path: the agent has left it
+BEND_DEG = 30.0  # a reference vertex turning more than this is a bend
+NEAR_BEND_M = 2.0  # along the reference, this near a bend counts as at it
 ENDINGS = (
     "success",
     "wrong STOP, never near the goal",
@@ -162,6 +167,78 @@ def routes(directory: Path, episodes: int | None = None) -> str:
     return f"| {label(directory)} | {len(lost)} | {share:.1f}% | {closest:.2f} | {ratio:.2f} |"
 
 
+def _flat(points: list) -> list[tuple[float, float]]:
+    return [(float(q[0]), float(q[2])) for q in points]  # the floor plane (x, z)
+
+
+def nearest_on(point: tuple[float, float], line: list[tuple[float, float]]) -> tuple[float, float]:
+    """(distance from `point` to the polyline, arc length along it of its nearest point)."""
+    best, arc, at = math.inf, 0.0, 0.0
+    for a, b in itertools.pairwise(line):
+        ab = (b[0] - a[0], b[1] - a[1])
+        n2 = ab[0] ** 2 + ab[1] ** 2
+        t = 0.0 if n2 == 0 else ((point[0] - a[0]) * ab[0] + (point[1] - a[1]) * ab[1]) / n2
+        t = min(1.0, max(0.0, t))
+        d = math.dist(point, (a[0] + t * ab[0], a[1] + t * ab[1]))
+        if d < best:
+            best, at = d, arc + t * math.sqrt(n2)
+        arc += math.sqrt(n2)
+    return best, at
+
+
+def bend_arcs(line: list[tuple[float, float]]) -> list[float]:
+    """Arc lengths of the polyline's vertices where it turns by more than BEND_DEG."""
+    out, arc = [], 0.0
+    for a, b, c in zip(line, line[1:], line[2:], strict=False):
+        arc += math.dist(a, b)
+        h1, h2 = math.atan2(b[1] - a[1], b[0] - a[0]), math.atan2(c[1] - b[1], c[0] - b[0])
+        if abs((math.degrees(h2 - h1) + 180) % 360 - 180) > BEND_DEG:
+            out.append(arc)
+    return out
+
+
+def strayed(record: dict[str, Any]) -> float | None:
+    """Arc length along the reference path where the agent first strays more than
+    OFF_PATH_M from it (None: never)."""
+    line = _flat(record["gt_locations"])
+    for q in _flat(record["positions"]):
+        d, arc = nearest_on(q, line)
+        if d > OFF_PATH_M:
+            return arc
+    return None
+
+
+def strays(directory: Path, episodes: int | None = None) -> str:
+    """One row on where the wrong STOPs never near the goal left the reference path: how
+    many did, the median share of its length done by then, the share that left within
+    NEAR_BEND_M of a bend, and the share of the reference's length that lies that near one
+    (what leaving anywhere at random would give)."""
+    lost = [r for r in records_by_id(directory)[:episodes] if ending(r) == ENDINGS[1]]
+    rows = []
+    for r in lost:
+        line = _flat(r["gt_locations"])
+        total, bends = reference_length(r), bend_arcs(line)
+        at = strayed(r)
+        grid = _grid(total)
+        near = sum(any(abs(s - b) < NEAR_BEND_M for b in bends) for s in grid)
+        base = near / len(grid) if grid else 0.0
+        rows.append((at, total, bends, base))
+    left = [(at, total, bends) for at, total, bends, _ in rows if at is not None]
+    if not left:
+        return f"| {label(directory)} | {len(lost)} | 0 | - | - | - |"
+    share = statistics.median(at / total for at, total, _ in left)
+    at_bend = sum(any(abs(at - b) < NEAR_BEND_M for b in bends) for at, _, bends in left)
+    base = statistics.mean(r[3] for r in rows)
+    return (
+        f"| {label(directory)} | {len(lost)} | {len(left)} | {share:.2f} | "
+        f"{100 * at_bend / len(left):.1f}% | {100 * base:.1f}% |"
+    )
+
+
+def _grid(total: float, step: float = 0.1) -> list[float]:
+    return [i * step for i in range(int(total / step) + 1)] if math.isfinite(total) else []
+
+
 def reference_length(record: dict[str, Any]) -> float:
     """Length of the episode's reference path (its `gt_locations`), in metres."""
     points = record["gt_locations"]
@@ -224,6 +301,12 @@ def main() -> None:
         print("|---|---|---|---|---|")
         for d in args.dirs:
             print(routes(d, args.episodes))
+        print(f"\n| agent | {ENDINGS[1]} | left the reference (> {OFF_PATH_M} m off) | share of"
+              f" its length done by then, median | left within {NEAR_BEND_M} m of a bend"
+              f" (> {BEND_DEG:.0f} deg) | reference length that near a bend |")  # fmt: skip
+        print("|---|---|---|---|---|---|")
+        for d in args.dirs:
+            print(strays(d, args.episodes))
 
 
 if __name__ == "__main__":

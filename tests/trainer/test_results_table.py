@@ -108,3 +108,29 @@ def test_a_missing_evaluation_is_a_clear_error(tmp_path: Path) -> None:
     )  # fmt: skip
     assert out.returncode == 2 and "summary.json not found" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_strays_tell_where_and_whether_at_a_bend_the_path_was_left(table, tmp_path: Path) -> None:
+    line = [(0.0, 0.0, 0.0), (4.0, 0.0, 0.0), (4.0, 0.0, 4.0)]  # 4 m east, then 4 m north
+    assert table.bend_arcs(table._flat(line)) == [4.0]
+    assert table.nearest_on((2.0, 1.0), table._flat(line)) == (1.0, 2.0)
+
+    def lost(episode_id: int, positions: list[tuple[float, float, float]]) -> dict:
+        far = (-9.0, 0.0, 9.0)  # the goal: never near it
+        dist = [math.dist(p, far) for p in positions]
+        rec = build_record(episode_id, positions, dist, [F] * (len(positions) - 2) + [S],
+                           line, 8.0)  # fmt: skip
+        return rec | {"gt_locations": [list(p) for p in line]}
+
+    at_bend = lost(1, [(0.0, 0.0, 0.0), (3.0, 0.0, 0.0), (6.0, 0.0, 0.0), (6.0, 0.0, 0.0)])
+    on_leg = lost(2, [(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (1.0, 0.0, -2.0), (1.0, 0.0, -2.0)])
+    stays = lost(3, [(0.0, 0.0, 0.0), (4.0, 0.0, 0.0), (4.0, 0.0, 4.0), (4.0, 0.0, 4.0)])
+    assert (table.strayed(at_bend), table.strayed(on_leg), table.strayed(stays)) == (4.0, 1.0, None)
+    run = tmp_path / "run"
+    run.mkdir()
+    write_records(run / "episodes.jsonl", [at_bend, on_leg, stays])
+    # 2 of 3 left it, at 4 and 1 m of 8 (median 2.5 / 8); one within 2 m of the bend; of the
+    # reference's 81 points 0.1 m apart, the 39 strictly between 2 and 6 m lie that near it
+    near = 100 * 39 / 81
+    assert table.strays(run) == f"| run | 3 | 2 | 0.31 | 50.0% | {near:.1f}% |"
+    assert table.strays(run, episodes=1) == f"| run | 1 | 1 | 0.50 | 100.0% | {near:.1f}% |"
