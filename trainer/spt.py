@@ -152,6 +152,11 @@ class SPTConfig:
         " (ModelConfig.map_guidance; the policy stage's maps too): its map stage must have"
         " seen masked instructions (--map-drop-instruction)",
     )  # fmt: skip
+    policy_gt_share: float = _f(
+        0.0, "share of the policy stage's samples (variant map) that read the GT map's tokens"
+        " instead of the generated map: a map worth reading, so that the policy learns to"
+        " read its map at all (it is served generated maps only)",
+    )  # fmt: skip
     no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
     codebook_size: int = _f(
         0, "BEV tokenizer codes (0: the model's default, 256; the codebook ablation's 1024)"
@@ -357,6 +362,12 @@ class StageLoss(nn.Module):
                 tokens = self.maps[idx].to(device)
                 if (tokens < 0).any():  # generated_maps caches only the rows drawn
                     raise RuntimeError("a policy batch drew a sample whose map is not cached")
+                if self.cfg.policy_gt_share > 0:
+                    g = torch.Generator().manual_seed(int(idx.sum()))
+                    gt = torch.rand(len(idx), generator=g) < self.cfg.policy_gt_share
+                    tokens = torch.where(
+                        gt.to(device)[:, None], self.gt_tokens[idx].to(device), tokens
+                    )
         return policy_loss(model, ctx, table.labels[idx], tokens)
 
 
@@ -755,6 +766,10 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         raise FileExistsError(f"{out} holds a run: pass --resume to continue it, or a new --out")
     if not 0.0 <= cfg.counterfactual < 1.0:
         raise ValueError(f"--counterfactual must be in [0, 1), got {cfg.counterfactual}")
+    if not 0.0 <= cfg.policy_gt_share <= 1.0:
+        raise ValueError(f"--policy-gt-share must be in [0, 1], got {cfg.policy_gt_share}")
+    if cfg.policy_gt_share and cfg.variant != "map":
+        raise ValueError("--policy-gt-share mixes GT maps into generated ones: variant map only")
     if cfg.map_guidance < 0:
         raise ValueError(f"--map-guidance must be >= 0, got {cfg.map_guidance}")
     if not 0.0 <= cfg.map_drop_instruction < 1.0:

@@ -626,3 +626,30 @@ def test_same_weights_ignores_decoding_and_fields_from_later_versions(tokenizer)
     assert same_weights(old, config)
     assert same_weights(old, dataclasses.replace(config, map_guidance=2.0))
     assert not same_weights(old, dataclasses.replace(config, use_poses=not config.use_poses))
+
+
+def test_policy_gt_share_feeds_the_policy_gt_maps(samples, tokenizer, tmp_path):
+    from mapdream_trainer.spt import StageLoss
+
+    cfg = SPTConfig(tiny_model=True, text_tokenizer="samples")
+    model = build_model(model_config(cfg, 96, 96), tokenizer, seed=0)
+    table = SampleTable(str(samples), model.config.history_frames, progress=False)
+    features = TrunkFeatures.compute(model.frame_encoder, table, torch.device("cpu"))
+    gt = model.bev_tokenizer.encode(table.bev())
+    generated = (gt + 1) % model.config.bev.codebook_size  # every token wrong
+    idx = torch.arange(16)
+
+    def loss(**kw) -> float:
+        stage = StageLoss(model, "policy", dataclasses.replace(cfg, **kw), table, features,
+                          generated, gt)  # fmt: skip
+        with torch.no_grad():
+            return stage(idx).item()
+
+    assert loss(policy_gt_share=1.0) == pytest.approx(loss(variant="gt-maps"))
+    assert loss(policy_gt_share=0.0) != pytest.approx(loss(variant="gt-maps"))
+    half = loss(policy_gt_share=0.5)
+    assert half not in (pytest.approx(loss()), pytest.approx(loss(variant="gt-maps")))
+    with pytest.raises(ValueError, match="policy-gt-share must be in"):
+        run_spt(smoke(samples, tmp_path / "bad", policy_gt_share=1.5))
+    with pytest.raises(ValueError, match="variant map only"):
+        run_spt(smoke(samples, tmp_path / "bad2", policy_gt_share=0.5, variant="no-map"))
