@@ -36,6 +36,8 @@ class MapModule(nn.Module):
         self.codes = nn.Embedding(cfg.bev.codebook_size, tc.d_model)
         self.bos = nn.Parameter(torch.zeros(1, 1, tc.d_model))
         self.pose = PoseEmbedding(tc.d_model) if cfg.use_poses else None
+        if cfg.map_guidance < 0:
+            raise ValueError(f"map_guidance must be >= 0, got {cfg.map_guidance}")
         self.guidance = cfg.map_guidance  # generate's default
         self.net = Transformer(tc)
         init_weights(self)

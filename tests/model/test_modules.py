@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -197,3 +199,5 @@ def test_guided_decoding_amplifies_the_instruction(tiny_model):
     assert not torch.equal(guided.tokens, plain.tokens)  # w = 3 changes a random model's map
     with pytest.raises(ValueError, match="guidance must be >= 0"):
         module.generate(ctx, guidance=-1.0)
+    with pytest.raises(ValueError, match="map_guidance must be >= 0"):
+        MapModule(dataclasses.replace(tiny_model.config, map_guidance=-0.5))
