@@ -515,6 +515,13 @@ def analyse(
     return report | map_figures(model, states, served, gt_tokens, per, cfg.batch)
 
 
+def goal_on_side(sv: Served, left: bool, m_per_px: float) -> bool | None:
+    """Whether the served map's goal direction lies on that side (None: no map, or no
+    direction in it)."""
+    deg = goal_direction_deg(sv.bev[..., 1], m_per_px) if sv.bev is not None else None
+    return None if deg is None else (deg < 0) == left
+
+
 def opening_turn(states: list[ProbeState], served: list[Served]) -> dict:
     """The plainest instruction following: at the first state of episodes whose instruction
     opens with a left or right turn ("Turn left, ...", "Make a right. ..."), the share where
@@ -527,8 +534,7 @@ def opening_turn(states: list[ProbeState], served: list[Served]) -> dict:
         if s.t != 0 or side is None:
             continue
         turn = int(Action.TURN_LEFT if side == "left" else Action.TURN_RIGHT)
-        deg = goal_direction_deg(sv.bev[..., 1], m_per_px) if sv.bev is not None else None
-        on_side = None if deg is None else (deg < 0) == (side == "left")
+        on_side = goal_on_side(sv, side == "left", m_per_px)
         rows.append((sv.first_action == turn, on_side, s.expert_chunk[0] == turn))
     maps = [r[1] for r in rows if r[1] is not None]
     return {
@@ -549,8 +555,7 @@ def bend_turn(states: list[ProbeState], served: list[Served]) -> dict:
         if not s.bend:
             continue
         turn = s.expert_chunk[0]
-        deg = goal_direction_deg(sv.bev[..., 1], m_per_px) if sv.bev is not None else None
-        on_side = None if deg is None else (deg < 0) == (turn == Action.TURN_LEFT)
+        on_side = goal_on_side(sv, turn == Action.TURN_LEFT, m_per_px)
         rows.append(
             (sv.first_action == turn, on_side, turn in (Action.TURN_LEFT, Action.TURN_RIGHT))
         )
