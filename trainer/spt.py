@@ -356,7 +356,8 @@ class StageLoss(nn.Module):
         tokens = None
         with torch.no_grad():
             ctx = self.features.context(model, table, idx, device)
-            if self.cfg.variant == "gt-maps":
+            all_gt = self.cfg.variant == "map" and self.maps is None  # --policy-gt-share 1
+            if self.cfg.variant == "gt-maps" or all_gt:
                 tokens = self.gt_tokens[idx].to(device)
             elif self.cfg.variant == "map":
                 tokens = self.maps[idx].to(device)
@@ -504,7 +505,7 @@ def run_stage(
     total = getattr(cfg, f"{stage}_steps") or math.ceil(
         getattr(cfg, f"{stage}_epochs") * n / (cfg.batch_size * d.world)
     )
-    if stage == "policy" and cfg.variant == "map":
+    if stage == "policy" and cfg.variant == "map" and cfg.policy_gt_share < 1:
         maps = generated_maps(
             model, cfg, d, metrics, data.table, data.features, data.gt_tokens, total
         )

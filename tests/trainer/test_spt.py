@@ -653,3 +653,16 @@ def test_policy_gt_share_feeds_the_policy_gt_maps(samples, tokenizer, tmp_path):
         run_spt(smoke(samples, tmp_path / "bad", policy_gt_share=1.5))
     with pytest.raises(ValueError, match="variant map only"):
         run_spt(smoke(samples, tmp_path / "bad2", policy_gt_share=0.5, variant="no-map"))
+
+
+def test_an_all_gt_policy_stage_trains_as_gt_maps_without_generating_maps(
+    full_run, samples, tmp_path
+):
+    variants = {"all": {"policy_gt_share": 1.0}, "gt": {"variant": "gt-maps"}}
+    runs = {
+        name: run_spt(smoke(samples, tmp_path / name, init_from=str(full_run), policy_steps=2, **v))
+        for name, v in variants.items()
+    }
+    assert not (tmp_path / "all" / "map_cache").exists()  # it would never be read
+    trained = [m.policy.state_dict() for m in runs.values()]
+    assert all(torch.equal(trained[0][k], trained[1][k]) for k in trained[0])
