@@ -198,8 +198,9 @@ class SPTConfig:
     )  # fmt: skip
     policy_from: str = _f(
         "", "the policy stage starts from this run's trained policy (its state or checkpoint;"
-        " the same model config): --init-policy for a policy trained beside another map"
-        " module, e.g. the shipped policy fine-tuned on a retrained map module's maps",
+        " the same model config, but a no-map twin may start from a map policy): --init-policy"
+        " for a policy trained beside another map module, e.g. the shipped policy fine-tuned on"
+        " a retrained map module's maps",
     )  # fmt: skip
     until: str = _f("policy", "the last stage to train; the checkpoint is written after it")
     init_map_text: str = _f(
@@ -670,11 +671,13 @@ def _init_weights(
 
 
 def _policy_weights(run: str, config: ModelConfig) -> dict[str, torch.Tensor]:
-    """The trained policy of a run (--policy-from), checked against `config`."""
+    """The trained policy of a run (--policy-from), checked against `config`. Whether it
+    read a map does not matter: its weights are the same either way, so a no-map twin can
+    start where a map policy did."""
     weights, their_config, their_done = _source_weights(run, "--policy-from")
     if "policy" not in their_done:
         raise ValueError(f"--policy-from {run}: its policy stage is not done")
-    if not same_weights(their_config, config):
+    if not same_weights({**their_config, "use_map": config.use_map}, config):
         raise ValueError(f"--policy-from {run}: saved with another model config")
     return {k: v for k, v in weights.items() if k.startswith(_stage_prefixes(["policy"]))}
 

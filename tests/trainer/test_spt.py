@@ -412,6 +412,16 @@ def test_policy_from_starts_the_policy_from_another_runs(full_run, samples, tmp_
                       policy_from=str(full_run)))  # fmt: skip
 
 
+def test_a_no_map_twin_starts_from_a_map_policy(full_run, samples, tmp_path):
+    twin = run_spt(smoke(samples, tmp_path / "twin", init_from=str(full_run), variant="no-map",
+                         policy_from=str(full_run), policy_steps=1, policy_lr=0.0))  # fmt: skip
+    assert not twin.config.use_map
+    source = MapDreamModel.load(full_run / "checkpoint").state_dict()
+    for name, weight in twin.state_dict().items():
+        if name.startswith("policy."):  # a step at lr 0: still the map policy's weights
+            assert torch.equal(weight, source[name]), name
+
+
 @pytest.mark.parametrize("fine_tune", [False, True])
 def test_init_keep_retrains_the_map_stage_and_until_stops_after_it(
     full_run, samples, tmp_path, fine_tune
