@@ -92,6 +92,12 @@ ROWS: list[tuple[str, Callable[[dict], str]]] = [
         ),
     ),
     (
+        "first-action agreement: GT tokens on the observed / on the unobserved patches",
+        lambda r: " / ".join(
+            _num(r["first_action_agreement"].get(k)) for k in ("gt_observed", "gt_unobserved")
+        ),
+    ),
+    (
         "goal head on the BOS state, within 45 deg: as served / instruction swapped",
         lambda r: " / ".join(
             _pct(r["goal_head"]["accuracy"][k]) for k in ("as_served", "instruction_swapped")

@@ -32,8 +32,11 @@ simulator's `ground_truth_bev()`; the expert's chunk is the collection's label
    the most-frequent-code baseline, codes in use among the GT maps and the median cosine
    of each codebook entry to its nearest other entry;
 5. first-action agreement of the policy with the expert's first action given the generated
-   map (as served), the GT map's tokens, another state's generated map (shuffled) and the
-   most-frequent-code map (constant);
+   map (as served), the GT map's tokens, another state's generated map (shuffled), the
+   most-frequent-code map (constant), and two hybrids: the GT map's tokens on the patches
+   mostly observed and the generated ones elsewhere (gt_observed), and the reverse
+   (gt_unobserved). They say which part of the map the policy would gain most from: what
+   the frames saw, or what the map must dream;
 6. with --goal-head (the map stage's goal head, `spt --goal-loss-weight`): the head on the
    map module's BOS state, which has read the instruction, history and current frame and no
    map token, as served and with another episode's instruction: how often it puts the goal
@@ -53,6 +56,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections import defaultdict
@@ -90,6 +94,7 @@ from mapdream_trainer.probe_metrics import (
     median_map,
     most_frequent_codes,
     nearest_code_cosine,
+    observed_patches,
     opening_side,
     pixel_metrics,
     pixel_sets,
@@ -310,6 +315,7 @@ def model_figures(
     if use_map:
         generated = torch.from_numpy(np.stack([s.tokens for s in served]))
         constant = most_frequent_codes(gt_tokens)
+        grid = math.isqrt(model.config.bev.n_tokens)
     for rows in _batches(len(states), batch):
         ctx = StepContext.cat([s.ctx for s in served[rows]])
         donor_index = donors[rows]
@@ -329,7 +335,15 @@ def model_figures(
         # the map generated (greedy) from another episode's instruction, all else as served
         swapped = model.map_module.generate(variants["instruction"]).tokens
         per["instruction_swapped_tokens"].append(swapped)
-        maps = {"gt": gt, "shuffled": generated[donor_index], "constant": constant.expand_as(gt)}
+        seen = observed_patches(np.stack([s.gt_bev for s in states[rows]]), grid)
+        seen = torch.from_numpy(seen)
+        maps = {
+            "gt": gt,
+            "shuffled": generated[donor_index],
+            "constant": constant.expand_as(gt),
+            "gt_observed": torch.where(seen, gt, generated[rows]),
+            "gt_unobserved": torch.where(seen, generated[rows], gt),
+        }
         for kind, tokens in maps.items():
             out = model.policy.generate(ctx, embed(tokens)).tokens.tolist()
             chosen = [first_action(model.actions.parse(t).actions) for t in out]
@@ -506,7 +520,7 @@ def analyse(
             "kind): this checkpoint's policy reads no map (config.use_map False)"
         )
         return report
-    for kind in ("gt", "shuffled", "constant"):
+    for kind in ("gt", "shuffled", "constant", "gt_observed", "gt_unobserved"):
         agree[kind] = float(np.mean(per[f"first_action/{kind}"] == expert_first))
     if head is not None:
         report["goal_head"] = goal_head_figures(

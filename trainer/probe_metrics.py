@@ -101,6 +101,17 @@ def pixel_sets(gt: np.ndarray, view: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
+def observed_patches(gt: np.ndarray, grid: int) -> np.ndarray:
+    """Per state, which of the map's `grid` x `grid` token patches (row-major, the
+    tokenizer's order) have more than half their pixels observed in the GT map: (B, grid^2)."""
+    b, s = gt.shape[:2]
+    if s % grid:
+        raise ValueError(f"a {s} px map does not split into {grid} x {grid} patches")
+    p = s // grid
+    observed = (gt[..., 0] != 128).reshape(b, grid, p, grid, p).mean(axis=(2, 4))
+    return (observed > 0.5).reshape(b, grid * grid)
+
+
 def pixel_metrics(pred: np.ndarray, gt: np.ndarray, where: np.ndarray) -> dict[str, float | None]:
     """Decoded-map quality over the pixels `where` (B, S, S), pooled over the batch.
 

@@ -128,6 +128,17 @@ def test_pixel_sets_split_current_view_history_and_unobserved():
     assert sets["unobserved"][0].tolist() == [[False, False], [False, True]]
 
 
+def test_observed_patches_are_those_mostly_observed_in_token_order():
+    gt = np.full((1, 4, 4, 3), 128, np.uint8)  # 2 x 2 patches of 2 x 2 px
+    gt[0, 0:2, 2:4, 0] = 255  # the top-right patch wholly observed
+    gt[0, 2, 0, 0] = 0  # a quarter of the bottom-left one: not mostly
+    gt[0, 2:4, 2:4, 0] = 0
+    gt[0, 3, 3, 0] = 128  # three quarters of the bottom-right one
+    assert pm.observed_patches(gt, 2).tolist() == [[False, True, False, True]]
+    with pytest.raises(ValueError, match="does not split"):
+        pm.observed_patches(gt, 3)
+
+
 def test_pixel_metrics_on_known_maps():
     gt = _bev([[0, 255, 255, 128]], [[0, 200, 100, 0]], [[255, 255, 0, 0]])
     # occupancy grey levels off the GT levels: 60 is blocked, 64..191 unobserved, 200 free
@@ -339,7 +350,9 @@ def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path
                       "expert_turns_that_way"}  # fmt: skip
     assert o["episodes"] == sum(pm.opening_side(e.instruction_text) is not None for e, _ in pairs)
     assert "open with a left or right turn" in md
-    assert set(report["first_action_agreement"]) == {"generated", "gt", "shuffled", "constant"}
+    agreement = report["first_action_agreement"]
+    assert set(agreement) == {"generated", "gt", "shuffled", "constant", "gt_observed",
+                              "gt_unobserved"}  # fmt: skip
     assert all(0.0 <= v <= 1.0 for v in report["first_action_agreement"].values())
     assert report["skipped"] == []
     again = _run(capsys, *argv, "--every", "6")  # deterministic
