@@ -412,6 +412,18 @@ def test_policy_from_starts_the_policy_from_another_runs(full_run, samples, tmp_
                       policy_from=str(full_run)))  # fmt: skip
 
 
+def test_a_map_stage_alone_carries_the_policy_of_policy_from(full_run, samples, tmp_path):
+    mapper = run_spt(smoke(samples, tmp_path / "m", init_from=str(full_run), until="map",
+                           init_keep="tokenizer,frame", init_continue=True, seed=3,
+                           policy_from=str(full_run)))  # fmt: skip
+    source = MapDreamModel.load(full_run / "checkpoint").state_dict()
+    saved = MapDreamModel.load(tmp_path / "m" / "checkpoint").state_dict()
+    assert all(torch.equal(saved[k], source[k]) for k in saved if k.startswith("policy."))
+    trained = [k for k in saved if k.startswith("map_module.")]
+    assert any(not torch.equal(saved[k], source[k]) for k in trained)  # the map trained on
+    assert all(torch.equal(saved[k], mapper.state_dict()[k]) for k in trained)
+
+
 def test_a_no_map_twin_starts_from_a_map_policy(full_run, samples, tmp_path):
     twin = run_spt(smoke(samples, tmp_path / "twin", init_from=str(full_run), variant="no-map",
                          policy_from=str(full_run), policy_steps=1, policy_lr=0.0))  # fmt: skip
