@@ -95,6 +95,12 @@ class RFTConfig:
         "add this times the chunk's geodesic progress toward the goal (over 3 forward steps' "
         "worth, in [-1, 1]) to the reward (0: off; beyond the paper, docs/rft.md)",
     )
+    wrong_stop_penalty: float = _f(
+        0.0,
+        "subtract this from the reward of a chunk that STOPs farther than the success distance "
+        "(3 m) from the goal: else a wrong STOP scores no worse than a wrong turn and better "
+        "than a step away, and RFT teaches early stops (0: off; beyond the paper, docs/rft.md)",
+    )
     start_trajectories: str = _f(
         "",
         "an `eval --out` dir of an agent on --split: start states on its own recorded "
@@ -124,6 +130,7 @@ class RFTConfig:
             self.roll_in_beta, goal_start_frac=self.goal_start_frac,
             stop_radius_m=self.stop_radius_m, expert_in_group=self.expert_in_group,
             accept_stop_within_m=self.accept_stop_within_m, progress_coef=self.progress_coef,
+            wrong_stop_penalty=self.wrong_stop_penalty,
         )  # fmt: skip
 
     def validate(self) -> None:
@@ -140,6 +147,8 @@ class RFTConfig:
             raise ValueError("--accept-stop-within-m must be in [0, 3] m (3 m: the success radius)")
         if self.progress_coef < 0:
             raise ValueError("--progress-coef must be >= 0 (it rewards progress toward the goal)")
+        if self.wrong_stop_penalty < 0:
+            raise ValueError("--wrong-stop-penalty must be >= 0 (it is subtracted)")
         if not 0 <= self.goal_start_frac <= 1:
             raise ValueError("--goal-start-frac must be in [0, 1]")
         if not 0 <= self.expert_in_group <= 1:

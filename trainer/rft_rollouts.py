@@ -66,6 +66,7 @@ class RolloutSettings:
     expert_in_group: float = 0.0  # chance per decision that one rollout follows a* (see above)
     accept_stop_within_m: float = 0.0  # a sampled STOP this close to the goal scores as a*'s
     progress_coef: float = 0.0  # + coef * the chunk's geodesic progress / its most possible
+    wrong_stop_penalty: float = 0.0  # - this for a STOP beyond the success distance
 
 
 @dataclass
@@ -79,7 +80,7 @@ class RolloutBatch:
     action_logp_old: torch.Tensor  # (B, N + 1)
     action_reward: torch.Tensor  # (B,)
     format_reward: torch.Tensor  # (B,)
-    progress_reward: torch.Tensor  # (B,) 0 unless `progress_coef`
+    progress_reward: torch.Tensor  # (B,) shaping: 0 unless `progress_coef`, `wrong_stop_penalty`
     sample_mask: torch.Tensor  # (B,) bool: the sample exists
     group_size: int
     rollouts_ended: int = 0  # rollouts that ended (STOP or budget) within their K steps
@@ -247,11 +248,17 @@ def sample_group(
                 if sim.episode_over:
                     break
             progress = (distance_before_m - sim.distance_to_goal()) / most_progress_m
-            rewards.append((reward, cfg.progress_coef * float(np.clip(progress, -1.0, 1.0))))
+            shaping = cfg.progress_coef * float(np.clip(progress, -1.0, 1.0))
+            stopped = sim.episode_over and action == STOP
+            near = sim.distance_to_goal() <= SUCCESS_DISTANCE_M
+            # a wrong STOP scores no progress, a wrong step below 0: without this, stopping
+            # is the safe choice wherever the policy is unsure
+            shaping -= cfg.wrong_stop_penalty * (stopped and not near)
+            rewards.append((reward, shaping))
             if sim.episode_over:
                 alive[g] = False
                 ended += 1
-                at_goal += int(action == STOP and sim.distance_to_goal() <= SUCCESS_DISTANCE_M)
+                at_goal += int(stopped and near)
             snaps[g] = sim.snapshot()
         groups.append(_group_rows(idx, g_size, ctx, results, rewards))
     batch = RolloutBatch.concat([_as_batch(rows, g_size) for rows in groups])

@@ -133,6 +133,37 @@ def test_the_progress_term_adds_the_chunks_geodesic_progress_and_nothing_else(
 def test_the_progress_term_must_not_be_negative(tmp_path) -> None:
     with pytest.raises(ValueError, match="--progress-coef"):
         RFTConfig(out=str(tmp_path / "o"), progress_coef=-1.0).validate()
+    with pytest.raises(ValueError, match="--wrong-stop-penalty"):
+        RFTConfig(out=str(tmp_path / "o"), wrong_stop_penalty=-1.0).validate()
+
+
+def test_the_wrong_stop_penalty_scores_only_chunks_that_stop_away_from_the_goal(
+    init_checkpoint, episode
+):
+    model = MapDreamModel.load(init_checkpoint)
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
+    batches = {}
+    try:
+        for penalty in (0.0, 2.0):
+            cfg = RolloutSettings(group_size=8, rollout_steps=2, goal_start_frac=0.0,
+                                  wrong_stop_penalty=penalty)  # fmt: skip
+            batches[penalty] = sample_group(
+                model, sim, *episode, cfg, np.random.default_rng(5),
+                torch.Generator().manual_seed(5),
+            )  # fmt: skip
+    finally:
+        sim.close()
+    off, on = batches[0.0], batches[2.0]
+    assert torch.equal(off.action_tokens, on.action_tokens)  # it reads the simulator only
+    diff = on.progress_reward - off.progress_reward
+    # a chunk stops where it holds STOP, or where it is malformed before any action
+    chunks = [model.actions.parse(t).actions for t in on.action_tokens.tolist()]
+    stops = torch.tensor([not a or Action.STOP in a for a in chunks])
+    live = on.sample_mask  # (rows of rollouts that had ended are padding)
+    assert stops[live].any() and (~stops[live]).any()
+    # this start lies 9 m from the goal: every stop is wrong, and only stops are
+    assert torch.equal(diff[live] == -2.0, stops[live])
+    assert set(diff[live].tolist()) == {0.0, -2.0}
 
 
 def _cfg(init, out, **kw) -> RFTConfig:
