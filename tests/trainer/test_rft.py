@@ -100,23 +100,26 @@ def test_an_expert_in_the_group_follows_a_star_and_replays_its_log_probs(init_ch
     torch.testing.assert_close(policy_lp, batch.action_logp_old, atol=1e-4, rtol=0)
 
 
+def _groups_by(model, episode, seed: int, name: str, values, **settings) -> list:
+    """One group per value of the rollout setting `name`, each drawn with the same seeds."""
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
+    try:
+        groups = []
+        for v in values:
+            cfg = RolloutSettings(**settings, **{name: v})
+            rng, gen = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+            groups.append(sample_group(model, sim, *episode, cfg, rng, gen))
+        return groups
+    finally:
+        sim.close()
+
+
 def test_the_progress_term_adds_the_chunks_geodesic_progress_and_nothing_else(
     init_checkpoint, episode
 ):
     model = MapDreamModel.load(init_checkpoint)
-    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
-    batches = {}
-    try:
-        for coef in (0.0, 0.5):
-            cfg = RolloutSettings(group_size=3, rollout_steps=2, expert_in_group=1.0,
-                                  progress_coef=coef)  # fmt: skip
-            batches[coef] = sample_group(
-                model, sim, *episode, cfg, np.random.default_rng(2),
-                torch.Generator().manual_seed(2),
-            )  # fmt: skip
-    finally:
-        sim.close()
-    off, on = batches[0.0], batches[0.5]
+    off, on = _groups_by(model, episode, 2, "progress_coef", (0.0, 0.5), group_size=3,
+                         rollout_steps=2, expert_in_group=1.0)  # fmt: skip
     assert (off.progress_reward == 0).all()
     # the term reads the simulator only: the same samples, action and format rewards
     assert torch.equal(off.action_tokens, on.action_tokens)
@@ -141,19 +144,8 @@ def test_the_wrong_stop_penalty_scores_only_chunks_that_stop_away_from_the_goal(
     init_checkpoint, episode
 ):
     model = MapDreamModel.load(init_checkpoint)
-    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
-    batches = {}
-    try:
-        for penalty in (0.0, 2.0):
-            cfg = RolloutSettings(group_size=8, rollout_steps=2, goal_start_frac=0.0,
-                                  wrong_stop_penalty=penalty)  # fmt: skip
-            batches[penalty] = sample_group(
-                model, sim, *episode, cfg, np.random.default_rng(5),
-                torch.Generator().manual_seed(5),
-            )  # fmt: skip
-    finally:
-        sim.close()
-    off, on = batches[0.0], batches[2.0]
+    off, on = _groups_by(model, episode, 5, "wrong_stop_penalty", (0.0, 2.0), group_size=8,
+                         rollout_steps=2, goal_start_frac=0.0)  # fmt: skip
     assert torch.equal(off.action_tokens, on.action_tokens)  # it reads the simulator only
     diff = on.progress_reward - off.progress_reward
     # a chunk stops where it holds STOP, or where it is malformed before any action
