@@ -357,7 +357,7 @@ class StageLoss(nn.Module):
         tokens = None
         with torch.no_grad():
             ctx = self.features.context(model, table, idx, device)
-            all_gt = self.cfg.variant == "map" and self.maps is None  # --policy-gt-share 1
+            all_gt = self.cfg.variant == "map" and self.cfg.policy_gt_share >= 1  # no map cache
             if self.cfg.variant == "gt-maps" or all_gt:
                 tokens = self.gt_tokens[idx].to(device)
             elif self.cfg.variant == "map":
