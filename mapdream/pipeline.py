@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from mapdream.model.context import StepContext
-from mapdream.model.decoding import GREEDY, SamplingConfig
+from mapdream.model.decoding import GREEDY, SamplingConfig, gumbel_noise
 from mapdream.model.frame_encoder import resize_frames
 from mapdream.model.mapdream_model import MapDreamModel
 from mapdream.model.poses import N_POSE_FEATURES, Pose, dead_reckon, relative_features
@@ -47,6 +47,7 @@ class SessionState:
     issued: tuple[int, ...] = ()  # the last step's actions (dead reckoning without odometry)
     # per module name: (its weights key, the instruction's keys and values, batch 1)
     instruction_kv: dict[str, tuple[tuple, PrefixKV]] = field(default_factory=dict)
+    seed: int = 0  # of the noise its dreamed maps are sampled with (config.map_samples > 1)
 
     def fork(self) -> SessionState:
         """An independent copy (GRPO's G rollouts from one state); embeddings are shared."""
@@ -72,12 +73,23 @@ class StepResult:
     timings_ms: dict[str, float]
 
 
-def new_session(model: MapDreamModel, instruction: str) -> SessionState:
-    """Start an episode: tokenize the instruction (head and tail kept if too long)."""
+def new_session(model: MapDreamModel, instruction: str, seed: int = 0) -> SessionState:
+    """Start an episode: tokenize the instruction (head and tail kept if too long).
+
+    `seed`: of the session's dreamed maps (config.map_samples > 1); a session's maps then
+    depend on it and on the session's own inputs alone, not on the sessions it is batched with.
+    """
     if not instruction.strip():
         raise ValueError("the instruction is empty")
     ids, mask = model.tokenizer.encode_batch([instruction], model.config.instruction_max_tokens)
-    return SessionState(instruction, ids[0], mask[0])
+    return SessionState(instruction, ids[0], mask[0], seed=seed)
+
+
+def _dream_noise(session: SessionState, shape: tuple[int, ...]) -> torch.Tensor:
+    """The Gumbel noise of a session's dreamed maps at its next step (seeded by its seed and
+    step count, so that a step is reproducible however sessions are batched)."""
+    generator = torch.Generator().manual_seed(session.seed * 1_000_003 + session.steps)
+    return gumbel_noise(shape, generator)
 
 
 def history_slots(n_previous: int, n_slots: int) -> list[int]:
@@ -317,26 +329,42 @@ def step(
     poses = (past_poses, [p[-1] for p in frame_poses])
     ctx = _context(model, sessions, currents, histories, poses)
     map_lp, cached = None, {}
+    # K dreams: each session's rows repeated K times, one sampled map each
+    dreams = model.config.map_samples if map_tokens_override is None else 1
+    rows = torch.arange(len(sessions), device=device).repeat_interleave(dreams)
+    ctx_k = ctx if dreams == 1 else ctx.select(rows)
     if map_tokens_override is not None:
         map_tokens = map_tokens_override.to(device)
     elif model.config.use_map or return_bev:
         kv, cached["map"] = _instruction_kv(model.map_module, "map", sessions)
         extra = {} if kv is None else {"instruction_kv": kv}
-        generated = model.map_module.generate(ctx, map_sampling or sampling, generator, **extra)
+        if dreams == 1:
+            generated = model.map_module.generate(ctx, map_sampling or sampling, generator, **extra)
+        else:
+            shape = (dreams, model.config.bev.n_tokens, model.config.bev.codebook_size)
+            noise = torch.cat([_dream_noise(s, shape) for s in sessions]).to(device)
+            dream = SamplingConfig(greedy=False, temperature=model.config.map_temperature)
+            generated = model.map_module.generate(ctx, dream, gumbel=noise, samples=dreams, **extra)
         map_tokens, map_lp = generated.tokens, generated.logprobs
     else:
         map_tokens = None
     t_map = time.perf_counter()
     codes = model.bev_tokenizer.embed_codes(map_tokens) if model.config.use_map else None
     kv, cached["policy"] = _instruction_kv(model.policy, "policy", sessions)
-    extra = {} if kv is None else {"instruction_kv": kv}
-    out = model.policy.generate(ctx, codes, sampling, generator, **extra)
+    extra = {} if kv is None else {"instruction_kv": kv if dreams == 1 else kv.rows(rows)}
+    if codes is None or dreams == 1:
+        out = model.policy.generate(ctx, codes, sampling, generator, **extra)
+    else:
+        out = model.policy.generate(ctx_k, codes, sampling, generator, group=dreams, **extra)
     t_policy = time.perf_counter()
-    bev = (
-        model.bev_tokenizer.decode(map_tokens).cpu().numpy()
-        if return_bev and map_tokens is not None
-        else None
-    )
+    bev = None
+    if return_bev and map_tokens is not None:
+        # the mean of a session's dreams (its uncertainty shows as grey); tokens: the first
+        planes = model.bev_tokenizer.decode(map_tokens).float()
+        bev = planes.view(-1, dreams, *planes.shape[1:]).mean(1).round().to(torch.uint8)
+        bev = bev.cpu().numpy()
+    if map_tokens is not None and dreams > 1:
+        map_tokens, map_lp = map_tokens[::dreams], map_lp[::dreams]
     t_bev = time.perf_counter()
     timings = {
         "encode_ms": (t_enc - t0) * 1e3,

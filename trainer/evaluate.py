@@ -53,6 +53,8 @@ class EvalConfig:
     max_steps: int = 500
     batch: int = 1  # model agent: episodes each process runs in lock-step (batched steps)
     map_guidance: float | None = None  # the map's guidance weight; None: the checkpoint's
+    map_samples: int | None = None  # maps dreamed per step; None: the checkpoint's
+    map_temperature: float | None = None  # and their temperature; None: the checkpoint's
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -73,6 +75,12 @@ class EvalConfig:
             raise ValueError(
                 f"--map-guidance needs the model agent and W >= 0, got {self.map_guidance}"
             )
+        dreams = (self.map_samples, self.map_temperature)
+        if dreams != (None, None) and (self.agent != "model" or self.gt_maps):
+            raise ValueError("--map-samples/--map-temperature need the model agent's own maps")
+        samples, temperature = (1 if v is None else v for v in dreams)
+        if samples < 1 or temperature <= 0:
+            raise ValueError(f"--map-samples must be >= 1 and --map-temperature > 0, got {dreams}")
 
     def checkpoint_path(self) -> Path:
         """The checkpoint to evaluate; raises FileNotFoundError with how to make one."""
@@ -145,7 +153,7 @@ class ModelAgent:
         """New session for the episode's instruction."""
         from mapdream.pipeline import new_session
 
-        self.session = new_session(self.model, episode.instruction_text)
+        self.session = new_session(self.model, episode.instruction_text, episode.episode_id)
         self.generator = torch.Generator().manual_seed(self.seed * 1_000_003 + episode.episode_id)
         self.valid, self.latency_ms, self.maps = [], [], []
 
@@ -368,6 +376,8 @@ def load_model(cfg: EvalConfig):
         raise ValueError("--gt-maps needs a model with a map (this checkpoint is no-map)")
     if cfg.map_guidance is not None:
         model.set_map_guidance(cfg.map_guidance)
+    if cfg.map_samples is not None or cfg.map_temperature is not None:
+        model.set_map_dreams(cfg.map_samples or model.config.map_samples, cfg.map_temperature)
     return model
 
 
@@ -439,6 +449,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "model_version": None if model is None else model.version,
         "gt_maps": cfg.gt_maps,
         "map_guidance": None if model is None else model.config.map_guidance,
+        "map_samples": None if model is None else model.config.map_samples,
+        "map_temperature": None if model is None else model.config.map_temperature,
         "seed": cfg.seed,
         "skip_episodes": cfg.skip_episodes,
         "decisions": sum(r.decisions for r in results),
@@ -477,6 +489,21 @@ def add_guidance_argument(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_dream_arguments(p: argparse.ArgumentParser) -> None:
+    """--map-samples and --map-temperature, shared by `eval` and `probe`."""
+    p.add_argument(
+        "--map-samples", type=int, metavar="K",
+        help="dream K maps a step, each sampled at --map-temperature, and choose every action "
+        "token from the mean of the policy's K distributions (1: one greedy map) instead of "
+        "the checkpoint's config.map_samples",
+    )  # fmt: skip
+    p.add_argument(
+        "--map-temperature", type=float, metavar="T",
+        help="the dreamed maps' sampling temperature (default: the checkpoint's "
+        "config.map_temperature)",
+    )  # fmt: skip
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The `eval` flags."""
     d = EvalConfig()
@@ -501,6 +528,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pictures", type=int, default=0, help="PNGs for the first N episodes")
     p.add_argument("--gt-maps", action="store_true", help="feed the policy GT map tokens")
     add_guidance_argument(p)
+    add_dream_arguments(p)
     p.add_argument("--seed", type=int, default=d.seed, help="seed (random agent, sampling)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

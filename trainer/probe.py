@@ -78,6 +78,7 @@ from mapdream_trainer.evaluate import (
     DEFAULT_CHECKPOINT,
     EpisodeRun,
     EvalConfig,
+    add_dream_arguments,
     add_guidance_argument,
     load_episodes,
     load_model,
@@ -145,6 +146,8 @@ class ProbeConfig:
     batch: int = 32  # episodes served in lock-step, and states per analysis batch
     max_steps: int = 500
     map_guidance: float | None = None  # the map's guidance weight; None: the checkpoint's
+    map_samples: int | None = None  # maps dreamed per step; None: the checkpoint's
+    map_temperature: float | None = None  # and their temperature; None: the checkpoint's
 
     def __post_init__(self) -> None:
         if self.every < 1 or self.batch < 1:
@@ -160,6 +163,8 @@ class ProbeConfig:
             data_dir=self.data_dir,
             max_steps=self.max_steps,
             map_guidance=self.map_guidance,
+            map_samples=self.map_samples,
+            map_temperature=self.map_temperature,
         )
 
 
@@ -596,6 +601,7 @@ def probe(cfg: ProbeConfig, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     states, served = collect(cfg, model, progress)
     head = {"checkpoint": str(ecfg.checkpoint_path()), "model_version": model.version}
+    head |= {"map_samples": model.config.map_samples}
     report = head | analyse(cfg, model, states, served, goal_head)
     report["wall_s"] = round(time.perf_counter() - t0, 1)
     if cfg.out is not None:
@@ -766,6 +772,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"episodes served in lock-step (default {d.batch})",
     )
     add_guidance_argument(p)
+    add_dream_arguments(p)
     p.add_argument(
         "--json", action="store_true", help="print the JSON report instead of the tables"
     )

@@ -310,11 +310,19 @@ def validate(model: MapDreamModel, checkpoint: Path, cfg: RFTConfig, step: int) 
     return {"stage": "val", "step": step, **{k: s[k] for k in keys if k in s}}
 
 
-def _write_checkpoint(model: MapDreamModel, cfg: RFTConfig, step: int, final: bool) -> Path:
+def _write_checkpoint(
+    model: MapDreamModel, cfg: RFTConfig, step: int, final: bool, dreams: tuple[int, float]
+) -> Path:
+    """Save the model as it is served: acting on `dreams` (samples, temperature) maps."""
     version = f"rft-seed{cfg.seed}-step{step:05d}"
     root = Path(cfg.out)
     path = root / "checkpoint" if final else root / "checkpoints" / f"step-{step:05d}"
-    model.save(path, version, " ".join(sys.argv))
+    trained = (model.config.map_samples, model.config.map_temperature)
+    model.set_map_dreams(*dreams)
+    try:
+        model.save(path, version, " ".join(sys.argv))
+    finally:
+        model.set_map_dreams(*trained)
     MapDreamModel.load(path)  # verify what was written
     kept = sorted((root / "checkpoints").glob("step-*"))
     for old in kept[: max(0, len(kept) - cfg.keep_checkpoints)]:
@@ -351,6 +359,10 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
             f"{cfg.init} decodes maps with guidance {model.config.map_guidance}: RFT can train "
             "its map module only unguided (pass --freeze-map)"
         )
+    # GRPO's ratio needs each sampled map's log-probs: rollouts act on one map a step, and
+    # the checkpoints are written to act as the init did
+    dreams = (model.config.map_samples, model.config.map_temperature)
+    model.set_map_dreams(1)
     ref = JointLogprobs(copy.deepcopy(model).requires_grad_(False), cfg) if cfg.kl_coef else None
     model.requires_grad_(False)
     if not cfg.freeze_policy:
@@ -424,8 +436,8 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
                 acc, t_roll, t_upd = torch.zeros(N_BATCH_STATS, dtype=torch.float64), 0.0, 0.0
             bar.update(1)
             if done % cfg.checkpoint_every == 0 and done < cfg.steps:
-                _save(model, opt, cfg, d, done, pusher, metrics, final=False)
-        _save(model, opt, cfg, d, cfg.steps, pusher, metrics, final=True)
+                _save(model, opt, cfg, d, done, pusher, metrics, dreams, final=False)
+        _save(model, opt, cfg, d, cfg.steps, pusher, metrics, dreams, final=True)
     finally:
         bar.close()
         sim.close()
@@ -436,10 +448,10 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
     return model.eval()
 
 
-def _save(model, opt, cfg: RFTConfig, d: tu.Dist, step: int, pusher, metrics, final: bool):
+def _save(model, opt, cfg: RFTConfig, d: tu.Dist, step: int, pusher, metrics, dreams, final):
     """Rank 0: the checkpoint (pushed), the training state, and maybe a validation."""
     if d.is_main:
-        path = _write_checkpoint(model, cfg, step, final)
+        path = _write_checkpoint(model, cfg, step, final, dreams)
         pusher.push(path, model.version)
         opt_tensors, opt_meta = tu.optimizer_tensors(opt)
         scalars = {"step": step, "init": str(cfg.init), "world": d.world, "optimizer": opt_meta}

@@ -93,6 +93,11 @@ class ModelConfig:
     # l + w (l - l_no_instruction), the instruction's effect amplified; 0: plain decoding.
     # The map stage must have seen masked instructions (`spt --map-drop-instruction`).
     map_guidance: float = 0.0
+    # the policy acts on K maps dreamed at once, each sampled at `map_temperature`: every
+    # action token is chosen from the mean of its K distributions, so that where the map
+    # module is unsure the policy weighs its guesses; 1: one greedy map, as the paper
+    map_samples: int = 1
+    map_temperature: float = 0.7
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists)."""

@@ -9,6 +9,7 @@ which tokens may be drawn, so the two views agree exactly (to float error).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -44,19 +45,31 @@ class Generated:
     logprobs: torch.Tensor
 
 
+def gumbel_noise(shape: tuple[int, ...], generator: torch.Generator) -> torch.Tensor:
+    """Standard Gumbel noise: argmax(log p + noise) is a draw from p (`generate(gumbel=)`)."""
+    u = torch.rand(shape, generator=generator).clamp_(1e-10, 1.0 - 1e-7)
+    return -torch.log(-torch.log(u))
+
+
 Embed = Callable[[torch.Tensor], torch.Tensor]  # token ids (B, T) -> embeddings (B, T, C)
 Head = Callable[[torch.Tensor], torch.Tensor]  # hidden (B, T, C) -> logits (B, T, V)
 
 
 def _choose(
-    logits: torch.Tensor, sampling: SamplingConfig, generator: torch.Generator | None
+    logits: torch.Tensor,
+    sampling: SamplingConfig,
+    generator: torch.Generator | None,
+    gumbel: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One token per row of logits (B, V), and its log-probability."""
+    """One token per row of logits (B, V), and its log-probability (`gumbel`: (B, V)
+    Gumbel noise to sample with, the Gumbel-max trick, instead of drawing from `generator`)."""
     if sampling.temperature != 1.0:
         logits = logits / sampling.temperature
     logp = F.log_softmax(logits, dim=-1)
     if sampling.greedy:
         token = logp.argmax(dim=-1)
+    elif gumbel is not None:
+        token = (logp + gumbel).argmax(dim=-1)
     else:
         weights = logp
         if sampling.top_k:
@@ -79,6 +92,9 @@ def generate(
     generator: torch.Generator | None = None,
     start: PrefixKV | None = None,
     guidance: float = 0.0,
+    group: int = 1,
+    gumbel: torch.Tensor | None = None,
+    expand: int = 1,
 ) -> Generated:
     """Emit `n_tokens` after prefix (B, P, C) + bos (1, 1, C), with a KV cache.
 
@@ -88,7 +104,25 @@ def generate(
     `guidance` w > 0 (classifier-free guidance): the batch holds 2B rows, B conditional ones
     and then their B unconditional twins; each token is chosen from l_c + w (l_c - l_u) and
     fed to both twins. Tokens and log-probabilities (B, n) are the guided distribution's.
+
+    `group` G > 1 (a mixture): the batch holds B groups of G consecutive rows (one input
+    each, e.g. one per sampled map); each token is chosen from the mean of the group's G
+    distributions and fed to all of them. Tokens and log-probabilities are (B, n), the
+    mixture's.
+
+    `gumbel` (B, n, V): Gumbel noise per row and token to sample with (a caller that must
+    not depend on which rows share the batch brings its own); needs sampling, not greedy.
+
+    `expand` E > 1: the prefix is read once per row and its keys and values shared by E
+    continuations of it (E sampled maps of one context); the output has B * E rows, each
+    row's E consecutive.
     """
+    if group < 1 or expand < 1 or (max(group, expand) > 1 and guidance):
+        raise ValueError(
+            f"group and expand must be >= 1 and exclude guidance, got {group}, {expand}, {guidance}"
+        )
+    if gumbel is not None and (sampling.greedy or sampling.top_k or guidance or group > 1):
+        raise ValueError("gumbel noise needs plain sampling: not greedy, no top-k, guidance, group")
     b = prefix.shape[0]
     length = (0 if start is None else start.k.shape[3]) + prefix.shape[1] + n_tokens  # + bos - 1
     if start is None:
@@ -98,6 +132,8 @@ def generate(
     x = torch.cat([prefix, bos.expand(b, 1, -1)], dim=1)
     mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, 1)], dim=1)
     h = net(x, mask, cache)[:, -1]  # (B, C)
+    if expand > 1:
+        cache, h, b = cache.repeat_rows(expand), h.repeat_interleave(expand, 0), b * expand
     ones = prefix_mask.new_ones(b, 1)
     tokens, logprobs = [], []
     for i in range(n_tokens):
@@ -105,11 +141,16 @@ def generate(
         if guidance:
             cond, uncond = logits.chunk(2)
             logits = cond + guidance * (cond - uncond)
-        token, lp = _choose(logits, sampling, generator)
+        if group > 1:  # the log of the mean of the group's distributions
+            logp = F.log_softmax(logits, dim=-1).view(-1, group, logits.shape[-1])
+            logits = logp.logsumexp(1) - math.log(group)
+        noise = None if gumbel is None else gumbel[:, i]
+        token, lp = _choose(logits, sampling, generator, noise)
         tokens.append(token)
         logprobs.append(lp)
         if i + 1 < n_tokens:
             fed = torch.cat([token, token]) if guidance else token
+            fed = fed.repeat_interleave(group) if group > 1 else fed
             h = net(embed(fed[:, None]), ones, cache)[:, -1]
     return Generated(torch.stack(tokens, 1), torch.stack(logprobs, 1))
 

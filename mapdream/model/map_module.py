@@ -38,6 +38,7 @@ class MapModule(nn.Module):
         self.pose = PoseEmbedding(tc.d_model) if cfg.use_poses else None
         if cfg.map_guidance < 0:
             raise ValueError(f"map_guidance must be >= 0, got {cfg.map_guidance}")
+        check_dreams(cfg.map_samples, cfg.map_temperature, cfg.map_guidance)
         self.guidance = cfg.map_guidance  # generate's default
         self.net = Transformer(tc)
         init_weights(self)
@@ -72,6 +73,8 @@ class MapModule(nn.Module):
         generator: torch.Generator | None = None,
         instruction_kv: PrefixKV | None = None,
         guidance: float | None = None,
+        gumbel: torch.Tensor | None = None,
+        samples: int = 1,
     ) -> Generated:
         """BEV tokens (B, n) and their log-probs, with a KV cache.
 
@@ -80,7 +83,9 @@ class MapModule(nn.Module):
         `guidance` w > 0: each token from l + w (l - l_no_instruction), the instruction's
         effect amplified; "no instruction" is every instruction token masked (positions
         kept), as `spt --map-drop-instruction` trains it. None: the model's
-        `config.map_guidance`.
+        `config.map_guidance`. `samples` K > 1: K maps of each context (B * K rows, each
+        context's consecutive; its prefix read once); `gumbel` (B * K, n, codebook_size):
+        the noise to sample them with (`decoding.generate`).
         """
         guidance = self.guidance if guidance is None else guidance
         if guidance < 0:
@@ -109,6 +114,8 @@ class MapModule(nn.Module):
             generator,
             instruction_kv,
             guidance,
+            gumbel=gumbel,
+            expand=samples,
         )
 
     def log_softmax(
@@ -145,6 +152,16 @@ class MapModule(nn.Module):
     def loss(self, ctx: StepContext, tokens: torch.Tensor) -> torch.Tensor:
         """L_Map: mean cross-entropy over the GT BEV tokens."""
         return -self.logprobs(ctx, tokens).mean()
+
+
+def check_dreams(samples: int, temperature: float, guidance: float) -> None:
+    """Raise ValueError unless K dreamed maps at this temperature can be decoded."""
+    if samples < 1 or temperature <= 0:
+        raise ValueError(
+            f"map_samples must be >= 1 and map_temperature > 0, got {samples}, {temperature}"
+        )
+    if samples > 1 and guidance:
+        raise ValueError("map_samples > 1 and map_guidance exclude each other")
 
 
 def with_poses(history: torch.Tensor, ctx: StepContext, pose: PoseEmbedding | None) -> torch.Tensor:

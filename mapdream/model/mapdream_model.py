@@ -26,7 +26,7 @@ from mapdream.model.checkpoint import (
 )
 from mapdream.model.config import ModelConfig
 from mapdream.model.frame_encoder import FrameEncoder
-from mapdream.model.map_module import MapModule
+from mapdream.model.map_module import MapModule, check_dreams
 from mapdream.model.policy import ActionVocab, Policy
 from mapdream.model.text_tokenizer import TextTokenizer
 
@@ -64,6 +64,16 @@ class MapDreamModel(nn.Module):
             raise ValueError(f"map guidance must be >= 0, got {weight}")
         self.config = dataclasses.replace(self.config, map_guidance=float(weight))
         self.map_module.guidance = float(weight)
+
+    def set_map_dreams(self, samples: int, temperature: float | None = None) -> None:
+        """Act on `samples` maps sampled at `temperature` (None: the config's) from now on,
+        each action token from the mean of the policy's distributions (the config says so
+        too); 1: one greedy map."""
+        temperature = self.config.map_temperature if temperature is None else float(temperature)
+        check_dreams(samples, temperature, self.config.map_guidance)
+        self.config = dataclasses.replace(
+            self.config, map_samples=int(samples), map_temperature=temperature
+        )
 
     def components(self) -> dict[str, nn.Module]:
         """The trainable parts by name (the checkpoint's file names)."""

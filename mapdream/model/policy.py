@@ -117,8 +117,13 @@ class Policy(nn.Module):
         sampling: SamplingConfig = GREEDY,
         generator: torch.Generator | None = None,
         instruction_kv: PrefixKV | None = None,
+        group: int = 1,
     ) -> Generated:
-        """Output tokens (B, N + 1) and their log-probs (`instruction_kv`: as the map module's)."""
+        """Output tokens (B, N + 1) and their log-probs (`instruction_kv`: as the map module's).
+
+        `group` G > 1: the rows are B groups of G (one map each); every token is chosen from
+        the mean of a group's G distributions, and the output is (B, N + 1).
+        """
         prefix, mask = self._prefix(ctx, map_codes, with_instruction=instruction_kv is None)
         return generate(
             self.net,
@@ -131,6 +136,7 @@ class Policy(nn.Module):
             sampling,
             generator,
             instruction_kv,
+            group=group,
         )
 
     def instruction_kv(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> PrefixKV:

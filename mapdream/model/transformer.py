@@ -39,6 +39,10 @@ class PrefixKV:
             self.k[:, i : i + 1].clone(), self.v[:, i : i + 1].clone(), self.key_mask[i : i + 1]
         )
 
+    def rows(self, index: torch.Tensor) -> PrefixKV:
+        """Sequences `index` (B',), e.g. each repeated for the maps dreamed from it."""
+        return PrefixKV(self.k[:, index], self.v[:, index], self.key_mask[index])
+
     @staticmethod
     def cat(parts: list[PrefixKV]) -> PrefixKV:
         """Batch the sequences of `parts` (equal T)."""
@@ -90,6 +94,15 @@ class KVCache:
         cache.key_mask[:, :t] = prefix.key_mask
         cache.length = t
         return cache
+
+    def repeat_rows(self, times: int) -> KVCache:
+        """Each sequence `times` times, consecutively: continuations of one shared prefix."""
+        return KVCache(
+            self.k.repeat_interleave(times, 1),
+            self.v.repeat_interleave(times, 1),
+            self.key_mask.repeat_interleave(times, 0),
+            self.length,
+        )
 
 
 class SelfAttention(nn.Module):

@@ -189,6 +189,21 @@ def test_map_guidance_overrides_the_checkpoints(data_dir, checkpoint, tmp_path):
         EvalConfig(agent="expert", map_guidance=1.0)
 
 
+def test_dreamed_maps_override_the_checkpoints_and_repeat(data_dir, checkpoint, tmp_path):
+    runs = [
+        evaluate(cfg_for(data_dir, tmp_path / n, checkpoint=checkpoint, episodes=2,
+                         map_samples=3, map_temperature=0.5), progress=False)
+        for n in ("a", "b")
+    ]  # fmt: skip
+    assert (runs[0]["map_samples"], runs[0]["map_temperature"]) == (3, 0.5)
+    episodes = [(tmp_path / n / "episodes.jsonl").read_text() for n in ("a", "b")]
+    assert episodes[0] == episodes[1]  # each episode's dreams are seeded by its id
+    with pytest.raises(ValueError, match="own maps"):
+        EvalConfig(gt_maps=True, map_samples=4)
+    with pytest.raises(ValueError, match="--map-samples must be >= 1"):
+        EvalConfig(map_samples=0)
+
+
 def test_cli_table_and_errors(data_dir, tmp_path, monkeypatch, capsys):
     argv = ["eval", "--agent", "expert", "--episodes", "1", "--no-progress"]
     assert main([*argv, "--data-dir", str(data_dir), "--out", str(tmp_path / "e")]) == 0

@@ -367,3 +367,15 @@ def test_a_guided_map_module_trains_only_frozen(tokenizer, tmp_path):
     assert MapDreamModel.load(guided).map_module.guidance == 1.5  # the config keeps it
     with pytest.raises(SystemExit, match="guidance 1.5: RFT can train its map module only"):
         main(["rft", "--init", str(guided), "--out", str(tmp_path / "x")])
+
+
+def test_a_dreaming_model_trains_on_one_map_and_is_saved_dreaming(init_checkpoint, tmp_path):
+    model = MapDreamModel.load(init_checkpoint)
+    model.set_map_dreams(4, 0.5)
+    dreaming = model.save(tmp_path / "dreaming", "spt-dreams", "test")
+    cfg = dataclasses.replace(_cfg(dreaming, tmp_path / "run"), steps=2, checkpoint_every=1)
+    trained = run_rft(cfg, progress=False)
+    assert trained.config.map_samples == 1  # GRPO's log-probs are of one sampled map a step
+    for path in (tmp_path / "run" / "checkpoint", tmp_path / "run" / "checkpoints" / "step-00001"):
+        saved = MapDreamModel.load(path).config
+        assert (saved.map_samples, saved.map_temperature) == (4, 0.5)
