@@ -329,10 +329,7 @@ def step(
     poses = (past_poses, [p[-1] for p in frame_poses])
     ctx = _context(model, sessions, currents, histories, poses)
     map_lp, cached = None, {}
-    # K dreams: each session's rows repeated K times, one sampled map each
-    dreams = model.config.map_samples if map_tokens_override is None else 1
-    rows = torch.arange(len(sessions), device=device).repeat_interleave(dreams)
-    ctx_k = ctx if dreams == 1 else ctx.select(rows)
+    dreams = model.config.map_samples if map_tokens_override is None else 1  # K maps each
     if map_tokens_override is not None:
         map_tokens = map_tokens_override.to(device)
     elif model.config.use_map or return_bev:
@@ -351,11 +348,10 @@ def step(
     t_map = time.perf_counter()
     codes = model.bev_tokenizer.embed_codes(map_tokens) if model.config.use_map else None
     kv, cached["policy"] = _instruction_kv(model.policy, "policy", sessions)
-    extra = {} if kv is None else {"instruction_kv": kv if dreams == 1 else kv.rows(rows)}
-    if codes is None or dreams == 1:
-        out = model.policy.generate(ctx, codes, sampling, generator, **extra)
-    else:
-        out = model.policy.generate(ctx_k, codes, sampling, generator, group=dreams, **extra)
+    extra = {} if kv is None else {"instruction_kv": kv}
+    if codes is not None and dreams > 1:
+        extra["group"] = dreams
+    out = model.policy.generate(ctx, codes, sampling, generator, **extra)
     t_policy = time.perf_counter()
     bev = None
     if return_bev and map_tokens is not None:

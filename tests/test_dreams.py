@@ -44,9 +44,7 @@ def test_a_group_of_identical_rows_decodes_as_one_row(tiny_model):
     ctx = _context(tiny_model)
     codes = tiny_model.bev_tokenizer.embed_codes(torch.arange(36)[None] % 64)
     one = tiny_model.policy.generate(ctx, codes)
-    group = tiny_model.policy.generate(
-        ctx.select(torch.zeros(3, dtype=torch.long)), codes.expand(3, -1, -1), group=3
-    )
+    group = tiny_model.policy.generate(ctx, codes.expand(3, -1, -1), group=3)
     assert torch.equal(one.tokens, group.tokens)
     torch.testing.assert_close(one.logprobs, group.logprobs, atol=1e-5, rtol=0)
 
@@ -56,14 +54,14 @@ def test_each_token_is_chosen_from_the_mean_of_the_groups_distributions(tiny_mod
     maps = torch.stack([torch.arange(36) % 64, (torch.arange(36) * 7 + 3) % 64])
     codes = tiny_model.bev_tokenizer.embed_codes(maps)
     pair = ctx.select(torch.zeros(2, dtype=torch.long))
-    mixed = tiny_model.policy.generate(pair, codes, group=2)
+    mixed = tiny_model.policy.generate(ctx, codes, group=2)
     # each map's own probability of the chosen chunk, token by token, then their mean
     each = tiny_model.policy.logprobs(pair, codes, mixed.tokens.expand(2, -1))
     first = math.log(each[:, 0].detach().exp().mean())
     assert mixed.tokens.shape == (1, tiny_model.config.chunk_actions + 1)
     assert mixed.logprobs[0, 0].item() == pytest.approx(first, abs=1e-5)
     with pytest.raises(ValueError, match="group"):
-        tiny_model.policy.generate(pair, codes, group=0)
+        tiny_model.policy.generate(ctx, codes, group=0)
 
 
 def test_at_a_temperature_near_zero_the_dreams_are_the_greedy_map(tiny_model, tokenizer):

@@ -95,6 +95,7 @@ def generate(
     group: int = 1,
     gumbel: torch.Tensor | None = None,
     expand: int = 1,
+    tail: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> Generated:
     """Emit `n_tokens` after prefix (B, P, C) + bos (1, 1, C), with a KV cache.
 
@@ -115,7 +116,8 @@ def generate(
 
     `expand` E > 1: the prefix is read once per row and its keys and values shared by E
     continuations of it (E sampled maps of one context); the output has B * E rows, each
-    row's E consecutive.
+    row's E consecutive (B with `group` E). `tail`: embeddings (B * E, T, C) and mask that
+    follow the shared prefix, one per continuation (the policy's E maps after its frames).
     """
     if group < 1 or expand < 1 or (max(group, expand) > 1 and guidance):
         raise ValueError(
@@ -124,16 +126,20 @@ def generate(
     if gumbel is not None and (sampling.greedy or sampling.top_k or guidance or group > 1):
         raise ValueError("gumbel noise needs plain sampling: not greedy, no top-k, guidance, group")
     b = prefix.shape[0]
-    length = (0 if start is None else start.k.shape[3]) + prefix.shape[1] + n_tokens  # + bos - 1
+    n_tail = 0 if tail is None else tail[0].shape[1]
+    length = (0 if start is None else start.k.shape[3]) + prefix.shape[1] + n_tail + n_tokens
     if start is None:
         cache = KVCache.empty(net.cfg, b, prefix.device, prefix.dtype, length)
     else:
         cache = KVCache.starting_with(net.cfg, start, length)
+    if expand > 1 or tail is not None:  # the shared prefix once, then each continuation's
+        net(prefix, prefix_mask, cache)
+        cache, b = cache.repeat_rows(expand), b * expand
+        empty = (prefix[:, :0], prefix_mask[:, :0])
+        prefix, prefix_mask = tail or tuple(t.repeat_interleave(expand, 0) for t in empty)
     x = torch.cat([prefix, bos.expand(b, 1, -1)], dim=1)
     mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, 1)], dim=1)
     h = net(x, mask, cache)[:, -1]  # (B, C)
-    if expand > 1:
-        cache, h, b = cache.repeat_rows(expand), h.repeat_interleave(expand, 0), b * expand
     ones = prefix_mask.new_ones(b, 1)
     tokens, logprobs = [], []
     for i in range(n_tokens):

@@ -92,7 +92,11 @@ class Policy(nn.Module):
             raise ValueError(f"policy.max_len {tc.max_len} < the {needed} tokens its layout needs")
 
     def _prefix(
-        self, ctx: StepContext, map_codes: torch.Tensor | None, with_instruction: bool = True
+        self,
+        ctx: StepContext,
+        map_codes: torch.Tensor | None,
+        with_instruction: bool = True,
+        with_map: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         history = with_poses(self.frame_proj(ctx.history), ctx, self.pose)
         parts = [history, self.frame_proj(ctx.current)]
@@ -100,12 +104,17 @@ class Policy(nn.Module):
         if with_instruction:
             parts.insert(0, self.text(ctx.instr_ids))
             masks.insert(0, ctx.instr_mask)
-        if self.use_map:
-            if map_codes is None:
-                raise ValueError("this policy reads the map: pass map_codes (B, n, code_dim)")
-            parts.append(self.map_proj(map_codes) + self.map_pos)
-            masks.append(ctx.instr_mask.new_ones(map_codes.shape[:2]))
+        if self.use_map and with_map:
+            part, mask = self._map_part(map_codes)
+            parts.append(part)
+            masks.append(mask)
         return torch.cat(parts, dim=1), torch.cat(masks, dim=1)
+
+    def _map_part(self, map_codes: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        if map_codes is None:
+            raise ValueError("this policy reads the map: pass map_codes (B, n, code_dim)")
+        mask = torch.ones(map_codes.shape[:2], dtype=torch.bool, device=map_codes.device)
+        return self.map_proj(map_codes) + self.map_pos, mask
 
     def _head(self, h: torch.Tensor) -> torch.Tensor:
         return h @ self.text.weight.T
@@ -121,9 +130,21 @@ class Policy(nn.Module):
     ) -> Generated:
         """Output tokens (B, N + 1) and their log-probs (`instruction_kv`: as the map module's).
 
-        `group` G > 1: the rows are B groups of G (one map each); every token is chosen from
-        the mean of a group's G distributions, and the output is (B, N + 1).
+        `group` G > 1: G maps per context, `map_codes` (B * G, n, code_dim) for B contexts
+        (each context's consecutive); the frames are read once per context, each map after
+        them, and every token is chosen from the mean of the G distributions: (B, N + 1).
         """
+        if group < 1:
+            raise ValueError(f"group must be >= 1, got {group}")
+        if group > 1:
+            if not self.use_map:
+                raise ValueError("group: this policy reads no map to act on several of")
+            prefix, mask = self._prefix(ctx, None, instruction_kv is None, with_map=False)
+            return generate(
+                self.net, prefix, mask, self.bos, self.text, self._head, self.n_out, sampling,
+                generator, instruction_kv, group=group, expand=group,
+                tail=self._map_part(map_codes),
+            )  # fmt: skip
         prefix, mask = self._prefix(ctx, map_codes, with_instruction=instruction_kv is None)
         return generate(
             self.net,
@@ -136,7 +157,6 @@ class Policy(nn.Module):
             sampling,
             generator,
             instruction_kv,
-            group=group,
         )
 
     def instruction_kv(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> PrefixKV:

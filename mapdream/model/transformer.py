@@ -39,10 +39,6 @@ class PrefixKV:
             self.k[:, i : i + 1].clone(), self.v[:, i : i + 1].clone(), self.key_mask[i : i + 1]
         )
 
-    def rows(self, index: torch.Tensor) -> PrefixKV:
-        """Sequences `index` (B',), e.g. each repeated for the maps dreamed from it."""
-        return PrefixKV(self.k[:, index], self.v[:, index], self.key_mask[index])
-
     @staticmethod
     def cat(parts: list[PrefixKV]) -> PrefixKV:
         """Batch the sequences of `parts` (equal T)."""
