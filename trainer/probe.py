@@ -78,6 +78,7 @@ from mapdream_trainer.evaluate import (
     DEFAULT_CHECKPOINT,
     EpisodeRun,
     EvalConfig,
+    ModelAgent,
     add_dream_arguments,
     add_guidance_argument,
     load_episodes,
@@ -139,6 +140,7 @@ class ProbeConfig:
     episodes: int = 40  # the split's first N episodes
     every: int = 4  # probe every K-th state of each oracle replay (state 0 first)
     bends: bool = False  # probe the replays' bends instead (`bend_onset`); `every` unused
+    drive: bool = False  # probe every `every`-th decision of the model's own run instead
     data_dir: Path | None = None  # read SPLIT.json.gz from here when present
     out: Path | None = None  # also write probe.json and probe.md here
     seed: int = 0  # the donor derangement of the input swaps
@@ -152,6 +154,8 @@ class ProbeConfig:
     def __post_init__(self) -> None:
         if self.every < 1 or self.batch < 1:
             raise ValueError(f"--every and --batch must be >= 1, got {self.every}, {self.batch}")
+        if self.drive and self.bends:
+            raise ValueError("--drive and --bends exclude each other (bends are the GT route's)")
         self.eval_config()  # validates the split, episodes and max_steps
 
     def eval_config(self) -> EvalConfig:
@@ -231,6 +235,37 @@ def replay(
     return states
 
 
+def drive(
+    sim, model: MapDreamModel, episode: Episode, gt: EpisodeGT, every: int, chunk: int
+) -> list[ProbeState]:
+    """Every `every`-th decision of the model's own greedy run of the episode, driven as the
+    evaluator drives it (the states it visits, not the reference's); each state's frames are
+    all those since the last one, its label the expert's chunk from there."""
+    run = EpisodeRun(sim, episode, gt)
+    agent = ModelAgent(model, sim, gt_maps=False, seed=0)
+    agent.reset(episode, run.pending[0])
+    gx, _, gz = episode.goal_position
+    expert = ShortestPathExpert.toward(sim.grid, gx, gz, motion=sim.motion)
+    labeler = ExpertLabeler(expert, sim.grid, sim.motion)
+    states: list[ProbeState] = []
+    frames, poses = [], []
+    while not run.done:
+        frames += [o.rgb for o in run.pending]
+        poses += [o.pose.odometry() for o in run.pending]
+        if run.decisions % every == 0:
+            label = tuple(int(a) for a in labeler.chunk(sim.pose, chunk))
+            bev, view = sim.ground_truth_bev(), sim.current_view_bev()
+            states.append(
+                ProbeState(
+                    episode.episode_id, episode.instruction_text, frames, poses, bev, view,
+                    label, run.decisions,
+                )
+            )  # fmt: skip
+            frames, poses = [], []
+        run.execute(agent.act(run.pending))
+    return states
+
+
 def first_action(actions: tuple[int, ...]) -> int:
     """The action executed first: an empty (malformed) chunk is STOP, as in the evaluator."""
     return int(actions[0]) if actions else int(Action.STOP)
@@ -286,7 +321,10 @@ def collect(
         for lo in range(0, len(pairs), cfg.batch):
             group: list[ProbeState] = []
             for episode, gt in pairs[lo : lo + cfg.batch]:
-                group += replay(sim, episode, gt, cfg.every, mc.chunk_actions, cfg.bends)
+                if cfg.drive:
+                    group += drive(sim, model, episode, gt, cfg.every, mc.chunk_actions)
+                else:
+                    group += replay(sim, episode, gt, cfg.every, mc.chunk_actions, cfg.bends)
                 bar.update(1)
             served += serve(model, group)
             for s in group:
@@ -500,6 +538,7 @@ def analyse(
         "episodes": len({s.episode_id for s in states}),
         "every": None if cfg.bends else cfg.every,
         "bends": cfg.bends,
+        "drive": cfg.drive,
         "states": len(states),
         "seed": cfg.seed,
         "use_map": use_map,
@@ -626,9 +665,10 @@ def fmt_pct(x: float | None) -> str:
 def format_markdown(r: dict) -> str:
     """The report as markdown tables."""
     at = "their bends" if r.get("bends") else f"every {r['every']}th"
+    runs = "of its own runs" if r.get("drive") else "oracle replays"
     out = [
         f"probe of {r['model_version']} on {r['split']}: {r['states']} states of "
-        f"{r['episodes']} oracle replays ({at}), {r['wall_s']} s",
+        f"{r['episodes']} {runs} ({at}), {r['wall_s']} s",
         "",
         "| NLL (nats) | as served | instruction swapped | current swapped | history swapped "
         "| no history |",
@@ -752,6 +792,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="probe only the bends of each oracle replay: past the start, where the GT "
         "route turns after going forward (the way so far does not say the way on)",
+    )
+    p.add_argument(
+        "--drive",
+        action="store_true",
+        help="probe the model's own greedy runs instead of the oracle replays: every K-th "
+        "decision (--every) of each episode as the evaluator drives it, labelled by the expert "
+        "from where the agent is (the states it serves, off the reference path too)",
     )
     p.add_argument("--data-dir", type=Path, help="read the split's json.gz from here if written")
     p.add_argument("--out", type=Path, help="also write probe.json and probe.md here")

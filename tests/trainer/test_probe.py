@@ -23,7 +23,8 @@ from mapdream_trainer import evaluate as ev
 from mapdream_trainer import probe_metrics as pm
 from mapdream_trainer.cli import main
 from mapdream_trainer.goal_head import GoalHead
-from mapdream_trainer.probe import bends_of, replay, serve
+from mapdream_trainer.probe import ProbeConfig, bends_of, drive, replay, serve
+from tests.server.conftest import decisive
 from tests.tiny_models import random_context, tiny_config
 
 PROBE_TABLE = Path(__file__).resolve().parents[2] / "scripts" / "probe_table.py"
@@ -271,6 +272,30 @@ def test_serve_gives_the_contexts_the_step_conditioned_on(pairs, tiny_model):
         regenerated = tiny_model.map_module.generate(sv.ctx, GREEDY).tokens[0]
         assert regenerated.tolist() == sv.tokens.tolist()
         assert sv.bev.shape == (96, 96, 3)
+
+
+def test_drive_probes_the_models_own_run_and_serves_what_it_did(pairs, tiny_model, monkeypatch):
+    model, cfg = decisive(tiny_model), tiny_model.config
+    chunks, act = [], ev.ModelAgent.act
+
+    def recording(self, observations):
+        chunks.append(act(self, observations))
+        return chunks[-1]
+
+    monkeypatch.setattr(ev.ModelAgent, "act", recording)
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32, max_steps=30), bev_spec=BEVSpec())
+    e, g = pairs[0]
+    states = drive(sim, model, e, g, 2, cfg.chunk_actions)
+    _, decisions = ev.run_episode(sim, ev.ModelAgent(model, sim, False, 0), e, g)
+    sim.close()
+    driven, evaluated = chunks[:decisions], chunks[decisions:]
+    assert driven == evaluated and decisions > 2  # the evaluator's run, decision by decision
+    assert [s.t for s in states] == list(range(0, decisions, 2))
+    assert sum(len(s.frames) for s in states) <= 1 + sum(len(c) or 1 for c in driven)
+    served = serve(model, states)  # re-served, each state chooses what the run chose there
+    assert [sv.first_action for sv in served] == [(driven[s.t] or [0])[0] for s in states]
+    with pytest.raises(ValueError, match="exclude"):
+        ProbeConfig(drive=True, bends=True)
 
 
 def test_bends_are_turns_right_after_going_forward_past_the_start():
