@@ -355,9 +355,9 @@ def step(
     t_policy = time.perf_counter()
     bev = None
     if return_bev and map_tokens is not None:
-        # the mean of a session's dreams (its uncertainty shows as grey); tokens: the first
-        planes = model.bev_tokenizer.decode(map_tokens).float()
-        bev = planes.view(-1, dreams, *planes.shape[1:]).mean(1).round().to(torch.uint8)
+        bev = model.bev_tokenizer.decode(map_tokens)
+        if dreams > 1:  # the mean of a session's dreams (uncertainty shows as grey)
+            bev = bev.float().view(-1, dreams, *bev.shape[1:]).mean(1).round().to(torch.uint8)
         bev = bev.cpu().numpy()
     if map_tokens is not None and dreams > 1:
         map_tokens, map_lp = map_tokens[::dreams], map_lp[::dreams]
