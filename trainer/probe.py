@@ -141,6 +141,7 @@ class ProbeConfig:
     every: int = 4  # probe every K-th state of each oracle replay (state 0 first)
     bends: bool = False  # probe the replays' bends instead (`bend_onset`); `every` unused
     drive: bool = False  # probe every `every`-th decision of the model's own run instead
+    driver: Path | None = None  # with `drive`: this checkpoint drives (None: the probed one)
     data_dir: Path | None = None  # read SPLIT.json.gz from here when present
     out: Path | None = None  # also write probe.json and probe.md here
     seed: int = 0  # the donor derangement of the input swaps
@@ -156,6 +157,8 @@ class ProbeConfig:
             raise ValueError(f"--every and --batch must be >= 1, got {self.every}, {self.batch}")
         if self.drive and self.bends:
             raise ValueError("--drive and --bends exclude each other (bends are the GT route's)")
+        if self.driver is not None and not self.drive:
+            raise ValueError("--driver needs --drive")
         self.eval_config()  # validates the split, episodes and max_steps
 
     def eval_config(self) -> EvalConfig:
@@ -317,12 +320,15 @@ def collect(
     )
     states: list[ProbeState] = []
     served: list[Served] = []
+    driver = model if cfg.driver is None else MapDreamModel.load(cfg.driver).eval()
+    if driver.config.frame.frame_size_px != mc.frame.frame_size_px:
+        raise ValueError(f"--driver {cfg.driver} sees other frames than the probed checkpoint")
     try:
         for lo in range(0, len(pairs), cfg.batch):
             group: list[ProbeState] = []
             for episode, gt in pairs[lo : lo + cfg.batch]:
                 if cfg.drive:
-                    group += drive(sim, model, episode, gt, cfg.every, mc.chunk_actions)
+                    group += drive(sim, driver, episode, gt, cfg.every, mc.chunk_actions)
                 else:
                     group += replay(sim, episode, gt, cfg.every, mc.chunk_actions, cfg.bends)
                 bar.update(1)
@@ -539,6 +545,7 @@ def analyse(
         "every": None if cfg.bends else cfg.every,
         "bends": cfg.bends,
         "drive": cfg.drive,
+        "driver": None if cfg.driver is None else str(cfg.driver),
         "states": len(states),
         "seed": cfg.seed,
         "use_map": use_map,
@@ -666,6 +673,8 @@ def format_markdown(r: dict) -> str:
     """The report as markdown tables."""
     at = "their bends" if r.get("bends") else f"every {r['every']}th"
     runs = "of its own runs" if r.get("drive") else "oracle replays"
+    if r.get("driver"):
+        runs = f"runs of {r['driver']}"
     out = [
         f"probe of {r['model_version']} on {r['split']}: {r['states']} states of "
         f"{r['episodes']} {runs} ({at}), {r['wall_s']} s",
@@ -799,6 +808,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="probe the model's own greedy runs instead of the oracle replays: every K-th "
         "decision (--every) of each episode as the evaluator drives it, labelled by the expert "
         "from where the agent is (the states it serves, off the reference path too)",
+    )
+    p.add_argument(
+        "--driver",
+        type=Path,
+        metavar="CHECKPOINT",
+        help="with --drive: this checkpoint drives, and the probed one is served its states "
+        "(two map modules compared on the same visited states; default: the probed one)",
     )
     p.add_argument("--data-dir", type=Path, help="read the split's json.gz from here if written")
     p.add_argument("--out", type=Path, help="also write probe.json and probe.md here")

@@ -23,7 +23,7 @@ from mapdream_trainer import evaluate as ev
 from mapdream_trainer import probe_metrics as pm
 from mapdream_trainer.cli import main
 from mapdream_trainer.goal_head import GoalHead
-from mapdream_trainer.probe import ProbeConfig, bends_of, drive, replay, serve
+from mapdream_trainer.probe import ProbeConfig, bends_of, collect, drive, replay, serve
 from tests.server.conftest import decisive
 from tests.tiny_models import random_context, tiny_config
 
@@ -296,6 +296,21 @@ def test_drive_probes_the_models_own_run_and_serves_what_it_did(pairs, tiny_mode
     assert [sv.first_action for sv in served] == [(driven[s.t] or [0])[0] for s in states]
     with pytest.raises(ValueError, match="exclude"):
         ProbeConfig(drive=True, bends=True)
+    with pytest.raises(ValueError, match="--driver needs --drive"):
+        ProbeConfig(driver=Path("x"))
+
+
+def test_a_driver_drives_and_the_probed_checkpoint_is_served_its_states(
+    data_dir, checkpoint, tmp_path
+):
+    other = tmp_path / "other"
+    decisive(MapDreamModel.load(checkpoint)).save(other, "driver", "test")
+    cfg = dict(checkpoint=checkpoint, episodes=1, every=2, data_dir=data_dir, drive=True)
+    by_driver = collect(ProbeConfig(**cfg, driver=other), MapDreamModel.load(checkpoint), False)
+    own = collect(ProbeConfig(**cfg, driver=other), MapDreamModel.load(other), False)
+    # the same states whichever model is served them: the driver's run
+    assert [s.t for s in by_driver[0]] == [s.t for s in own[0]] and len(own[0]) > 1
+    assert all((a.gt_bev == b.gt_bev).all() for a, b in zip(by_driver[0], own[0], strict=True))
 
 
 def test_bends_are_turns_right_after_going_forward_past_the_start():
