@@ -60,6 +60,7 @@ import math
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -207,23 +208,27 @@ def bends_of(actions: tuple[int, ...] | list[int]) -> np.ndarray:
     return bend_onset(now, before, np.arange(len(now)))
 
 
-def replay(
-    sim, episode: Episode, gt: EpisodeGT, every: int, chunk: int, bends: bool = False
+def _probe_run(
+    sim,
+    run: EpisodeRun,
+    chunk: int,
+    act: Callable[[int], list[int]],
+    probed: Callable[[int], tuple[bool, bool]],
 ) -> list[ProbeState]:
-    """Every `every`-th state of the episode's GT actions replayed by the evaluator's run, or
-    with `bends` its bends alone; each state's frames are all those since the last one."""
-    run = EpisodeRun(sim, episode, gt)
+    """Run an episode, decision t taking `act(t)`, and keep the states where `probed(t)`
+    says so ((probe it, a bend)); each state's frames are all those since the last one, its
+    label the expert's chunk from there."""
+    episode = run.episode
     gx, _, gz = episode.goal_position
     expert = ShortestPathExpert.toward(sim.grid, gx, gz, motion=sim.motion)
     labeler = ExpertLabeler(expert, sim.grid, sim.motion)
-    bend = bends_of(gt.actions)
     states: list[ProbeState] = []
     frames, poses, t = [], [], 0
     while not run.done:
         frames += [o.rgb for o in run.pending]
         poses += [o.pose.odometry() for o in run.pending]
-        at_bend = t < len(bend) and bool(bend[t])
-        if at_bend if bends else t % every == 0:
+        here, at_bend = probed(t)
+        if here:
             label = tuple(int(a) for a in labeler.chunk(sim.pose, chunk))
             bev, view = sim.ground_truth_bev(), sim.current_view_bev()
             states.append(
@@ -233,9 +238,24 @@ def replay(
                 )
             )  # fmt: skip
             frames, poses = [], []
-        run.execute(list(gt.actions[t : t + 1]))  # an empty chunk is STOP
+        run.execute(act(t))
         t += 1
     return states
+
+
+def replay(
+    sim, episode: Episode, gt: EpisodeGT, every: int, chunk: int, bends: bool = False
+) -> list[ProbeState]:
+    """Every `every`-th state of the episode's GT actions replayed by the evaluator's run, or
+    with `bends` its bends alone; each state's frames are all those since the last one."""
+    bend = bends_of(gt.actions)
+
+    def probed(t: int) -> tuple[bool, bool]:
+        at_bend = t < len(bend) and bool(bend[t])
+        return (at_bend if bends else t % every == 0), at_bend
+
+    run = EpisodeRun(sim, episode, gt)
+    return _probe_run(sim, run, chunk, lambda t: list(gt.actions[t : t + 1]), probed)
 
 
 def drive(
@@ -247,26 +267,9 @@ def drive(
     run = EpisodeRun(sim, episode, gt)
     agent = ModelAgent(model, sim, gt_maps=False, seed=0)
     agent.reset(episode, run.pending[0])
-    gx, _, gz = episode.goal_position
-    expert = ShortestPathExpert.toward(sim.grid, gx, gz, motion=sim.motion)
-    labeler = ExpertLabeler(expert, sim.grid, sim.motion)
-    states: list[ProbeState] = []
-    frames, poses = [], []
-    while not run.done:
-        frames += [o.rgb for o in run.pending]
-        poses += [o.pose.odometry() for o in run.pending]
-        if run.decisions % every == 0:
-            label = tuple(int(a) for a in labeler.chunk(sim.pose, chunk))
-            bev, view = sim.ground_truth_bev(), sim.current_view_bev()
-            states.append(
-                ProbeState(
-                    episode.episode_id, episode.instruction_text, frames, poses, bev, view,
-                    label, run.decisions,
-                )
-            )  # fmt: skip
-            frames, poses = [], []
-        run.execute(agent.act(run.pending))
-    return states
+    return _probe_run(
+        sim, run, chunk, lambda t: agent.act(run.pending), lambda t: (t % every == 0, False)
+    )
 
 
 def first_action(actions: tuple[int, ...]) -> int:
@@ -646,8 +649,11 @@ def probe(cfg: ProbeConfig, progress: bool = True) -> dict:
     torch.manual_seed(cfg.seed)
     t0 = time.perf_counter()
     states, served = collect(cfg, model, progress)
-    head = {"checkpoint": str(ecfg.checkpoint_path()), "model_version": model.version}
-    head |= {"map_samples": model.config.map_samples}
+    head = {
+        "checkpoint": str(ecfg.checkpoint_path()),
+        "model_version": model.version,
+        "map_samples": model.config.map_samples,
+    }
     report = head | analyse(cfg, model, states, served, goal_head)
     report["wall_s"] = round(time.perf_counter() - t0, 1)
     if cfg.out is not None:
