@@ -71,6 +71,9 @@ class StepResult:
     map_logprobs: np.ndarray | None  # (n,) of the BEV tokens as sampled
     action_logprobs: np.ndarray  # (N + 1,)
     timings_ms: dict[str, float]
+    # the stop gate's probability that the goal is within reach (None: the model has no
+    # gate); STOP was forbidden this step when it is below config.stop_gate_threshold
+    goal_reach: float | None = None
 
 
 def new_session(model: MapDreamModel, instruction: str, seed: int = 0) -> SessionState:
@@ -277,6 +280,23 @@ def step_context(model: MapDreamModel, sessions: list[SessionState]) -> StepCont
     return _context(model, sessions, currents, [s.history[:-1] for s in sessions], poses)
 
 
+def _stop_gate(
+    model: MapDreamModel, sessions: list[SessionState], ctx: StepContext, cached: dict
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """The gate's reach probabilities (B,) and the policy's logit bias (B, V) that forbids
+    STOP below the threshold; (None, None) without a gate. Its instruction cache joins
+    `cached` under "stop_gate"."""
+    gate = model.stop_gate
+    if gate is None:
+        return None, None
+    kv, cached["stop_gate"] = _instruction_kv(gate, "stop_gate", sessions)
+    reach = torch.sigmoid(gate(ctx, kv))
+    bias = torch.zeros(len(sessions), model.config.text_vocab_size, device=reach.device)
+    veto = reach < model.config.stop_gate_threshold
+    bias[veto, model.actions.action_ids[0]] = float("-inf")  # habitat's STOP is action 0
+    return reach, bias
+
+
 @torch.inference_mode()
 def step(
     model: MapDreamModel,
@@ -347,11 +367,12 @@ def step(
         map_tokens = None
     t_map = time.perf_counter()
     codes = model.bev_tokenizer.embed_codes(map_tokens) if model.config.use_map else None
+    reach, bias = _stop_gate(model, sessions, ctx, cached)
     kv, cached["policy"] = _instruction_kv(model.policy, "policy", sessions)
     extra = {} if kv is None else {"instruction_kv": kv}
     if codes is not None and dreams > 1:
         extra["group"] = dreams
-    out = model.policy.generate(ctx, codes, sampling, generator, **extra)
+    out = model.policy.generate(ctx, codes, sampling, generator, logit_bias=bias, **extra)
     t_policy = time.perf_counter()
     bev = None
     if return_bev and map_tokens is not None:
@@ -374,6 +395,7 @@ def step(
     action_lp = out.logprobs.cpu().numpy()
     bev_tokens = None if map_tokens is None else map_tokens.cpu().numpy()
     map_lp_np = None if map_lp is None else map_lp.cpu().numpy()
+    reach_list = None if reach is None else reach.tolist()
     results = []
     for i, tokens in enumerate(action_tokens):
         parsed = model.actions.parse(tokens)
@@ -387,6 +409,7 @@ def step(
                 map_logprobs=None if map_lp_np is None else map_lp_np[i].copy(),
                 action_logprobs=action_lp[i].copy(),
                 timings_ms=dict(timings),
+                goal_reach=None if reach_list is None else reach_list[i],
             )
         )
     # commit: only now do the sessions change; the newest frame joins the history

@@ -16,6 +16,7 @@ from mapdream_trainer import (
     push,
     rft,
     spt,
+    stop_gate,
 )
 
 
@@ -124,6 +125,15 @@ def build_parser() -> argparse.ArgumentParser:
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
     )
+    stop_gate.add_arguments(
+        sub.add_parser(
+            "stop-gate",
+            help="train a stop gate for a checkpoint: STOP is vetoed where the goal is judged "
+            "out of reach from the instruction and frames (no map); writes the gated model",
+            description=stop_gate.__doc__.split("\n\n", 1)[1],
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+    )
     rft.add_arguments(
         sub.add_parser(
             "rft",
@@ -152,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "rft":
         return rft.run_cli(args)
+    if args.command == "stop-gate":
+        return stop_gate.run_cli(args)
     if args.command == "push":
         return push.run_cli(args)
     if args.command == "collect":

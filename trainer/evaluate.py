@@ -55,6 +55,7 @@ class EvalConfig:
     map_guidance: float | None = None  # the map's guidance weight; None: the checkpoint's
     map_samples: int | None = None  # maps dreamed per step; None: the checkpoint's
     map_temperature: float | None = None  # and their temperature; None: the checkpoint's
+    stop_gate_threshold: float | None = None  # None: the checkpoint's (gated models only)
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -78,6 +79,11 @@ class EvalConfig:
         dreams = (self.map_samples, self.map_temperature)
         if dreams != (None, None) and (self.agent != "model" or self.gt_maps):
             raise ValueError("--map-samples/--map-temperature need the model agent's own maps")
+        gate = self.stop_gate_threshold
+        if gate is not None and (self.agent != "model" or not 0 <= gate <= 1):
+            raise ValueError(
+                f"--stop-gate-threshold needs the model agent and T in [0, 1], got {gate}"
+            )
         samples, temperature = (1 if v is None else v for v in dreams)
         if samples < 1 or temperature <= 0:
             raise ValueError(f"--map-samples must be >= 1 and --map-temperature > 0, got {dreams}")
@@ -378,6 +384,8 @@ def load_model(cfg: EvalConfig):
         model.set_map_guidance(cfg.map_guidance)
     if cfg.map_samples is not None or cfg.map_temperature is not None:
         model.set_map_dreams(cfg.map_samples or model.config.map_samples, cfg.map_temperature)
+    if cfg.stop_gate_threshold is not None:
+        model.set_stop_gate_threshold(cfg.stop_gate_threshold)
     return model
 
 
@@ -451,6 +459,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "map_guidance": None if model is None else model.config.map_guidance,
         "map_samples": None if model is None else model.config.map_samples,
         "map_temperature": None if model is None else model.config.map_temperature,
+        "stop_gate_threshold": None
+        if model is None or model.stop_gate is None
+        else model.config.stop_gate_threshold,
         "seed": cfg.seed,
         "skip_episodes": cfg.skip_episodes,
         "decisions": sum(r.decisions for r in results),
@@ -529,6 +540,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gt-maps", action="store_true", help="feed the policy GT map tokens")
     add_guidance_argument(p)
     add_dream_arguments(p)
+    p.add_argument(
+        "--stop-gate-threshold", type=float, metavar="T",
+        help="a gated checkpoint (`mapdream-trainer stop-gate`) vetoes STOP where its gate's "
+        "reach probability is below T (0: never) instead of the checkpoint's threshold",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=d.seed, help="seed (random agent, sampling)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

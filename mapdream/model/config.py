@@ -98,6 +98,16 @@ class ModelConfig:
     # module is unsure the policy weighs its guesses; 1: one greedy map, as the paper
     map_samples: int = 1
     map_temperature: float = 0.7
+    # a stop gate (mapdream.model.stop_gate) beside the policy: the step forbids STOP where
+    # its probability that the goal is within reach is below the threshold (0: never)
+    stop_gate: bool = False
+    stop_gate_threshold: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.stop_gate_threshold <= 1.0:
+            raise ValueError(
+                f"stop_gate_threshold must be in [0, 1], got {self.stop_gate_threshold}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists)."""

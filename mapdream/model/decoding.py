@@ -96,6 +96,7 @@ def generate(
     gumbel: torch.Tensor | None = None,
     expand: int = 1,
     tail: tuple[torch.Tensor, torch.Tensor] | None = None,
+    logit_bias: torch.Tensor | None = None,
 ) -> Generated:
     """Emit `n_tokens` after prefix (B, P, C) + bos (1, 1, C), with a KV cache.
 
@@ -118,6 +119,9 @@ def generate(
     continuations of it (E sampled maps of one context); the output has B * E rows, each
     row's E consecutive (B with `group` E). `tail`: embeddings (B * E, T, C) and mask that
     follow the shared prefix, one per continuation (the policy's E maps after its frames).
+
+    `logit_bias` (B, V): added to every token's logits, per context (-inf forbids a token:
+    the stop gate's veto of STOP); with `expand` or `group`, each context's rows share it.
     """
     if group < 1 or expand < 1 or (max(group, expand) > 1 and guidance):
         raise ValueError(
@@ -150,6 +154,8 @@ def generate(
         if group > 1:  # the log of the mean of the group's distributions
             logp = F.log_softmax(logits, dim=-1).view(-1, group, logits.shape[-1])
             logits = logp.logsumexp(1) - math.log(group)
+        if logit_bias is not None:  # one row per output row from here on
+            logits = logits + logit_bias.repeat_interleave(len(logits) // len(logit_bias), 0)
         noise = None if gumbel is None else gumbel[:, i]
         token, lp = _choose(logits, sampling, generator, noise)
         tokens.append(token)

@@ -28,9 +28,11 @@ from mapdream.model.config import ModelConfig
 from mapdream.model.frame_encoder import FrameEncoder
 from mapdream.model.map_module import MapModule, check_dreams
 from mapdream.model.policy import ActionVocab, Policy
+from mapdream.model.stop_gate import StopGate
 from mapdream.model.text_tokenizer import TextTokenizer
 
 COMPONENTS = ("frame_encoder", "bev_tokenizer", "map_module", "policy")
+GATE = "stop_gate"  # a component of the models whose config has one
 
 
 class MapDreamModel(nn.Module):
@@ -53,6 +55,7 @@ class MapDreamModel(nn.Module):
         self.bev_tokenizer = BEVTokenizer(config.bev, config.bev_channels)
         self.map_module = MapModule(config)
         self.policy = Policy(config, d_frame=d, d_code=config.bev.code_dim)
+        self.stop_gate = StopGate(config, d_frame=d) if config.stop_gate else None
         self.actions = ActionVocab(
             tokenizer.action_token_ids, tokenizer.end_id, config.chunk_actions
         )
@@ -75,9 +78,26 @@ class MapDreamModel(nn.Module):
             self.config, map_samples=int(samples), map_temperature=temperature
         )
 
+    def add_stop_gate(self, gate: StopGate, threshold: float | None = None) -> None:
+        """Gate this model's STOP with `gate` from now on (the config says so too)."""
+        threshold = self.config.stop_gate_threshold if threshold is None else float(threshold)
+        self.config = dataclasses.replace(
+            self.config, stop_gate=True, stop_gate_threshold=threshold
+        )
+        self.stop_gate = gate
+
+    def set_stop_gate_threshold(self, threshold: float) -> None:
+        """Veto STOP below this reach probability from now on (0: never); needs a gate."""
+        if self.stop_gate is None:
+            raise ValueError(
+                "this checkpoint has no stop gate (`mapdream-trainer stop-gate` adds one)"
+            )
+        self.config = dataclasses.replace(self.config, stop_gate_threshold=float(threshold))
+
     def components(self) -> dict[str, nn.Module]:
         """The trainable parts by name (the checkpoint's file names)."""
-        return {name: getattr(self, name) for name in COMPONENTS}
+        names = COMPONENTS + ((GATE,) if self.stop_gate is not None else ())
+        return {name: getattr(self, name) for name in names}
 
     def save(
         self, directory: str | os.PathLike, version: str | None = None, command: str | None = None

@@ -25,7 +25,7 @@ from mapdream.model.decoding import (
 )
 from mapdream.model.map_module import with_poses
 from mapdream.model.poses import PoseEmbedding
-from mapdream.model.transformer import PrefixKV, Transformer, init_weights
+from mapdream.model.transformer import KVCache, PrefixKV, Transformer, init_weights
 
 
 @dataclass(frozen=True)
@@ -127,12 +127,14 @@ class Policy(nn.Module):
         generator: torch.Generator | None = None,
         instruction_kv: PrefixKV | None = None,
         group: int = 1,
+        logit_bias: torch.Tensor | None = None,
     ) -> Generated:
         """Output tokens (B, N + 1) and their log-probs (`instruction_kv`: as the map module's).
 
         `group` G > 1: G maps per context, `map_codes` (B * G, n, code_dim) for B contexts
         (each context's consecutive); the frames are read once per context, each map after
         them, and every token is chosen from the mean of the G distributions: (B, N + 1).
+        `logit_bias` (B, V): added to every output token's logits (the stop gate's veto).
         """
         if group < 1:
             raise ValueError(f"group must be >= 1, got {group}")
@@ -143,7 +145,7 @@ class Policy(nn.Module):
             return generate(
                 self.net, prefix, mask, self.bos, self.text, self._head, self.n_out, sampling,
                 generator, instruction_kv, group=group, expand=group,
-                tail=self._map_part(map_codes),
+                tail=self._map_part(map_codes), logit_bias=logit_bias,
             )  # fmt: skip
         prefix, mask = self._prefix(ctx, map_codes, with_instruction=instruction_kv is None)
         return generate(
@@ -157,7 +159,26 @@ class Policy(nn.Module):
             sampling,
             generator,
             instruction_kv,
+            logit_bias=logit_bias,
         )
+
+    def bos_hidden(
+        self,
+        ctx: StepContext,
+        map_codes: torch.Tensor | None,
+        instruction_kv: PrefixKV | None = None,
+    ) -> torch.Tensor:
+        """The final hidden state at BOS (B, C): what the first action is read from, having
+        seen the whole prefix (`instruction_kv`: as `generate`'s), differentiable."""
+        prefix, mask = self._prefix(ctx, map_codes, with_instruction=instruction_kv is None)
+        b = prefix.shape[0]
+        x = torch.cat([prefix, self.bos.expand(b, 1, -1)], dim=1)
+        mask = torch.cat([mask, mask.new_ones(b, 1)], dim=1)
+        cache = None
+        if instruction_kv is not None:
+            length = instruction_kv.k.shape[3] + x.shape[1]
+            cache = KVCache.starting_with(self.net.cfg, instruction_kv, length)
+        return self.net(x, mask, cache)[:, -1]
 
     def instruction_kv(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> PrefixKV:
         """The instruction's keys and values (the sequence's first tokens), for `generate`."""

@@ -1,0 +1,282 @@
+"""`mapdream-trainer stop-gate`: train a stop gate for a checkpoint and write the gated model.
+
+Why: most failed episodes of a policy taught on GT maps end in a STOP far from the goal,
+where the generated map wrongly draws the goal beside the agent (docs/training.md, "A stop
+gate"). The gate (`mapdream.model.stop_gate`) learns, from the collected states with their
+geodesic distance to the goal, whether the goal is within `radius_m`, reading no map: the
+instruction, the history with its poses and the current frame. Those states include the
+learned agents' own DAgger rounds, so it sees the places where they stopped wrongly. Its
+reader starts from a no-map policy (`--reader`), which already reads those inputs to act.
+The frame encoder is the checkpoint's, frozen (its trunk features are cached as in `spt`).
+Validation: the states of held-out houses (`val_houses` of 10), reported as AUC and as the
+shares of far states vetoed and near states let through at the threshold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from mapdream.model.mapdream_model import MapDreamModel
+from mapdream.model.stop_gate import StopGate
+from mapdream_trainer import train_utils as tu
+from mapdream_trainer.sample_table import (
+    Part,
+    SampleTable,
+    TrunkFeatures,
+    hash_seed,
+    load_or_compute_parts,
+)
+
+_f = tu.flag
+GOAL_DISTANCE = "goal_distance"  # a file per collected directory (`sample_table.Part`)
+STATE = "state"
+
+
+@dataclass(frozen=True)
+class StopGateConfig:
+    """Settings of one stop-gate job (each field is a --flag)."""
+
+    checkpoint: str = _f(
+        "mapdream/checkpoints/default", "the model to gate (its frame encoder reads)"
+    )
+    reader: str = _f(
+        "", "checkpoint whose policy starts the gate's reader, best a no-map one (default: "
+        "--checkpoint's own policy, read without its map)",
+    )  # fmt: skip
+    data: str = _f("data/samples", "collected samples; several: a,b (DAgger rounds help most)")
+    features_from: str = _f("", "a run directory to read cached trunk features from (an spt --out)")
+    out: str = _f("runs/stop-gate", "output: state/, metrics.jsonl, summary.json, checkpoint/")
+    steps: int = _f(1500, "optimizer steps")
+    batch_size: int = _f(32, "states per step")
+    lr: float = _f(1e-4, "peak LR (cosine decay after a linear warm-up)")
+    warmup_steps: int = _f(50, "linear LR warm-up steps")
+    weight_decay: float = _f(0.01, "AdamW weight decay")
+    radius_m: float = _f(3.0, "the goal counts as within reach this near (R2R-CE's success radius)")
+    threshold: float = _f(0.5, "the gated model vetoes STOP below this reach probability")
+    val_houses: int = _f(1, "houses in 10 held out for validation (by a hash of the house id)")
+    val_states: int = _f(3000, "held-out states the validation scores")
+    seed: int = _f(0, "seed of the head, the batches and the held-out draw")
+    checkpoint_every: int = _f(250, "save the training state every N steps")
+    log_every: int = _f(25, "write a metrics record every N steps")
+    resume: bool = _f(False, "continue from --out/state (else --out must hold no state)")
+    threads: int = _f(0, "torch intra-op threads (0: leave torch's default)")
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1 or self.lr <= 0 or self.radius_m <= 0:
+            raise ValueError("--steps, --batch-size must be >= 1, --lr and --radius-m > 0")
+        if not 0 <= self.threshold <= 1:
+            raise ValueError(f"--threshold must be in [0, 1], got {self.threshold}")
+        if not 0 <= self.val_houses < 10:
+            raise ValueError(f"--val-houses must be in 0..9, got {self.val_houses}")
+
+
+def goal_distances(table: SampleTable, dirs: list[str], progress: bool = True) -> torch.Tensor:
+    """Every sample's geodesic distance (m) to its episode's goal, (N,) float32: each collected
+    directory's computed once from its episodes file and cached (`load_or_compute_parts`)."""
+    from mapdream.sim.house import load_scene
+    from mapdream.sim.navgrid import NavGrid
+    from mapdream.sim.r2r_format import read_episodes
+
+    parts = table.parts()
+    where = dict(zip((p.fingerprint for p in parts), table.index.directories, strict=True))
+
+    def compute(part: Part) -> torch.Tensor:
+        directory = Path(where[part.fingerprint])
+        split = json.loads((directory / "manifest.json").read_text())["config"]["split"]
+        episodes = read_episodes(directory / "episodes" / f"{split}.json.gz")[0]
+        by_id = {e.episode_id: e for e in episodes}
+        out, scene, grid, field, episode_id = [], None, None, None, None
+        bar = tqdm(part.rows, desc=f"goal distances {directory}", disable=not progress)
+        for i in bar:
+            episode = by_id[table.metas[int(table.rollout[i])]["episode_id"]]
+            if episode.scene_id != scene:
+                scene, grid = episode.scene_id, NavGrid.from_scene(load_scene(episode.scene_id))
+            if episode.episode_id != episode_id:
+                gx, _, gz = episode.goal_position
+                field, episode_id = grid.geodesic_field(gx, gz), episode.episode_id
+            x, z, _ = table.poses[i]
+            out.append(field.at(x, z))
+        return torch.tensor(out, dtype=torch.float32)
+
+    return load_or_compute_parts(GOAL_DISTANCE, nn.Module(), parts, dirs, compute)
+
+
+def held_out(table: SampleTable, val_houses: int) -> torch.Tensor:
+    """Which rows belong to the held-out houses (a stable hash of the house id), (N,) bool."""
+    house = [m["scene_id"] for m in table.metas]
+    held = torch.tensor([_house_hash(h) % 10 < val_houses for h in house], dtype=torch.bool)
+    return held[table.rollout[: table.n_real]]
+
+
+def _house_hash(house: str) -> int:
+    return int.from_bytes(hashlib.sha256(house.encode()).digest()[:8], "little")
+
+
+def reach_scores(reach: torch.Tensor, near: torch.Tensor, threshold: float) -> dict[str, float]:
+    """How well reach probabilities (N,) tell near states (N,) bool: the AUC (ties count half),
+    the shares of far states vetoed and of near states let through at `threshold`."""
+    if near.all() or not near.any():
+        raise ValueError("scoring the gate needs both near and far states")
+    ranks = torch.from_numpy(_average_ranks(reach.double().numpy()))
+    n_near = int(near.sum())
+    auc = (ranks[near].sum() - n_near * (n_near + 1) / 2) / (n_near * (len(near) - n_near))
+    allowed = reach >= threshold
+    return {
+        "auc": float(auc),
+        "far_vetoed": float((~allowed[~near]).double().mean()),
+        "near_allowed": float(allowed[near].double().mean()),
+        "near_share": float(near.double().mean()),
+    }
+
+
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """1-based ranks of x, ties given their mean rank."""
+    order = np.argsort(x, kind="stable")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(1, len(x) + 1)
+    values, inverse = np.unique(x, return_inverse=True)
+    sums = np.bincount(inverse, weights=ranks, minlength=len(values))
+    return (sums / np.bincount(inverse, minlength=len(values)))[inverse]
+
+
+def build_gate(model: MapDreamModel, reader: MapDreamModel, seed: int) -> StopGate:
+    """A gate for `model` whose reader starts as `reader`'s policy (raises ValueError if the
+    two policies differ in shape)."""
+    torch.manual_seed(seed)
+    gate = StopGate(model.config, model.config.map_module.d_model)
+    try:
+        gate.reader.load_state_dict(reader.policy.state_dict())
+    except RuntimeError as err:
+        first = str(err).splitlines()[0]
+        raise ValueError(f"--reader: its policy is not shaped like the model's: {first}") from None
+    return gate
+
+
+@torch.no_grad()
+def predict(
+    gate: StopGate, model: MapDreamModel, table, features, rows: torch.Tensor
+) -> torch.Tensor:
+    """The gate's reach probabilities of `rows`, (len(rows),)."""
+    was = gate.training
+    gate.eval()
+    out = [torch.sigmoid(gate(features.context(model, table, c, "cpu"))) for c in rows.split(256)]
+    gate.train(was)
+    return torch.cat(out)
+
+
+def run(cfg: StopGateConfig, progress: bool = True) -> dict:
+    """Train the gate, score it on held-out houses, write OUT/checkpoint; the summary."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    state = tu.load_state(out / STATE)
+    if state is not None and not cfg.resume:
+        raise ValueError(f"{out / STATE} holds a run: pass --resume, or choose another --out")
+    if state is not None and state[1]["config"] != asdict(cfg):
+        differ = sorted(k for k, v in asdict(cfg).items() if state[1]["config"].get(k) != v)
+        raise ValueError(f"--resume with other settings than the saved run's: {differ}")
+    model = MapDreamModel.load(cfg.checkpoint)
+    if model.stop_gate is not None:
+        raise ValueError(f"{cfg.checkpoint} has a stop gate already: gate the model it came from")
+    model.requires_grad_(False)
+    gate = build_gate(model, MapDreamModel.load(cfg.reader) if cfg.reader else model, cfg.seed)
+    table = SampleTable(cfg.data, model.config.history_frames, progress=progress)
+    dirs = [str(out), cfg.features_from or None]
+    features = TrunkFeatures.load_or_compute(model.frame_encoder, table, dirs, "cpu")
+    near = goal_distances(table, [str(out)], progress) <= cfg.radius_m
+    held = held_out(table, cfg.val_houses)
+    train_rows = torch.nonzero(~held).squeeze(1)
+    if len(train_rows) == 0:
+        raise ValueError("no training states: every house is held out")
+    opt = torch.optim.AdamW(gate.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step = 0
+    if state is not None:
+        files, scalars = state
+        gate.load_state_dict(files["gate.safetensors"])
+        tu.load_optimizer_tensors(opt, files["optimizer.safetensors"], scalars["optimizer"])
+        step = scalars["step"]
+    metrics = tu.MetricsLog(out / "metrics.jsonl")
+    metrics.truncate_after("stop_gate", step)
+    gate.train()
+    bar = tqdm(total=cfg.steps, initial=step, desc="stop gate", disable=not progress)
+    losses = []
+    while step < cfg.steps:
+        g = torch.Generator().manual_seed(hash_seed(cfg.seed, step))
+        idx = train_rows[torch.randint(len(train_rows), (cfg.batch_size,), generator=g)]
+        lr = tu.cosine_lr(step, cfg.steps, cfg.lr, min(cfg.warmup_steps, max(1, cfg.steps // 5)))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        ctx = features.context(model, table, idx, "cpu")
+        loss = F.binary_cross_entropy_with_logits(gate(ctx), near[idx].float())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(gate.parameters(), 1.0)
+        opt.step()
+        step += 1
+        losses.append(loss.item())
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            metrics.write(
+                {"stage": "stop_gate", "step": step, "loss": float(np.mean(losses)), "lr": lr}
+            )
+            bar.set_postfix(loss=f"{np.mean(losses):.4f}")
+            losses = []
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            opt_tensors, opt_meta = tu.optimizer_tensors(opt)
+            files = {"gate.safetensors": gate.state_dict(), "optimizer.safetensors": opt_tensors}
+            tu.save_state(
+                out / STATE, files, {"step": step, "config": asdict(cfg), "optimizer": opt_meta}
+            )
+    bar.close()
+    summary: dict = {"config": asdict(cfg), "train_states": len(train_rows)}
+    val_rows = torch.nonzero(held).squeeze(1)
+    if len(val_rows):
+        pick = torch.randperm(len(val_rows), generator=torch.Generator().manual_seed(cfg.seed))
+        rows = val_rows[pick[: cfg.val_states]]
+        reach = predict(gate, model, table, features, rows)
+        dagger = torch.tensor([table.kinds[int(table.rollout[i])] == "dagger" for i in rows])
+        summary["val"] = reach_scores(reach, near[rows], cfg.threshold) | {"states": len(rows)}
+        if near[rows][dagger].any() and not near[rows][dagger].all():
+            summary["val_dagger"] = reach_scores(reach[dagger], near[rows][dagger], cfg.threshold)
+    tu.plot_losses(metrics.read(), out / "plots")
+    model.add_stop_gate(gate.eval(), cfg.threshold)
+    model.save(out / "checkpoint", f"{model.version}+stop-gate", " ".join(sys.argv))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The `stop-gate` flags (one per StopGateConfig field)."""
+    tu.add_config_arguments(p, StopGateConfig)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """Entry point of `mapdream-trainer stop-gate`."""
+    try:
+        cfg = StopGateConfig(**tu.config_values(args, StopGateConfig))
+        summary = run(cfg, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"error: {err}") from None
+    for name in ("val", "val_dagger"):
+        if name in summary:
+            print(
+                name,
+                " ".join(
+                    f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                    for k, v in summary[name].items()
+                ),
+            )
+    print(f"wrote {Path(cfg.out) / 'checkpoint'} and {Path(cfg.out) / 'summary.json'}")
+    return 0
