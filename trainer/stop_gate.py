@@ -41,6 +41,7 @@ from mapdream_trainer.sample_table import (
 _f = tu.flag
 GOAL_DISTANCE = "goal_distance"  # a file per collected directory (`sample_table.Part`)
 STATE = "state"
+_RUN_CONTROL = ("resume", "threads", "log_every", "checkpoint_every")  # a resume may change them
 
 
 @dataclass(frozen=True)
@@ -183,8 +184,9 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     state = tu.load_state(out / STATE)
     if state is not None and not cfg.resume:
         raise ValueError(f"{out / STATE} holds a run: pass --resume, or choose another --out")
-    if state is not None and state[1]["config"] != asdict(cfg):
-        differ = sorted(k for k, v in asdict(cfg).items() if state[1]["config"].get(k) != v)
+    settings = {k: v for k, v in asdict(cfg).items() if k not in _RUN_CONTROL}
+    if state is not None and {k: state[1]["config"].get(k) for k in settings} != settings:
+        differ = sorted(k for k, v in settings.items() if state[1]["config"].get(k) != v)
         raise ValueError(f"--resume with other settings than the saved run's: {differ}")
     model = MapDreamModel.load(cfg.checkpoint)
     if model.stop_gate is not None:
@@ -246,9 +248,11 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
         rows = val_rows[pick[: cfg.val_states]]
         reach = predict(gate, model, table, features, rows)
         dagger = torch.tensor([table.kinds[int(table.rollout[i])] == "dagger" for i in rows])
-        summary["val"] = reach_scores(reach, near[rows], cfg.threshold) | {"states": len(rows)}
-        if near[rows][dagger].any() and not near[rows][dagger].all():
-            summary["val_dagger"] = reach_scores(reach[dagger], near[rows][dagger], cfg.threshold)
+        for name, keep in (("val", torch.ones_like(dagger)), ("val_dagger", dagger)):
+            labels = near[rows][keep]
+            if labels.any() and not labels.all():  # scores need both kinds of state
+                scores = reach_scores(reach[keep], labels, cfg.threshold)
+                summary[name] = scores | {"states": int(keep.sum())}
     tu.plot_losses(metrics.read(), out / "plots")
     model.add_stop_gate(gate.eval(), cfg.threshold)
     model.save(out / "checkpoint", f"{model.version}+stop-gate", " ".join(sys.argv))

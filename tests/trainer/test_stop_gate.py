@@ -1,0 +1,130 @@
+"""`mapdream-trainer stop-gate` on a tiny collection: its labels, its scores, the gated
+checkpoint it writes, resuming and the refusals."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mapdream.model.mapdream_model import MapDreamModel, build_model
+from mapdream.pipeline import new_session, step
+from mapdream.sim.r2r_format import read_split
+from mapdream_trainer.cli import main
+from mapdream_trainer.collect import CollectConfig, collect
+from mapdream_trainer.sample_table import SampleTable
+from mapdream_trainer.stop_gate import (
+    StopGateConfig,
+    goal_distances,
+    held_out,
+    reach_scores,
+    run,
+)
+from tests.tiny_models import tiny_config
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    """2 houses x 1 episode, an oracle replay and a noisy-expert rollout each."""
+    out = tmp_path_factory.mktemp("samples")
+    cfg = CollectConfig(n_scenes=2, episodes_per_scene=1, dagger_fraction=0.5, shard_size=2)
+    collect(cfg, out, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, tokenizer):
+    path = tmp_path_factory.mktemp("ckpt") / "model"
+    build_model(tiny_config(tokenizer.vocab_size), tokenizer, seed=0).save(path)
+    return path
+
+
+def _config(collected, checkpoint, out, **overrides) -> StopGateConfig:
+    base = dict(checkpoint=str(checkpoint), data=str(collected), out=str(out), steps=6,
+                batch_size=4, checkpoint_every=3, log_every=1, val_houses=0, threads=1)  # fmt: skip
+    return StopGateConfig(**{**base, **overrides})
+
+
+def test_labels_are_the_geodesic_distance_to_the_goal(collected, tmp_path):
+    table = SampleTable(str(collected), 4, progress=False)
+    distance = goal_distances(table, [str(tmp_path)], progress=False)
+    assert distance.shape == (table.n_real,)
+    episodes, _, _ = read_split(collected / "episodes", "train")
+    by_id = {e.episode_id: e for e in episodes}
+    for r, meta in enumerate(table.metas):
+        rows = torch.nonzero(table.rollout == r).squeeze(1)
+        first, last = distance[rows[0]].item(), distance[rows[-1]].item()
+        assert first == pytest.approx(by_id[meta["episode_id"]].geodesic_distance_m, abs=0.3)
+        if meta["kind"] == "oracle":  # the reference path ends at the goal
+            assert last < 1.0
+    assert any((tmp_path / "goal_distance").iterdir())  # cached: the second call reads it
+    torch.testing.assert_close(goal_distances(table, [str(tmp_path)], progress=False), distance)
+
+
+def test_scores_count_pairs_and_the_thresholds_verdicts():
+    reach = torch.tensor([0.1, 0.4, 0.35, 0.8])
+    near = torch.tensor([False, False, True, True])
+    s = reach_scores(reach, near, 0.5)
+    assert s["auc"] == pytest.approx(0.75)  # 3 of the 4 near-far pairs in order
+    assert s["far_vetoed"] == 1.0 and s["near_allowed"] == 0.5 and s["near_share"] == 0.5
+    assert reach_scores(torch.tensor([0.5, 0.5]), torch.tensor([True, False]), 0.5)["auc"] == 0.5
+    with pytest.raises(ValueError, match="both near and far"):
+        reach_scores(reach, torch.ones(4, dtype=torch.bool), 0.5)
+
+
+def test_a_run_writes_a_gated_checkpoint_and_resumes(collected, checkpoint, tmp_path):
+    cfg = _config(collected, checkpoint, tmp_path / "run", threshold=0.7)
+    summary = run(cfg, progress=False)
+    model = MapDreamModel.load(tmp_path / "run" / "checkpoint")
+    assert model.stop_gate is not None and model.config.stop_gate_threshold == 0.7
+    assert model.version.endswith("+stop-gate") and summary["train_states"] > 0
+    plain = MapDreamModel.load(checkpoint)
+    for name in ("frame_encoder", "map_module", "policy"):  # only the gate is new
+        a, b = plain.components()[name].state_dict(), model.components()[name].state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]
+    assert [r["step"] for r in rows] == list(range(1, 7))
+    assert all(np.isfinite(r["loss"]) for r in rows)
+    (result,) = step(
+        model, [new_session(model, "go to the kitchen")], [[np.zeros((96, 96, 3), np.uint8)]]
+    )
+    assert 0.0 < result.goal_reach < 1.0
+    with pytest.raises(ValueError, match="--resume"):
+        run(cfg, progress=False)
+    with pytest.raises(ValueError, match=r"other settings.*steps"):
+        run(dataclasses.replace(cfg, resume=True, steps=8), progress=False)
+    run(dataclasses.replace(cfg, resume=True), progress=False)  # finished: the same gate again
+    again = MapDreamModel.load(tmp_path / "run" / "checkpoint")
+    for k, v in model.stop_gate.state_dict().items():
+        assert torch.equal(v, again.stop_gate.state_dict()[k])
+
+
+def test_held_out_houses_are_scored(collected, checkpoint, tmp_path):
+    table = SampleTable(str(collected), 4, progress=False)
+    split = [v for v in range(1, 10) if 0 < held_out(table, v).sum() < table.n_real]
+    assert split, "the 2 houses hash alike"  # a stable hash: true for this collection
+    cfg = _config(collected, checkpoint, tmp_path / "run", val_houses=split[0], val_states=10**6)
+    summary = run(cfg, progress=False)
+    assert summary["val"]["states"] == int(held_out(table, split[0]).sum())
+    assert summary["train_states"] + summary["val"]["states"] == table.n_real
+    assert 0.0 <= summary["val"]["auc"] <= 1.0
+
+
+def test_bad_runs_are_refused(collected, checkpoint, tmp_path, tokenizer):
+    gated = _config(collected, checkpoint, tmp_path / "a")
+    run(gated, progress=False)
+    again = _config(collected, tmp_path / "a" / "checkpoint", tmp_path / "b")
+    with pytest.raises(ValueError, match="has a stop gate already"):
+        run(again, progress=False)
+    wide = tiny_config(tokenizer.vocab_size)
+    wide = dataclasses.replace(wide, policy=dataclasses.replace(wide.policy, d_model=48))
+    build_model(wide, tokenizer).save(tmp_path / "wide")
+    with pytest.raises(ValueError, match="--reader"):
+        run(_config(collected, checkpoint, tmp_path / "c", reader=str(tmp_path / "wide")))
+    with pytest.raises(ValueError, match="--val-houses must be in 0..9"):
+        _config(collected, checkpoint, tmp_path / "d", val_houses=10)
+    with pytest.raises(SystemExit, match=r"--threshold must be in \[0, 1\]"):
+        main(["stop-gate", "--threshold", "2", "--out", str(tmp_path / "e")])
