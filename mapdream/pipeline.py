@@ -284,7 +284,8 @@ def _stop_gate(
     model: MapDreamModel, sessions: list[SessionState], ctx: StepContext, cached: dict
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """The gate's reach probabilities (B,) and the policy's logit bias (B, V) that forbids
-    STOP below the threshold; (None, None) without a gate. Its instruction cache joins
+    STOP below the threshold and all but STOP at `stop_gate_force`; (None, None) without a
+    gate. Its instruction cache joins
     `cached` under "stop_gate"."""
     gate = model.stop_gate
     if gate is None:
@@ -292,8 +293,12 @@ def _stop_gate(
     kv, cached["stop_gate"] = _instruction_kv(gate, "stop_gate", sessions)
     reach = torch.sigmoid(gate(ctx, kv))
     bias = torch.zeros(len(sessions), model.config.text_vocab_size, device=reach.device)
-    veto = reach < model.config.stop_gate_threshold
-    bias[veto, model.actions.action_ids[0]] = float("-inf")  # habitat's STOP is action 0
+    stop = model.actions.action_ids[0]  # habitat's STOP is action 0
+    bias[reach < model.config.stop_gate_threshold, stop] = float("-inf")
+    if model.config.stop_gate_force is not None:  # only STOP (or an empty chunk) is left
+        only_stop = torch.full_like(bias[0], float("-inf"))
+        only_stop[[stop, model.actions.end_id]] = 0.0
+        bias[reach >= model.config.stop_gate_force] = only_stop
     return reach, bias
 
 

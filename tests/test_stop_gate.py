@@ -135,3 +135,17 @@ def test_bad_gate_settings_are_refused(tokenizer, tiny_model):
         model.set_stop_gate_threshold(1.5)
     with pytest.raises(ValueError, match=r"in \[0, 1\]"):
         tiny_config(tokenizer.vocab_size, stop_gate=True, stop_gate_threshold=-0.1)
+
+
+def test_a_gate_sure_of_the_goal_stops_the_episode_at_force(tokenizer):
+    model = _gated(tokenizer, reach_logit=8.0)
+    (free,) = _run(model, 1)
+    assert 0 not in free.actions[:1]  # this tiny policy does not stop by itself
+    model.set_stop_gate_threshold(0.5, force=0.9)
+    (forced,) = _run(model, 1)
+    assert forced.actions in ((0,), (0, 0), (0, 0, 0), ())  # STOP, or an empty chunk (= STOP)
+    model.set_stop_gate_threshold(0.5, force=1.0)  # out of reach of this gate's 0.9997
+    (unforced,) = _run(model, 1)
+    assert unforced.action_tokens == free.action_tokens
+    with pytest.raises(ValueError, match=r"stop_gate_force must be in \(0, 1\]"):
+        model.set_stop_gate_threshold(0.5, force=0.0)

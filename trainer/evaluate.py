@@ -56,6 +56,7 @@ class EvalConfig:
     map_samples: int | None = None  # maps dreamed per step; None: the checkpoint's
     map_temperature: float | None = None  # and their temperature; None: the checkpoint's
     stop_gate_threshold: float | None = None  # None: the checkpoint's (gated models only)
+    stop_gate_force: float | None = None  # None: the checkpoint's
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -79,10 +80,13 @@ class EvalConfig:
         dreams = (self.map_samples, self.map_temperature)
         if dreams != (None, None) and (self.agent != "model" or self.gt_maps):
             raise ValueError("--map-samples/--map-temperature need the model agent's own maps")
-        gate = self.stop_gate_threshold
-        if gate is not None and (self.agent != "model" or not 0 <= gate <= 1):
+        gate, force = self.stop_gate_threshold, self.stop_gate_force
+        if (gate, force) != (None, None) and self.agent != "model":
+            raise ValueError("--stop-gate-threshold/--stop-gate-force need the model agent")
+        if (gate is not None and not 0 <= gate <= 1) or (force is not None and not 0 < force <= 1):
             raise ValueError(
-                f"--stop-gate-threshold needs the model agent and T in [0, 1], got {gate}"
+                f"--stop-gate-threshold must be in [0, 1] and --stop-gate-force in (0, 1], "
+                f"got {gate}, {force}"
             )
         samples, temperature = (1 if v is None else v for v in dreams)
         if samples < 1 or temperature <= 0:
@@ -384,8 +388,12 @@ def load_model(cfg: EvalConfig):
         model.set_map_guidance(cfg.map_guidance)
     if cfg.map_samples is not None or cfg.map_temperature is not None:
         model.set_map_dreams(cfg.map_samples or model.config.map_samples, cfg.map_temperature)
-    if cfg.stop_gate_threshold is not None:
-        model.set_stop_gate_threshold(cfg.stop_gate_threshold)
+    if cfg.stop_gate_threshold is not None or cfg.stop_gate_force is not None:
+        threshold, force = cfg.stop_gate_threshold, cfg.stop_gate_force
+        model.set_stop_gate_threshold(
+            model.config.stop_gate_threshold if threshold is None else threshold,
+            model.config.stop_gate_force if force is None else force,
+        )
     return model
 
 
@@ -544,6 +552,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--stop-gate-threshold", type=float, metavar="T",
         help="a gated checkpoint (`mapdream-trainer stop-gate`) vetoes STOP where its gate's "
         "reach probability is below T (0: never) instead of the checkpoint's threshold",
+    )  # fmt: skip
+    p.add_argument(
+        "--stop-gate-force", type=float, metavar="F",
+        help="a gated checkpoint stops the episode wherever its gate's reach probability is "
+        "at least F (default: the checkpoint's; none unless set)",
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=d.seed, help="seed (random agent, sampling)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -99,14 +99,20 @@ class ModelConfig:
     map_samples: int = 1
     map_temperature: float = 0.7
     # a stop gate (mapdream.model.stop_gate) beside the policy: the step forbids STOP where
-    # its probability that the goal is within reach is below the threshold (0: never)
+    # its probability that the goal is within reach is below the threshold (0: never), and
+    # stops the episode where it is at least `stop_gate_force` (None: never)
     stop_gate: bool = False
     stop_gate_threshold: float = 0.5
+    stop_gate_force: float | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.stop_gate_threshold <= 1.0:
             raise ValueError(
                 f"stop_gate_threshold must be in [0, 1], got {self.stop_gate_threshold}"
+            )
+        if self.stop_gate_force is not None and not 0.0 < self.stop_gate_force <= 1.0:
+            raise ValueError(
+                f"stop_gate_force must be in (0, 1] or None, got {self.stop_gate_force}"
             )
 
     def to_dict(self) -> dict[str, Any]:

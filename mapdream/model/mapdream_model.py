@@ -86,13 +86,17 @@ class MapDreamModel(nn.Module):
         )
         self.stop_gate = gate
 
-    def set_stop_gate_threshold(self, threshold: float) -> None:
-        """Veto STOP below this reach probability from now on (0: never); needs a gate."""
+    def set_stop_gate_threshold(self, threshold: float, force: float | None = None) -> None:
+        """Veto STOP below this reach probability from now on (0: never), and stop the episode
+        at `force` or above (None: never); needs a gate."""
         if self.stop_gate is None:
             raise ValueError(
                 "this checkpoint has no stop gate (`mapdream-trainer stop-gate` adds one)"
             )
-        self.config = dataclasses.replace(self.config, stop_gate_threshold=float(threshold))
+        force = None if force is None else float(force)
+        self.config = dataclasses.replace(
+            self.config, stop_gate_threshold=float(threshold), stop_gate_force=force
+        )
 
     def components(self) -> dict[str, nn.Module]:
         """The trainable parts by name (the checkpoint's file names)."""

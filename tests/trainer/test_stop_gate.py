@@ -128,3 +128,20 @@ def test_bad_runs_are_refused(collected, checkpoint, tmp_path, tokenizer):
         _config(collected, checkpoint, tmp_path / "d", val_houses=10)
     with pytest.raises(SystemExit, match=r"--threshold must be in \[0, 1\]"):
         main(["stop-gate", "--threshold", "2", "--out", str(tmp_path / "e")])
+
+
+def test_eval_sets_the_gate_of_a_gated_checkpoint(collected, checkpoint, tmp_path):
+    from mapdream_trainer.evaluate import EvalConfig, load_model
+
+    run(_config(collected, checkpoint, tmp_path / "run"), progress=False)
+    cfg = EvalConfig(checkpoint=tmp_path / "run" / "checkpoint", stop_gate_force=0.95)
+    model = load_model(cfg)
+    assert (model.config.stop_gate_threshold, model.config.stop_gate_force) == (0.5, 0.95)
+    cfg = EvalConfig(checkpoint=tmp_path / "run" / "checkpoint", stop_gate_threshold=0.0)
+    assert load_model(cfg).config.stop_gate_threshold == 0.0
+    with pytest.raises(ValueError, match="no stop gate"):
+        load_model(EvalConfig(checkpoint=checkpoint, stop_gate_threshold=0.3))
+    with pytest.raises(ValueError, match="need the model agent"):
+        EvalConfig(agent="expert", stop_gate_threshold=0.3)
+    with pytest.raises(ValueError, match="--stop-gate-force in"):
+        EvalConfig(stop_gate_force=1.5)
