@@ -281,17 +281,23 @@ def step_context(model: MapDreamModel, sessions: list[SessionState]) -> StepCont
 
 
 def _stop_gate(
-    model: MapDreamModel, sessions: list[SessionState], ctx: StepContext, cached: dict
+    model: MapDreamModel,
+    sessions: list[SessionState],
+    ctx: StepContext,
+    cached: dict,
+    reach: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """The gate's reach probabilities (B,) and the policy's logit bias (B, V) that forbids
     STOP below the threshold and all but STOP at `stop_gate_force`; (None, None) without a
     gate. Its instruction cache joins
-    `cached` under "stop_gate"."""
+    `cached` under "stop_gate". `reach` given: those probabilities instead of the gate's."""
     gate = model.stop_gate
-    if gate is None:
+    if reach is None and gate is None:
         return None, None
-    kv, cached["stop_gate"] = _instruction_kv(gate, "stop_gate", sessions)
-    reach = torch.sigmoid(gate(ctx, kv))
+    if reach is None:
+        kv, cached["stop_gate"] = _instruction_kv(gate, "stop_gate", sessions)
+        reach = torch.sigmoid(gate(ctx, kv))
+    reach = reach.to(ctx.current.device, torch.float32)
     bias = torch.zeros(len(sessions), model.config.text_vocab_size, device=reach.device)
     stop = model.actions.action_ids[0]  # habitat's STOP is action 0
     bias[reach < model.config.stop_gate_threshold, stop] = float("-inf")
@@ -313,6 +319,7 @@ def step(
     map_tokens_override: torch.Tensor | None = None,
     map_sampling: SamplingConfig | None = None,
     new_poses: list[list[Pose] | None] | None = None,
+    reach_override: torch.Tensor | None = None,
 ) -> list[StepResult]:
     """Advance every session by one decision step, batched.
 
@@ -326,6 +333,8 @@ def step(
         new_poses: per session, the odometry (x, z, heading_rad) of each new frame, or None
             for that session (or for all): the step then dead-reckons from the actions it
             issued last (mapdream.model.poses).
+        reach_override: (B,) probabilities that the goal is within reach, to gate STOP with
+            instead of the stop gate's (any model: the oracle gate's upper bound).
     Raises:
         ValueError: mismatched lengths, a session with no new frame, or a malformed frame;
             nothing in any session has changed then.
@@ -372,7 +381,11 @@ def step(
         map_tokens = None
     t_map = time.perf_counter()
     codes = model.bev_tokenizer.embed_codes(map_tokens) if model.config.use_map else None
-    reach, bias = _stop_gate(model, sessions, ctx, cached)
+    if reach_override is not None and reach_override.shape != (len(sessions),):
+        raise ValueError(
+            f"reach_override: expected shape ({len(sessions)},), got {tuple(reach_override.shape)}"
+        )
+    reach, bias = _stop_gate(model, sessions, ctx, cached, reach_override)
     kv, cached["policy"] = _instruction_kv(model.policy, "policy", sessions)
     extra = {} if kv is None else {"instruction_kv": kv}
     if codes is not None and dreams > 1:

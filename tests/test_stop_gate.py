@@ -149,3 +149,17 @@ def test_a_gate_sure_of_the_goal_stops_the_episode_at_force(tokenizer):
     assert unforced.action_tokens == free.action_tokens
     with pytest.raises(ValueError, match=r"stop_gate_force must be in \(0, 1\]"):
         model.set_stop_gate_threshold(0.5, force=0.0)
+
+
+def test_a_reach_override_gates_any_model_and_a_bad_one_changes_nothing(tokenizer):
+    model = build_model(tiny_config(tokenizer.vocab_size), tokenizer, seed=0).eval()
+    best = _prefer_stop(model)
+    s = new_session(model, INSTRUCTION)
+    (r,) = step(model, [s], [_frames(1, 0)], reach_override=torch.tensor([0.0]))
+    assert r.action_tokens[0] == best and r.goal_reach == 0.0
+    s = new_session(model, INSTRUCTION)
+    with pytest.raises(ValueError, match=r"reach_override: expected shape \(1,\)"):
+        step(model, [s], [_frames(1, 0)], reach_override=torch.tensor([0.0, 1.0]))
+    assert s.steps == 0 and s.history == []
+    (r,) = step(model, [s], [_frames(1, 0)], reach_override=torch.tensor([1.0]))
+    assert r.action_tokens[0] == model.actions.action_ids[0]

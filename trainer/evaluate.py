@@ -26,7 +26,7 @@ import torch
 import mapdream
 from mapdream.model.decoding import GREEDY
 from mapdream.sim.episode import Action, Episode, EpisodeGT
-from mapdream.sim.metrics import build_record, summarize, write_records
+from mapdream.sim.metrics import SUCCESS_DISTANCE_M, build_record, summarize, write_records
 from mapdream.sim.simulator import Observations
 from mapdream.sim.splits import SPLITS, get_split
 
@@ -49,6 +49,7 @@ class EvalConfig:
     workers: int = 1
     pictures: int = 0
     gt_maps: bool = False
+    oracle_gate: bool = False  # STOP is vetoed beyond the success distance (an upper bound)
     seed: int = 0
     max_steps: int = 500
     batch: int = 1  # model agent: episodes each process runs in lock-step (batched steps)
@@ -73,6 +74,8 @@ class EvalConfig:
             raise ValueError("--batch batches the model's steps: it needs the model agent")
         if self.gt_maps and self.agent != "model":
             raise ValueError("--gt-maps needs the model agent")
+        if self.oracle_gate and self.agent != "model":
+            raise ValueError("--oracle-gate needs the model agent")
         if self.map_guidance is not None and (self.agent != "model" or self.map_guidance < 0):
             raise ValueError(
                 f"--map-guidance needs the model agent and W >= 0, got {self.map_guidance}"
@@ -154,8 +157,9 @@ class ExpertAgent:
 class ModelAgent:
     """A MapDream checkpoint through `pipeline.step`: every new frame joins the history."""
 
-    def __init__(self, model, sim, gt_maps: bool, seed: int) -> None:
+    def __init__(self, model, sim, gt_maps: bool, seed: int, oracle_gate: bool = False) -> None:
         self.model, self.sim, self.gt_maps, self.seed = model, sim, gt_maps, seed
+        self.oracle_gate = oracle_gate
         self.keep_maps = False  # set per episode: keep (step, generated, GT) BEVs for pictures
         self.valid, self.latency_ms, self.maps = [], [], []
 
@@ -188,6 +192,12 @@ class ModelAgent:
             self.maps.append((observations[-1].step_index, result.bev, gt))
         return list(result.actions)
 
+    def reach(self) -> torch.Tensor | None:
+        """The oracle gate's verdict (1: the goal is within the success distance), (1,)."""
+        if not self.oracle_gate:
+            return None
+        return torch.tensor([float(self.sim.distance_to_goal() <= SUCCESS_DISTANCE_M)])
+
     def act(self, observations: list[Observations]) -> list[int]:
         """One step of the model on the frames since the last step; its parsed actions."""
         from mapdream.pipeline import step
@@ -195,7 +205,7 @@ class ModelAgent:
         frames, override, gt, poses = self.inputs(observations)
         (result,) = step(  # sampling, generator, return_bev, map_tokens_override
             self.model, [self.session], [frames], GREEDY, self.generator, self.keep_maps, override,
-            new_poses=[poses],
+            new_poses=[poses], reach_override=self.reach(),
         )  # fmt: skip
         return self.take(result, observations, gt)
 
@@ -213,7 +223,11 @@ def act_batch(agents: list[ModelAgent], observations: list[list[Observations]]) 
     keep = any(a.keep_maps for a in agents)
     sessions = [a.session for a in agents]
     frames, poses = [i[0] for i in inputs], [i[3] for i in inputs]
-    results = step(agents[0].model, sessions, frames, GREEDY, None, keep, override, new_poses=poses)
+    reach = torch.cat([a.reach() for a in agents]) if agents[0].oracle_gate else None
+    results = step(
+        agents[0].model, sessions, frames, GREEDY, None, keep, override, new_poses=poses,
+        reach_override=reach,
+    )  # fmt: skip
     return [
         a.take(r, o, i[2]) for a, r, o, i in zip(agents, results, observations, inputs, strict=True)
     ]
@@ -302,7 +316,8 @@ class Runner:
                 MiniWorldSimulator(sim_cfg, bev_spec=BEVSpec(size_px=bev)) for _ in range(cfg.batch)
             ]
             self.agents: list[Agent] = [
-                ModelAgent(self.model, sim, cfg.gt_maps, cfg.seed) for sim in self.sims
+                ModelAgent(self.model, sim, cfg.gt_maps, cfg.seed, cfg.oracle_gate)
+                for sim in self.sims
             ]
         else:
             sim = MiniWorldSimulator(SimConfig(rgb=False, max_steps=cfg.max_steps))
@@ -464,6 +479,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "checkpoint": None if model is None else str(cfg.checkpoint_path()),
         "model_version": None if model is None else model.version,
         "gt_maps": cfg.gt_maps,
+        "oracle_gate": cfg.oracle_gate,
         "map_guidance": None if model is None else model.config.map_guidance,
         "map_samples": None if model is None else model.config.map_samples,
         "map_temperature": None if model is None else model.config.map_temperature,
@@ -546,6 +562,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--pictures", type=int, default=0, help="PNGs for the first N episodes")
     p.add_argument("--gt-maps", action="store_true", help="feed the policy GT map tokens")
+    p.add_argument(
+        "--oracle-gate", action="store_true",
+        help="veto the policy's STOP wherever the agent is farther from the goal than the "
+        "success distance, as a perfect stop gate would (the gate's upper bound)",
+    )  # fmt: skip
     add_guidance_argument(p)
     add_dream_arguments(p)
     p.add_argument(

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import mapdream.pipeline
 from mapdream.model.mapdream_model import build_model
@@ -240,3 +241,30 @@ def test_batch_needs_the_model_agent(tmp_path):
         EvalConfig(agent="expert", batch=4)
     with pytest.raises(ValueError, match="batch"):
         EvalConfig(batch=0)
+
+
+def _stopper(tokenizer, tmp_path: Path) -> Path:
+    """A tiny model whose policy says STOP first, then FORWARD, whatever it sees."""
+    model = build_model(tiny_config(tokenizer.vocab_size), tokenizer, seed=0).eval()
+    stop, forward = model.actions.action_ids[STOP], model.actions.action_ids[FORWARD]
+    with torch.no_grad():  # a constant final hidden state e_0, read by column 0 of the head
+        model.policy.net.ln_f.weight.zero_()
+        model.policy.net.ln_f.bias.zero_()
+        model.policy.net.ln_f.bias[0] = 1.0
+        model.policy.text.weight[:, 0] = 0.0
+        model.policy.text.weight[stop, 0], model.policy.text.weight[forward, 0] = 10.0, 5.0
+    return model.save(tmp_path / "stopper")
+
+
+def test_the_oracle_gate_lets_the_agent_stop_only_near_the_goal(data_dir, tokenizer, tmp_path):
+    ckpt = _stopper(tokenizer, tmp_path)
+    free = evaluate(cfg_for(data_dir, tmp_path / "free", checkpoint=ckpt), progress=False)
+    assert free["steps"] == 1.0  # it stops at once
+    cfg = cfg_for(data_dir, tmp_path / "gated", checkpoint=ckpt, oracle_gate=True, batch=2)
+    gated = evaluate(cfg, progress=False)
+    records = read_records(tmp_path / "gated" / "episodes.jsonl")
+    assert gated["oracle_gate"] and gated["steps"] > 1
+    for r in records:  # a STOP only within the success distance, else out of steps
+        assert not r["stop_called"] or r["distance_final_m"] <= 3.0
+    with pytest.raises(ValueError, match="--oracle-gate needs the model agent"):
+        EvalConfig(agent="expert", oracle_gate=True)
