@@ -65,6 +65,11 @@ class StopGateConfig:
     weight_decay: float = _f(0.01, "AdamW weight decay")
     radius_m: float = _f(3.0, "the goal counts as within reach this near (R2R-CE's success radius)")
     threshold: float = _f(0.5, "the gated model vetoes STOP below this reach probability")
+    stop_share: float = _f(
+        0.0, "share of each batch drawn from the last states of the rollouts a learned policy"
+        " drove (`collect --dagger-policy model`) and ended by its STOP: its wrong STOPs are the"
+        " states a gate must veto, rare among the rest",
+    )  # fmt: skip
     val_houses: int = _f(1, "houses in 10 held out for validation (by a hash of the house id)")
     val_states: int = _f(3000, "held-out states the validation scores")
     seed: int = _f(0, "seed of the head, the batches and the held-out draw")
@@ -78,6 +83,8 @@ class StopGateConfig:
             raise ValueError("--steps, --batch-size must be >= 1, --lr and --radius-m > 0")
         if not 0 <= self.threshold <= 1:
             raise ValueError(f"--threshold must be in [0, 1], got {self.threshold}")
+        if not 0 <= self.stop_share <= 1:
+            raise ValueError(f"--stop-share must be in [0, 1], got {self.stop_share}")
         if not 0 <= self.val_houses < 10:
             raise ValueError(f"--val-houses must be in 0..9, got {self.val_houses}")
 
@@ -122,6 +129,21 @@ def held_out(table: SampleTable, val_houses: int) -> torch.Tensor:
 
 def _house_hash(house: str) -> int:
     return int.from_bytes(hashlib.sha256(house.encode()).digest()[:8], "little")
+
+
+def policy_stops(table: SampleTable) -> torch.Tensor:
+    """Rows where a learned policy stopped: the last state of each rollout that a model drove
+    (its directory collected with `--dagger-policy model`) and that ended by STOP."""
+    rows, first = [], 0
+    for manifest in table.index.manifests:
+        n = sum(s["rollouts"] for s in manifest["shards"])
+        if manifest["config"].get("dagger_policy") == "model":
+            for r in range(first, first + n):
+                meta = table.metas[r]
+                if meta["kind"] == "dagger" and meta.get("ended") == "stop":
+                    rows.append(int(table.rollout_first[r]) + meta["n_states"] - 1)
+        first += n
+    return torch.tensor(rows, dtype=torch.long)
 
 
 def reach_scores(reach: torch.Tensor, near: torch.Tensor, threshold: float) -> dict[str, float]:
@@ -201,6 +223,10 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     train_rows = torch.nonzero(~held).squeeze(1)
     if len(train_rows) == 0:
         raise ValueError("no training states: every house is held out")
+    stops = policy_stops(table)
+    stops = stops[~held[stops]]
+    if cfg.stop_share > 0 and len(stops) == 0:
+        raise ValueError("--stop-share: no learned policy's STOP among the training states")
     opt = torch.optim.AdamW(gate.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = 0
     if state is not None:
@@ -216,6 +242,9 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     while step < cfg.steps:
         g = torch.Generator().manual_seed(hash_seed(cfg.seed, step))
         idx = train_rows[torch.randint(len(train_rows), (cfg.batch_size,), generator=g)]
+        if cfg.stop_share > 0:
+            pick = stops[torch.randint(len(stops), (cfg.batch_size,), generator=g)]
+            idx = torch.where(torch.rand(cfg.batch_size, generator=g) < cfg.stop_share, pick, idx)
         lr = tu.cosine_lr(step, cfg.steps, cfg.lr, min(cfg.warmup_steps, max(1, cfg.steps // 5)))
         for group in opt.param_groups:
             group["lr"] = lr
@@ -242,6 +271,7 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
             )
     bar.close()
     summary: dict = {"config": asdict(cfg), "train_states": len(train_rows)}
+    summary["train_policy_stops"] = len(stops)
     val_rows = torch.nonzero(held).squeeze(1)
     if len(val_rows):
         pick = torch.randperm(len(val_rows), generator=torch.Generator().manual_seed(cfg.seed))

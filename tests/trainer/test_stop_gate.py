@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from mapdream_trainer.stop_gate import (
     StopGateConfig,
     goal_distances,
     held_out,
+    policy_stops,
     reach_scores,
     run,
 )
@@ -145,3 +147,23 @@ def test_eval_sets_the_gate_of_a_gated_checkpoint(collected, checkpoint, tmp_pat
         EvalConfig(agent="expert", stop_gate_threshold=0.3)
     with pytest.raises(ValueError, match="--stop-gate-force in"):
         EvalConfig(stop_gate_force=1.5)
+
+
+def test_the_stops_of_a_learned_policy_are_drawn_for_their_share(collected, checkpoint, tmp_path):
+    table = SampleTable(str(collected), 4, progress=False)
+    assert len(policy_stops(table)) == 0  # a noisy expert drove these DAgger rollouts
+    with pytest.raises(ValueError, match="--stop-share: no learned policy's STOP"):
+        run(_config(collected, checkpoint, tmp_path / "a", stop_share=0.5), progress=False)
+    driven = tmp_path / "driven"  # the same rollouts, as if a model had driven the DAgger ones
+    shutil.copytree(collected, driven)
+    manifest = json.loads((driven / "manifest.json").read_text())
+    manifest["config"]["dagger_policy"] = "model"
+    (driven / "manifest.json").write_text(json.dumps(manifest))
+    table = SampleTable(str(driven), 4, progress=False)
+    rows = policy_stops(table)
+    ends = [r for r, m in enumerate(table.metas) if m["kind"] == "dagger" and m["ended"] == "stop"]
+    assert len(rows) == len(ends) > 0
+    for row, r in zip(rows.tolist(), ends, strict=True):  # each its rollout's last state
+        assert int(table.rollout[row]) == r and int(table.t[row]) == table.metas[r]["n_states"] - 1
+    summary = run(_config(driven, checkpoint, tmp_path / "b", stop_share=0.5), progress=False)
+    assert summary["train_policy_stops"] == len(rows)
