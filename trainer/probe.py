@@ -73,6 +73,7 @@ from mapdream.pipeline import new_session, step, step_context
 from mapdream.sim.bev import BEVSpec
 from mapdream.sim.episode import Action, Episode, EpisodeGT
 from mapdream.sim.expert import ShortestPathExpert
+from mapdream.sim.metrics import SUCCESS_DISTANCE_M
 from mapdream.sim.splits import SPLITS
 from mapdream_trainer.collect_rollouts import ExpertLabeler, RolloutConfig, make_sim
 from mapdream_trainer.evaluate import (
@@ -189,6 +190,7 @@ class ProbeState:
     expert_chunk: tuple[int, ...]  # the expert's next N actions (the training label)
     t: int = 0  # the state's step in the replay
     bend: bool = False  # the GT route bends here (`bend_onset`)
+    goal_distance_m: float = math.nan  # geodesic, from the state (what a stop gate judges)
 
 
 @dataclass
@@ -199,6 +201,7 @@ class Served:
     bev: np.ndarray | None  # (S, S, 3) decoded generated map (None without a map)
     tokens: np.ndarray | None  # (n,) generated map tokens
     first_action: int
+    goal_reach: float | None = None  # the stop gate's probability (None: no gate)
 
 
 def bends_of(actions: tuple[int, ...] | list[int]) -> np.ndarray:
@@ -234,7 +237,7 @@ def _probe_run(
             states.append(
                 ProbeState(
                     episode.episode_id, episode.instruction_text, frames, poses, bev, view,
-                    label, t, at_bend,
+                    label, t, at_bend, sim.distance_to_goal(),
                 )
             )  # fmt: skip
             frames, poses = [], []
@@ -293,7 +296,8 @@ def serve(model: MapDreamModel, states: list[ProbeState]) -> list[Served]:
         ctx = step_context(model, batch)
         for j, (i, res) in enumerate(zip(rows, results, strict=True)):
             one = ctx.select(torch.tensor([j]))
-            served[i] = Served(one, res.bev, res.bev_tokens, first_action(res.actions))
+            first = first_action(res.actions)
+            served[i] = Served(one, res.bev, res.bev_tokens, first, res.goal_reach)
     return served  # type: ignore[return-value]
 
 
@@ -396,6 +400,8 @@ def model_figures(
             "gt_observed": torch.where(seen, gt, generated[rows]),
             "gt_unobserved": torch.where(seen, generated[rows], gt),
         }
+        if model.stop_gate is not None:  # the policy's own choice, before the gate's veto
+            maps["ungated"] = generated[rows]
         for kind, tokens in maps.items():
             out = model.policy.generate(ctx, embed(tokens)).tokens.tolist()
             chosen = [first_action(model.actions.parse(t).actions) for t in out]
@@ -567,6 +573,8 @@ def analyse(
         "goal_head": None,
         "skipped": [],
     }
+    if model.stop_gate is not None:
+        report["stop_gate"] = stop_gate_figures(model, states, served, per)
     if not use_map:
         agree["no_map"] = agree.pop("generated")
         report["skipped"].append(
@@ -574,13 +582,49 @@ def analyse(
             "kind): this checkpoint's policy reads no map (config.use_map False)"
         )
         return report
-    for kind in ("gt", "shuffled", "constant", "gt_observed", "gt_unobserved"):
+    kinds = ("gt", "shuffled", "constant", "gt_observed", "gt_unobserved")
+    for kind in kinds + (("ungated",) if model.stop_gate is not None else ()):
         agree[kind] = float(np.mean(per[f"first_action/{kind}"] == expert_first))
     if head is not None:
         report["goal_head"] = goal_head_figures(
             model, head, states, served, gt_tokens, donors, cfg.batch
         )
     return report | map_figures(model, states, served, gt_tokens, per, cfg.batch)
+
+
+def stop_gate_figures(
+    model: MapDreamModel, states: list[ProbeState], served: list[Served], per: dict
+) -> dict:
+    """How well the stop gate tells states within the success distance of the goal: over all
+    probed states, and over those where the policy itself (its generated map, no veto)
+    would STOP first, the decisions the gate is for (`stop_gate.reach_scores`; None where
+    the states are all near or all far)."""
+    from mapdream_trainer.stop_gate import reach_scores
+
+    reach = torch.tensor([s.goal_reach for s in served], dtype=torch.float64)
+    near = torch.tensor([st.goal_distance_m <= SUCCESS_DISTANCE_M for st in states])
+    own = per.get("first_action/ungated")
+    if own is None:  # a no-map policy: its served action is its own up to the veto
+        wants = torch.zeros(len(states), dtype=torch.bool)
+    else:
+        wants = torch.from_numpy(own == int(Action.STOP))
+    threshold = model.config.stop_gate_threshold
+
+    def scores(keep: torch.Tensor) -> dict | None:
+        labels = near[keep]
+        if not labels.any() or labels.all():
+            return None
+        return reach_scores(reach[keep], labels, threshold)
+
+    return {
+        "threshold": threshold,
+        "states": len(states),
+        "near": int(near.sum()),
+        "all": scores(torch.ones_like(near)),
+        "policy_stops": int(wants.sum()),
+        "policy_stops_near": int((wants & near).sum()),
+        "at_policy_stops": scores(wants),
+    }
 
 
 def goal_on_side(sv: Served, left: bool, m_per_px: float) -> bool | None:
@@ -765,6 +809,23 @@ def format_markdown(r: dict) -> str:
         "|---|" + "---|" * len(a),
         "| with the expert | " + " | ".join(fmt_num(v) for v in a.values()) + " |",
     ]
+    g = r.get("stop_gate")
+    if g is not None:
+        out += [
+            "",
+            f"stop gate (threshold {g['threshold']}; within reach: {g['near']} of {g['states']} "
+            f"states; the policy's own STOPs: {g['policy_stops']}, {g['policy_stops_near']} of "
+            "them within reach)",
+            "",
+            "| states | AUC | far vetoed | near let through |",
+            "|---|---|---|---|",
+        ]
+        for name, key in (("all", "all"), ("where the policy would STOP", "at_policy_stops")):
+            v = g[key] or {}
+            out.append(
+                f"| {name} | {fmt_num(v.get('auc'))} | {fmt_pct(v.get('far_vetoed'))} | "
+                f"{fmt_pct(v.get('near_allowed'))} |"
+            )
     h = r.get("goal_head")
     if h is not None:
         acc = h["accuracy"]

@@ -23,7 +23,15 @@ from mapdream_trainer import evaluate as ev
 from mapdream_trainer import probe_metrics as pm
 from mapdream_trainer.cli import main
 from mapdream_trainer.goal_head import GoalHead
-from mapdream_trainer.probe import ProbeConfig, bends_of, collect, drive, replay, serve
+from mapdream_trainer.probe import (
+    ProbeConfig,
+    bends_of,
+    collect,
+    drive,
+    format_markdown,
+    replay,
+    serve,
+)
 from tests.server.conftest import decisive
 from tests.tiny_models import random_context, tiny_config
 
@@ -516,3 +524,21 @@ def test_cli_fails_cleanly(tmp_path, monkeypatch, capsys):
     assert err.value.code == 0
     for figure in ("sensitivity", "pixels", "goal", "tokens", "first action"):
         assert f"  {figure}  " in help_text
+
+
+def test_a_gated_checkpoint_reports_its_gate_where_the_policy_would_stop(
+    tmp_path_factory, tokenizer, data_dir, capsys
+):
+    model = build_model(tiny_config(tokenizer.vocab_size, stop_gate=True), tokenizer, seed=0)
+    gated = model.eval().save(tmp_path_factory.mktemp("gated") / "checkpoint", version="gated")
+    argv = ["--checkpoint", str(gated), "--data-dir", str(data_dir), "--episodes", "2"]
+    report = _run(capsys, *argv, "--every", "3")
+    g = report["stop_gate"]
+    assert g["threshold"] == 0.5 and g["states"] == report["states"]
+    assert 0 <= g["near"] <= g["states"] and 0 <= g["policy_stops_near"] <= g["policy_stops"]
+    for key in ("all", "at_policy_stops"):  # None where the states are all near or all far
+        if g[key] is not None:
+            assert 0.0 <= g[key]["auc"] <= 1.0 and 0.0 <= g[key]["far_vetoed"] <= 1.0
+    assert g["all"] is not None  # a replay ends at the goal and starts far from it
+    assert 0.0 <= report["first_action_agreement"]["ungated"] <= 1.0
+    assert "| where the policy would STOP |" in format_markdown(report)
