@@ -289,8 +289,8 @@ def _stop_gate(
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """The gate's reach probabilities (B,) and the policy's logit bias (B, V) that forbids
     STOP below the threshold and all but STOP at `stop_gate_force`; (None, None) without a
-    gate. Its instruction cache joins
-    `cached` under "stop_gate". `reach` given: those probabilities instead of the gate's."""
+    gate. `reach` given: those probabilities instead of the gate's. The gate's instruction
+    cache joins `cached` under "stop_gate"; its time counts in the step's policy_ms."""
     gate = model.stop_gate
     if reach is None and gate is None:
         return None, None
@@ -348,6 +348,14 @@ def step(
     new_poses = new_poses or [None] * len(sessions)
     if len(new_poses) != len(sessions):
         raise ValueError(f"{len(sessions)} sessions but {len(new_poses)} pose lists")
+    if reach_override is not None and (
+        reach_override.shape != (len(sessions),)
+        or not bool(((reach_override >= 0) & (reach_override <= 1)).all())
+    ):
+        raise ValueError(
+            f"reach_override: expected {len(sessions)} probabilities in [0, 1], got "
+            f"{reach_override.tolist()}"
+        )
     frame_poses = [
         _frame_poses(s, n, p) for s, n, p in zip(sessions, counts, new_poses, strict=True)
     ]
@@ -381,10 +389,6 @@ def step(
         map_tokens = None
     t_map = time.perf_counter()
     codes = model.bev_tokenizer.embed_codes(map_tokens) if model.config.use_map else None
-    if reach_override is not None and reach_override.shape != (len(sessions),):
-        raise ValueError(
-            f"reach_override: expected shape ({len(sessions)},), got {tuple(reach_override.shape)}"
-        )
     reach, bias = _stop_gate(model, sessions, ctx, cached, reach_override)
     kv, cached["policy"] = _instruction_kv(model.policy, "policy", sessions)
     extra = {} if kv is None else {"instruction_kv": kv}

@@ -158,8 +158,11 @@ def test_a_reach_override_gates_any_model_and_a_bad_one_changes_nothing(tokenize
     (r,) = step(model, [s], [_frames(1, 0)], reach_override=torch.tensor([0.0]))
     assert r.action_tokens[0] == best and r.goal_reach == 0.0
     s = new_session(model, INSTRUCTION)
-    with pytest.raises(ValueError, match=r"reach_override: expected shape \(1,\)"):
+    with pytest.raises(ValueError, match=r"reach_override: expected 1 probabilities in \[0, 1\]"):
         step(model, [s], [_frames(1, 0)], reach_override=torch.tensor([0.0, 1.0]))
+    for bad in (1.5, float("nan")):
+        with pytest.raises(ValueError, match="reach_override"):
+            step(model, [s], [_frames(1, 0)], reach_override=torch.tensor([bad]))
     assert s.steps == 0 and s.history == []
     (r,) = step(model, [s], [_frames(1, 0)], reach_override=torch.tensor([1.0]))
     assert r.action_tokens[0] == model.actions.action_ids[0]
