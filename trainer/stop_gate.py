@@ -198,6 +198,27 @@ def predict(
     return torch.cat(out)
 
 
+def validate(
+    gate: StopGate, model: MapDreamModel, table, features, near, rows, cfg: StopGateConfig
+) -> dict:
+    """Scores on up to `val_states` of the held-out `rows`, all of them ("val") and their
+    DAgger states ("val_dagger"); a set that is all near or all far is left out."""
+    if len(rows) == 0:
+        return {}
+    pick = torch.randperm(len(rows), generator=torch.Generator().manual_seed(cfg.seed))
+    rows = rows[pick[: cfg.val_states]]
+    reach = predict(gate, model, table, features, rows)
+    dagger = torch.tensor([table.kinds[int(table.rollout[i])] == "dagger" for i in rows])
+    out = {}
+    for name, keep in (("val", torch.ones_like(dagger)), ("val_dagger", dagger)):
+        labels = near[rows][keep]
+        if labels.any() and not labels.all():
+            out[name] = reach_scores(reach[keep], labels, cfg.threshold) | {
+                "states": int(keep.sum())
+            }
+    return out
+
+
 def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     """Train the gate, score it on held-out houses, write OUT/checkpoint; the summary."""
     if cfg.threads:
@@ -272,17 +293,7 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     bar.close()
     summary: dict = {"config": asdict(cfg), "train_states": len(train_rows)}
     summary["train_policy_stops"] = len(stops)
-    val_rows = torch.nonzero(held).squeeze(1)
-    if len(val_rows):
-        pick = torch.randperm(len(val_rows), generator=torch.Generator().manual_seed(cfg.seed))
-        rows = val_rows[pick[: cfg.val_states]]
-        reach = predict(gate, model, table, features, rows)
-        dagger = torch.tensor([table.kinds[int(table.rollout[i])] == "dagger" for i in rows])
-        for name, keep in (("val", torch.ones_like(dagger)), ("val_dagger", dagger)):
-            labels = near[rows][keep]
-            if labels.any() and not labels.all():  # scores need both kinds of state
-                scores = reach_scores(reach[keep], labels, cfg.threshold)
-                summary[name] = scores | {"states": int(keep.sum())}
+    summary |= validate(gate, model, table, features, near, torch.nonzero(held).squeeze(1), cfg)
     tu.plot_losses(metrics.read(), out / "plots")
     model.add_stop_gate(gate.eval(), cfg.threshold)
     model.save(out / "checkpoint", f"{model.version}+stop-gate", " ".join(sys.argv))
