@@ -149,8 +149,10 @@ def test_model_agent_sends_every_frame_and_gt_maps(monkeypatch, pairs, tiny_mode
     real_step, calls = mapdream.pipeline.step, []
 
     def scripted_step(
-        model, sessions, new_frames, sampling, generator, return_bev, override, new_poses
-    ):
+        model, sessions, new_frames, sampling, generator, return_bev, override, new_poses,
+        reach_override=None,
+    ):  # fmt: skip
+        assert reach_override is None  # no --oracle-gate
         calls.append((len(new_frames[0]), override))
         assert [len(p) for p in new_poses] == [len(f) for f in new_frames]  # the sim's poses
         (result,) = real_step(
