@@ -486,6 +486,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "stop_gate_threshold": None
         if model is None or model.stop_gate is None
         else model.config.stop_gate_threshold,
+        "stop_gate_force": None if model is None else model.config.stop_gate_force,
         "seed": cfg.seed,
         "skip_episodes": cfg.skip_episodes,
         "decisions": sum(r.decisions for r in results),

@@ -265,7 +265,7 @@ def test_the_oracle_gate_lets_the_agent_stop_only_near_the_goal(data_dir, tokeni
     cfg = cfg_for(data_dir, tmp_path / "gated", checkpoint=ckpt, oracle_gate=True, batch=2)
     gated = evaluate(cfg, progress=False)
     records = read_records(tmp_path / "gated" / "episodes.jsonl")
-    assert gated["oracle_gate"] and gated["steps"] > 1
+    assert gated["oracle_gate"] and gated["steps"] > 1 and gated["stop_gate_force"] is None
     for r in records:  # a STOP only within the success distance, else out of steps
         assert not r["stop_called"] or r["distance_final_m"] <= 3.0
     with pytest.raises(ValueError, match="--oracle-gate needs the model agent"):
