@@ -27,6 +27,9 @@ right and went wrong later), how near they came, and how long their path was aga
 reference path, and where they left the reference path (first more than `OFF_PATH_M` from
 it): how far along it, and whether at a bend of it (within `NEAR_BEND_M` of a vertex turning
 more than `BEND_DEG`) more often than the share of the path that lies near a bend.
+`--rooms` says in which room each STOP ended, by how the episode ended: the goal's room
+(where the reference path ends), another room of the goal's room type, the start room, or
+another room (the house's, a doorway counting as its nearest room).
 """
 
 from __future__ import annotations
@@ -167,6 +170,35 @@ def routes(directory: Path, episodes: int | None = None) -> str:
     return f"| {label(directory)} | {len(lost)} | {share:.1f}% | {closest:.2f} | {ratio:.2f} |"
 
 
+ROOMS = ("the goal's room", "another room of its type", "the start room", "another room")
+
+
+def stop_room(record: dict[str, Any]) -> str:
+    """Where an episode's last pose lies: one of `ROOMS`."""
+    from mapdream.sim.house import load_scene
+
+    scene = load_scene(record["scene_id"])
+    room = [scene.nearest_room(p[0], p[2]) for p in (record["positions"][-1],
+            record["gt_locations"][-1], record["positions"][0])]  # fmt: skip
+    if room[0].room_id == room[1].room_id:
+        return ROOMS[0]
+    if room[0].room_type == room[1].room_type:
+        return ROOMS[1]
+    return ROOMS[2] if room[0].room_id == room[2].room_id else ROOMS[3]
+
+
+def stop_rooms(directory: Path, episodes: int | None = None) -> list[str]:
+    """Rows of the STOP endings (`ENDINGS[:3]`): how many ended in each of `ROOMS`."""
+    records = [r for r in records_by_id(directory)[:episodes] if r["stop_called"]]
+    where = [(ending(r), stop_room(r)) for r in records]
+    return [
+        f"| {label(directory)} | {e} | "
+        + " | ".join(str(where.count((e, k))) for k in ROOMS)
+        + " |"
+        for e in ENDINGS[:3]
+    ]
+
+
 def _flat(points: list) -> list[tuple[float, float]]:
     return [(float(q[0]), float(q[2])) for q in points]  # the floor plane (x, z)
 
@@ -269,6 +301,11 @@ def main() -> None:
         help="then, of the wrong STOPs never near the goal: how many started toward it, how"
         " near they came, their path against the reference's length",
     )  # fmt: skip
+    parser.add_argument(
+        "--rooms", action="store_true",
+        help="then, for each way a STOP ended: how many ended in the goal's room, another room"
+        " of its type, the start room, another room",
+    )  # fmt: skip
     args = parser.parse_args()
     for d in args.dirs:
         for part in parts(d):
@@ -307,6 +344,11 @@ def main() -> None:
         print("|---|---|---|---|---|---|")
         for d in args.dirs:
             print(strays(d, args.episodes))
+    if args.rooms:
+        print("\n| agent | ending | " + " | ".join(ROOMS) + " |")
+        print("|" + "---|" * (len(ROOMS) + 2))
+        for d in args.dirs:
+            print("\n".join(stop_rooms(d, args.episodes)))
 
 
 if __name__ == "__main__":

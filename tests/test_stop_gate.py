@@ -166,3 +166,39 @@ def test_a_reach_override_gates_any_model_and_a_bad_one_changes_nothing(tokenize
     assert s.steps == 0 and s.history == []
     (r,) = step(model, [s], [_frames(1, 0)], reach_override=torch.tensor([1.0]))
     assert r.action_tokens[0] == model.actions.action_ids[0]
+
+
+def test_a_room_gate_reaches_where_the_two_room_types_agree(tokenizer, tmp_path):
+    model = build_model(
+        tiny_config(tokenizer.vocab_size, stop_gate=True, stop_gate_room_types=3), tokenizer, 0
+    ).eval()
+    gate = model.stop_gate
+    s = new_session(model, INSTRUCTION)
+    (result,) = step(model, [s], [_frames(1, 0)])
+    ctx = step_context(model, [s])
+    with torch.no_grad():
+        here, goal = gate.room_logits(ctx)
+    assert here.shape == goal.shape == (1, 3)
+    same = (here.softmax(-1) * goal.softmax(-1)).sum(-1)
+    with torch.no_grad():
+        torch.testing.assert_close(torch.sigmoid(gate(ctx)), same, atol=1e-5, rtol=0)
+    assert result.goal_reach == pytest.approx(float(same), abs=1e-4)
+    with torch.no_grad():  # sure it stands in type 0 and the goal lies in type 2: no reach
+        gate.head.weight.zero_()
+        gate.head.bias.copy_(torch.tensor([9.0, 0, 0, 0, 0, 9.0]))
+        assert float(torch.sigmoid(gate(ctx))) < 1e-3
+    model.save(tmp_path / "room")
+    loaded = MapDreamModel.load(tmp_path / "room")
+    assert loaded.config.stop_gate_room_types == 3 and loaded.stop_gate.room_types == 3
+    torch.testing.assert_close(loaded.stop_gate.head.bias, gate.head.bias)
+
+
+def test_a_reach_gate_has_no_room_types_and_bad_counts_are_refused(tokenizer):
+    model = _gated(tokenizer, reach_logit=0.0)
+    s = new_session(model, INSTRUCTION)
+    step(model, [s], [_frames(1, 0)])
+    with pytest.raises(ValueError, match="reads no room types"):
+        model.stop_gate.room_logits(step_context(model, [s]))
+    for bad in (-1, 1):
+        with pytest.raises(ValueError, match="0 or >= 2"):
+            tiny_config(tokenizer.vocab_size, stop_gate=True, stop_gate_room_types=bad)

@@ -10,11 +10,18 @@ reader starts from a no-map policy (`--reader`), which already reads those input
 The frame encoder is the checkpoint's, frozen (its trunk features are cached as in `spt`).
 Validation: the states of held-out houses (`val_houses` of 10), reported as AUC and as the
 shares of far states vetoed and near states let through at the threshold.
+
+`--target room` trains a room gate instead: at every state, the room type the agent stands
+in and the room type of the goal (both the simulator's, cached per run like the distances),
+each by cross-entropy; its reach is the chance that they match. Its validation adds both
+accuracies.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import hashlib
 import json
 import sys
@@ -29,6 +36,7 @@ from tqdm import tqdm
 
 from mapdream.model.mapdream_model import MapDreamModel
 from mapdream.model.stop_gate import StopGate
+from mapdream.sim.scene import ROOM_TYPES
 from mapdream_trainer import train_utils as tu
 from mapdream_trainer.sample_table import (
     Part,
@@ -40,6 +48,8 @@ from mapdream_trainer.sample_table import (
 
 _f = tu.flag
 GOAL_DISTANCE = "goal_distance"  # a file per collected directory (`sample_table.Part`)
+ROOM_LABELS = "room_labels"  # the same, (N, 2): the room type here and the goal's
+TARGETS = ("reach", "room")
 STATE = "state"
 _RUN_CONTROL = ("resume", "threads", "log_every", "checkpoint_every")  # a resume may change them
 
@@ -63,6 +73,10 @@ class StopGateConfig:
     lr: float = _f(1e-4, "peak LR (cosine decay after a linear warm-up)")
     warmup_steps: int = _f(50, "linear LR warm-up steps")
     weight_decay: float = _f(0.01, "AdamW weight decay")
+    target: str = _f(
+        "reach", "reach: one logit, the goal within --radius-m; room: the room type here and"
+        " the goal's, the reach their chance to match",
+    )  # fmt: skip
     radius_m: float = _f(3.0, "the goal counts as within reach this near (R2R-CE's success radius)")
     threshold: float = _f(0.5, "the gated model vetoes STOP below this reach probability")
     stop_share: float = _f(
@@ -87,13 +101,45 @@ class StopGateConfig:
             raise ValueError(f"--stop-share must be in [0, 1], got {self.stop_share}")
         if not 0 <= self.val_houses < 10:
             raise ValueError(f"--val-houses must be in 0..9, got {self.val_houses}")
+        if self.target not in TARGETS:
+            raise ValueError(f"--target must be one of {', '.join(TARGETS)}, got {self.target!r}")
 
 
 def goal_distances(table: SampleTable, dirs: list[str], progress: bool = True) -> torch.Tensor:
-    """Every sample's geodesic distance (m) to its episode's goal, (N,) float32: each collected
+    """Every sample's geodesic distance (m) to its episode's goal, (N,) float32, each collected
     directory's computed once from its episodes file and cached (`load_or_compute_parts`)."""
     from mapdream.sim.house import load_scene
     from mapdream.sim.navgrid import NavGrid
+
+    grid = functools.lru_cache(maxsize=1)(lambda scene_id: NavGrid.from_scene(load_scene(scene_id)))
+
+    def per_episode(episode):
+        gx, _, gz = episode.goal_position
+        return grid(episode.scene_id).geodesic_field(gx, gz).at
+
+    return _state_labels(GOAL_DISTANCE, table, dirs, per_episode, torch.float32, progress)
+
+
+def room_labels(table: SampleTable, dirs: list[str], progress: bool = True) -> torch.Tensor:
+    """Every sample's room type index (`ROOM_TYPES`) where the agent stands and where its
+    episode's goal lies, (N, 2) int64 (a doorway belongs to the nearest room), cached like
+    `goal_distances`."""
+    from mapdream.sim.house import load_scene
+
+    scene_of = functools.lru_cache(maxsize=1)(load_scene)
+
+    def per_episode(episode):
+        scene, (gx, _, gz) = scene_of(episode.scene_id), episode.goal_position
+        goal = ROOM_TYPES.index(scene.nearest_room(gx, gz).room_type)
+        return lambda x, z: (ROOM_TYPES.index(scene.nearest_room(x, z).room_type), goal)
+
+    labels = _state_labels(ROOM_LABELS, table, dirs, per_episode, torch.long, progress)
+    return labels.reshape(-1, 2)
+
+
+def _state_labels(name, table: SampleTable, dirs, per_episode, dtype, progress) -> torch.Tensor:
+    """`per_episode(episode)(x, z)` at every sample's pose, concatenated over the collected
+    directories, each computed once from its episodes file and cached under `name`."""
     from mapdream.sim.r2r_format import read_episodes
 
     parts = table.parts()
@@ -104,20 +150,16 @@ def goal_distances(table: SampleTable, dirs: list[str], progress: bool = True) -
         split = json.loads((directory / "manifest.json").read_text())["config"]["split"]
         episodes = read_episodes(directory / "episodes" / f"{split}.json.gz")[0]
         by_id = {e.episode_id: e for e in episodes}
-        out, scene, grid, field, episode_id = [], None, None, None, None
-        bar = tqdm(part.rows, desc=f"goal distances {directory}", disable=not progress)
-        for i in bar:
+        out, label, episode_id = [], None, None
+        for i in tqdm(part.rows, desc=f"{name} {directory}", disable=not progress):
             episode = by_id[table.metas[int(table.rollout[i])]["episode_id"]]
-            if episode.scene_id != scene:
-                scene, grid = episode.scene_id, NavGrid.from_scene(load_scene(episode.scene_id))
             if episode.episode_id != episode_id:
-                gx, _, gz = episode.goal_position
-                field, episode_id = grid.geodesic_field(gx, gz), episode.episode_id
+                label, episode_id = per_episode(episode), episode.episode_id
             x, z, _ = table.poses[i]
-            out.append(field.at(x, z))
-        return torch.tensor(out, dtype=torch.float32)
+            out.append(label(float(x), float(z)))
+        return torch.tensor(out, dtype=dtype)
 
-    return load_or_compute_parts(GOAL_DISTANCE, nn.Module(), parts, dirs, compute)
+    return load_or_compute_parts(name, nn.Module(), parts, dirs, compute)
 
 
 def held_out(table: SampleTable, val_houses: int) -> torch.Tensor:
@@ -173,11 +215,14 @@ def _average_ranks(x: np.ndarray) -> np.ndarray:
     return (sums / np.bincount(inverse, minlength=len(values)))[inverse]
 
 
-def build_gate(model: MapDreamModel, reader: MapDreamModel, seed: int) -> StopGate:
-    """A gate for `model` whose reader starts as `reader`'s policy (raises ValueError if the
-    two policies differ in shape)."""
+def build_gate(
+    model: MapDreamModel, reader: MapDreamModel, seed: int, room_types: int = 0
+) -> StopGate:
+    """A gate for `model` whose reader starts as `reader`'s policy, a room gate of
+    `room_types` types if > 0 (raises ValueError if the two policies differ in shape)."""
     torch.manual_seed(seed)
-    gate = StopGate(model.config, model.config.map_module.d_model)
+    cfg = dataclasses.replace(model.config, stop_gate_room_types=room_types)
+    gate = StopGate(cfg, model.config.map_module.d_model)
     try:
         gate.reader.load_state_dict(reader.policy.state_dict())
     except RuntimeError as err:
@@ -199,10 +244,18 @@ def predict(
 
 
 def validate(
-    gate: StopGate, model: MapDreamModel, table, features, near, rows, cfg: StopGateConfig
+    gate: StopGate,
+    model: MapDreamModel,
+    table,
+    features,
+    near,
+    rows,
+    cfg: StopGateConfig,
+    rooms: torch.Tensor | None = None,
 ) -> dict:
     """Scores on up to `val_states` of the held-out `rows`, all of them ("val") and their
-    DAgger states ("val_dagger"); a set that is all near or all far is left out."""
+    DAgger states ("val_dagger"); a set that is all near or all far is left out. A room gate
+    (`rooms`: its labels) adds the accuracy of both room types ("room_accuracy")."""
     if len(rows) == 0:
         return {}
     pick = torch.randperm(len(rows), generator=torch.Generator().manual_seed(cfg.seed))
@@ -216,7 +269,33 @@ def validate(
             out[name] = reach_scores(reach[keep], labels, cfg.threshold) | {
                 "states": int(keep.sum())
             }
+    if rooms is not None:
+        out["room_accuracy"] = room_accuracy(gate, model, table, features, rows, rooms[rows])
     return out
+
+
+@torch.no_grad()
+def room_accuracy(gate: StopGate, model, table, features, rows, labels) -> dict[str, float]:
+    """How often a room gate's most likely room types are right at `rows`: where the agent
+    stands ("here"), where the goal lies ("goal"), and whether the two match ("match",
+    the reach at 0.5 against the labels' match)."""
+    was = gate.training
+    gate.eval()
+    here, goal, reach = [], [], []
+    for c in rows.split(256):
+        ctx = features.context(model, table, c, "cpu")
+        h, g = gate.room_logits(ctx)
+        here.append(h.argmax(-1))
+        goal.append(g.argmax(-1))
+        reach.append(torch.sigmoid(gate(ctx)))
+    gate.train(was)
+    same = labels[:, 0] == labels[:, 1]
+    return {
+        "here": float((torch.cat(here) == labels[:, 0]).double().mean()),
+        "goal": float((torch.cat(goal) == labels[:, 1]).double().mean()),
+        "match": float(((torch.cat(reach) >= 0.5) == same).double().mean()),
+        "match_share": float(same.double().mean()),
+    }
 
 
 def run(cfg: StopGateConfig, progress: bool = True) -> dict:
@@ -228,18 +307,22 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     if state is not None and not cfg.resume:
         raise ValueError(f"{out / STATE} holds a run: pass --resume, or choose another --out")
     settings = {k: v for k, v in asdict(cfg).items() if k not in _RUN_CONTROL}
-    if state is not None and {k: state[1]["config"].get(k) for k in settings} != settings:
-        differ = sorted(k for k, v in settings.items() if state[1]["config"].get(k) != v)
+    # a field added since the run was saved reads as its default
+    saved = asdict(StopGateConfig()) | (state[1]["config"] if state is not None else {})
+    if state is not None and {k: saved.get(k) for k in settings} != settings:
+        differ = sorted(k for k, v in settings.items() if saved.get(k) != v)
         raise ValueError(f"--resume with other settings than the saved run's: {differ}")
     model = MapDreamModel.load(cfg.checkpoint)
     if model.stop_gate is not None:
         raise ValueError(f"{cfg.checkpoint} has a stop gate already: gate the model it came from")
     model.requires_grad_(False)
-    gate = build_gate(model, MapDreamModel.load(cfg.reader) if cfg.reader else model, cfg.seed)
+    reader = MapDreamModel.load(cfg.reader) if cfg.reader else model
+    gate = build_gate(model, reader, cfg.seed, len(ROOM_TYPES) if cfg.target == "room" else 0)
     table = SampleTable(cfg.data, model.config.history_frames, progress=progress)
     dirs = [str(out), cfg.features_from or None]
     features = TrunkFeatures.load_or_compute(model.frame_encoder, table, dirs, "cpu")
     near = goal_distances(table, [str(out)], progress) <= cfg.radius_m
+    rooms = room_labels(table, [str(out)], progress) if cfg.target == "room" else None
     held = held_out(table, cfg.val_houses)
     train_rows = torch.nonzero(~held).squeeze(1)
     if len(train_rows) == 0:
@@ -270,7 +353,11 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
         for group in opt.param_groups:
             group["lr"] = lr
         ctx = features.context(model, table, idx, "cpu")
-        loss = F.binary_cross_entropy_with_logits(gate(ctx), near[idx].float())
+        if rooms is None:
+            loss = F.binary_cross_entropy_with_logits(gate(ctx), near[idx].float())
+        else:
+            here, goal = gate.room_logits(ctx)
+            loss = F.cross_entropy(here, rooms[idx, 0]) + F.cross_entropy(goal, rooms[idx, 1])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(gate.parameters(), 1.0)
@@ -293,7 +380,8 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     bar.close()
     summary: dict = {"config": asdict(cfg), "train_states": len(train_rows)}
     summary["train_policy_stops"] = len(stops)
-    summary |= validate(gate, model, table, features, near, torch.nonzero(held).squeeze(1), cfg)
+    held_rows = torch.nonzero(held).squeeze(1)
+    summary |= validate(gate, model, table, features, near, held_rows, cfg, rooms)
     tu.plot_losses(metrics.read(), out / "plots")
     model.add_stop_gate(gate.eval(), cfg.threshold)
     model.save(out / "checkpoint", f"{model.version}+stop-gate", " ".join(sys.argv))
@@ -314,7 +402,7 @@ def run_cli(args: argparse.Namespace) -> int:
         summary = run(cfg, progress=not args.no_progress)
     except (ValueError, FileNotFoundError) as err:
         raise SystemExit(f"error: {err}") from None
-    for name in ("val", "val_dagger"):
+    for name in ("val", "val_dagger", "room_accuracy"):
         if name in summary:
             print(
                 name,

@@ -104,8 +104,15 @@ class ModelConfig:
     stop_gate: bool = False
     stop_gate_threshold: float = 0.5
     stop_gate_force: float | None = None
+    # K > 0: the gate reads the room type the agent is in and the goal's, of K types, and its
+    # reach is the chance they match (a room gate); 0: one logit, "the goal is within reach"
+    stop_gate_room_types: int = 0
 
     def __post_init__(self) -> None:
+        if self.stop_gate_room_types < 0 or self.stop_gate_room_types == 1:
+            raise ValueError(
+                f"stop_gate_room_types must be 0 or >= 2, got {self.stop_gate_room_types}"
+            )
         if not 0.0 <= self.stop_gate_threshold <= 1.0:
             raise ValueError(
                 f"stop_gate_threshold must be in [0, 1], got {self.stop_gate_threshold}"

@@ -82,7 +82,10 @@ class MapDreamModel(nn.Module):
         """Gate this model's STOP with `gate` from now on (the config says so too)."""
         threshold = self.config.stop_gate_threshold if threshold is None else float(threshold)
         self.config = dataclasses.replace(
-            self.config, stop_gate=True, stop_gate_threshold=threshold
+            self.config,
+            stop_gate=True,
+            stop_gate_threshold=threshold,
+            stop_gate_room_types=gate.room_types,
         )
         self.stop_gate = gate
 

@@ -8,6 +8,13 @@ probability that the goal lies within the success radius. `pipeline.step` forbid
 policy's STOP token wherever that probability is below `ModelConfig.stop_gate_threshold`;
 every other decision is the policy's own. Its reader is a no-map policy's transformer (it
 starts from one: `mapdream-trainer stop-gate`), with one logit read at BOS.
+
+A room gate (`ModelConfig.stop_gate_room_types` K > 0) reads two distributions at BOS
+instead: the room type the agent stands in and the room type the instruction's goal lies
+in, and its reach is the chance that they are the same. Why: most wrong STOPs of the
+learned agents end in a room of another type than the goal's (docs/training.md, "A room
+gate"), rooms of a type share one look, and both are facts the data labels at every state,
+where "within 3 m" taught a one-logit gate little that told a wrong STOP from a right one.
 """
 
 from __future__ import annotations
@@ -29,11 +36,26 @@ class StopGate(nn.Module):
     def __init__(self, cfg: ModelConfig, d_frame: int) -> None:
         super().__init__()
         self.reader = Policy(dataclasses.replace(cfg, use_map=False), d_frame, cfg.bev.code_dim)
-        self.head = nn.Linear(cfg.policy.d_model, 1)
+        self.room_types = cfg.stop_gate_room_types
+        self.head = nn.Linear(cfg.policy.d_model, 2 * self.room_types or 1)
 
     def forward(self, ctx: StepContext, instruction_kv: PrefixKV | None = None) -> torch.Tensor:
         """The reach logits (B,), differentiable (`instruction_kv`: as the policy's)."""
-        return self.head(self.reader.bos_hidden(ctx, None, instruction_kv)).squeeze(-1)
+        if not self.room_types:
+            return self.head(self.reader.bos_hidden(ctx, None, instruction_kv)).squeeze(-1)
+        here, goal = self.room_logits(ctx, instruction_kv)
+        same = (here.softmax(-1) * goal.softmax(-1)).sum(-1)
+        return torch.logit(same, eps=1e-6)
+
+    def room_logits(
+        self, ctx: StepContext, instruction_kv: PrefixKV | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A room gate's logits over the room types (B, K) each: where the agent stands, and
+        where the instruction's goal lies."""
+        if not self.room_types:
+            raise ValueError("this gate reads no room types (stop_gate_room_types is 0)")
+        out = self.head(self.reader.bos_hidden(ctx, None, instruction_kv))
+        return out[:, : self.room_types], out[:, self.room_types :]
 
     def instruction_kv(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> PrefixKV:
         """The instruction's keys and values, cached per episode like the policy's."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import math
 import subprocess
 import sys
@@ -134,3 +135,36 @@ def test_strays_tell_where_and_whether_at_a_bend_the_path_was_left(table, tmp_pa
     near = 100 * 39 / 81
     assert table.strays(run) == f"| run | 3 | 2 | 0.31 | 50.0% | {near:.1f}% |"
     assert table.strays(run, episodes=1) == f"| run | 1 | 1 | 0.50 | 100.0% | {near:.1f}% |"
+
+
+def test_stop_rooms_tell_the_goal_room_its_type_the_start_and_others(table, tmp_path) -> None:
+    from mapdream.sim.house import load_scene
+
+    def twins(seed: int):  # a house with two rooms of one type and a third room
+        rooms = load_scene(f"mapdream/house_{seed}").rooms
+        for a, b in itertools.permutations(rooms, 2):
+            if a.room_type == b.room_type:
+                return a, b, next(r for r in rooms if r.room_type != a.room_type)
+        return None
+
+    seed = next(s for s in range(100) if twins(s))
+    goal_room, twin, other = twins(seed)
+
+    def centre(room) -> tuple[float, float, float]:
+        r = room.rect
+        return ((r.min_x + r.max_x) / 2, 0.0, (r.min_z + r.max_z) / 2)
+
+    def stopped_in(room, start) -> dict:
+        gt = [centre(start), centre(goal_room)]
+        positions = [centre(start), centre(room)]
+        rec = build_record(0, positions, [9.0, 9.0], [S], gt, 9.0)
+        return rec | {"scene_id": f"mapdream/house_{seed}"}
+
+    assert table.stop_room(stopped_in(goal_room, other)) == table.ROOMS[0]
+    assert table.stop_room(stopped_in(twin, other)) == table.ROOMS[1]
+    assert table.stop_room(stopped_in(other, other)) == table.ROOMS[2]
+    assert table.stop_room(stopped_in(other, twin)) == table.ROOMS[3]
+    run = tmp_path / "run"
+    run.mkdir()
+    write_records(run / "episodes.jsonl", [stopped_in(twin, other)])
+    assert table.stop_rooms(run)[1] == f"| run | {table.ENDINGS[1]} | 0 | 1 | 0 | 0 |"

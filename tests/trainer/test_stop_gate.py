@@ -23,6 +23,7 @@ from mapdream_trainer.stop_gate import (
     held_out,
     policy_stops,
     reach_scores,
+    room_labels,
     run,
 )
 from tests.tiny_models import tiny_config
@@ -167,3 +168,46 @@ def test_the_stops_of_a_learned_policy_are_drawn_for_their_share(collected, chec
         assert int(table.rollout[row]) == r and int(table.t[row]) == table.metas[r]["n_states"] - 1
     summary = run(_config(driven, checkpoint, tmp_path / "b", stop_share=0.5), progress=False)
     assert summary["train_policy_stops"] == len(rows)
+
+
+def test_room_labels_are_the_rooms_of_the_state_and_of_the_goal(collected, tmp_path):
+    from mapdream.sim.house import load_scene
+    from mapdream.sim.scene import ROOM_TYPES
+
+    table = SampleTable(str(collected), 4, progress=False)
+    labels = room_labels(table, [str(tmp_path)], progress=False)
+    assert labels.shape == (table.n_real, 2) and labels.dtype == torch.long
+    episodes, _, _ = read_split(collected / "episodes", "train")
+    by_id = {e.episode_id: e for e in episodes}
+    for r, meta in enumerate(table.metas):
+        episode = by_id[meta["episode_id"]]
+        scene = load_scene(episode.scene_id)
+        gx, _, gz = episode.goal_position
+        rows = torch.nonzero(table.rollout == r).squeeze(1)
+        assert (labels[rows, 1] == ROOM_TYPES.index(scene.nearest_room(gx, gz).room_type)).all()
+        x, z, _ = table.poses[int(rows[0])]
+        start = scene.nearest_room(float(x), float(z)).room_type
+        assert labels[rows[0], 0] == ROOM_TYPES.index(start)
+        if meta["kind"] == "oracle":  # the reference path ends in the goal's room
+            assert labels[rows[-1], 0] == labels[rows[-1], 1]
+    assert any((tmp_path / "room_labels").iterdir())
+    torch.testing.assert_close(room_labels(table, [str(tmp_path)], progress=False), labels)
+
+
+def test_a_room_run_writes_a_room_gate_and_scores_its_room_types(collected, checkpoint, tmp_path):
+    from mapdream.sim.scene import ROOM_TYPES
+
+    table = SampleTable(str(collected), 4, progress=False)
+    split = [v for v in range(1, 10) if 0 < held_out(table, v).sum() < table.n_real]
+    cfg = _config(collected, checkpoint, tmp_path / "run", target="room", val_houses=split[0])
+    summary = run(cfg, progress=False)
+    model = MapDreamModel.load(tmp_path / "run" / "checkpoint")
+    assert model.config.stop_gate_room_types == len(ROOM_TYPES)
+    acc = summary["room_accuracy"]
+    assert all(0.0 <= acc[k] <= 1.0 for k in ("here", "goal", "match", "match_share"))
+    (result,) = step(
+        model, [new_session(model, "go to the kitchen")], [[np.zeros((96, 96, 3), np.uint8)]]
+    )
+    assert 0.0 <= result.goal_reach <= 1.0
+    with pytest.raises(ValueError, match="--target must be one of reach, room"):
+        _config(collected, checkpoint, tmp_path / "x", target="rooms")
