@@ -127,6 +127,11 @@ class StepResponse(_Wire):
     step_index: int = Field(description="this step's index in the episode, from 0")
     last_sequence: int = Field(description="the newest frame the server has seen")
     timings: StageTimings | None = Field(None, description="per-stage server timings")
+    goal_reach: float | None = Field(
+        None,
+        description="a gated model's probability that the goal is within reach (STOP was vetoed"
+        " below its threshold); absent: the model has no stop gate",
+    )
 
 
 class ServerInfo(_Wire):

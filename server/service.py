@@ -333,6 +333,7 @@ class StepService:
             step_index=committed.step_index,
             last_sequence=committed.last_sequence,
             timings=pb.StageTimings(**{k: v for k, v in timings.items() if k.endswith("_ms")}),
+            goal_reach=result.goal_reach,
         )
 
     # --- sessions, info, admin ---------------------------------------------------------------

@@ -111,4 +111,5 @@ def to_result(response: pb.StepResponse, round_trip_ms: float, reset: bool) -> S
         server_timings_ms={k: getattr(response.timings, k) for k in TIMING_FIELDS},
         round_trip_ms=round_trip_ms,
         reset=reset,
+        goal_reach=response.goal_reach if response.HasField("goal_reach") else None,
     )

@@ -95,7 +95,7 @@ class StageTimings(_message.Message):
     def __init__(self, decode_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., map_ms: _Optional[float] = ..., policy_ms: _Optional[float] = ..., bev_decode_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class StepResponse(_message.Message):
-    __slots__ = ("session_id", "actions", "valid", "bev_png", "model_version", "step_index", "last_sequence", "timings")
+    __slots__ = ("session_id", "actions", "valid", "bev_png", "model_version", "step_index", "last_sequence", "timings", "goal_reach")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     VALID_FIELD_NUMBER: _ClassVar[int]
@@ -104,6 +104,7 @@ class StepResponse(_message.Message):
     STEP_INDEX_FIELD_NUMBER: _ClassVar[int]
     LAST_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    GOAL_REACH_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     actions: _containers.RepeatedScalarFieldContainer[Action]
     valid: bool
@@ -112,7 +113,8 @@ class StepResponse(_message.Message):
     step_index: int
     last_sequence: int
     timings: StageTimings
-    def __init__(self, session_id: _Optional[str] = ..., actions: _Optional[_Iterable[_Union[Action, str]]] = ..., valid: _Optional[bool] = ..., bev_png: _Optional[bytes] = ..., model_version: _Optional[str] = ..., step_index: _Optional[int] = ..., last_sequence: _Optional[int] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ...) -> None: ...
+    goal_reach: float
+    def __init__(self, session_id: _Optional[str] = ..., actions: _Optional[_Iterable[_Union[Action, str]]] = ..., valid: _Optional[bool] = ..., bev_png: _Optional[bytes] = ..., model_version: _Optional[str] = ..., step_index: _Optional[int] = ..., last_sequence: _Optional[int] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., goal_reach: _Optional[float] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
     __slots__ = ("model_version", "model_config_json", "action_space", "chunk_actions", "frame_size_px", "bev_size_px", "bev_tokens", "history_frames", "max_frames_per_request", "max_instruction_chars", "max_sessions", "session_ttl_s", "server_version", "previous_model_version", "bev_channels", "max_body_bytes", "max_image_side_px", "batch_window_ms", "max_batch", "queue_limit", "ready", "server_id")

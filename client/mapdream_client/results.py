@@ -75,6 +75,8 @@ class StepResult:
         round_trip_ms: request sent -> answer parsed, measured by the client.
         reset: this step started a new episode (first step, `reset()`, or an automatic
             reset after `model_changed` / `unknown_session`).
+        goal_reach: a gated model's probability that the goal is within reach (the server
+            vetoed STOP below its threshold); None when the model has no stop gate.
     """
 
     actions: tuple[str, ...]
@@ -88,6 +90,7 @@ class StepResult:
     server_timings_ms: dict[str, float] = field(default_factory=dict)
     round_trip_ms: float = 0.0
     reset: bool = False
+    goal_reach: float | None = None
 
     @property
     def stop(self) -> bool:

@@ -155,3 +155,12 @@ def test_run_video_puts_the_bev_beside_the_camera(tmp_path):
     ok, first = capture.read()
     capture.release()
     assert ok and count == 3 and first.shape == (64 + 28, 128, 3)
+
+
+def test_a_result_carries_the_gates_reach_when_the_server_sends_one():
+    from mapdream_client.encoding import to_result
+
+    assert to_result(response(1, 2), 1.0, False).goal_reach is None
+    gated = response(1, 2)
+    gated.goal_reach = 0.75
+    assert to_result(gated, 1.0, False).goal_reach == 0.75

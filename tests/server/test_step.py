@@ -106,3 +106,28 @@ def test_info_describes_the_model_and_limits(serve):
     assert '"history_frames"' in info["model_config_json"]
     raw = client.get("/v1/info", headers={"accept": "application/x-protobuf"})
     assert pb.ServerInfo.FromString(raw.content).model_version == "v1"
+
+
+def test_a_gated_models_reach_is_on_the_wire_and_absent_without_a_gate(serve):
+    import torch
+
+    def gated_step(model, sessions, frames, **kwargs):  # a gate that says 0.25 everywhere
+        reach = torch.full((len(sessions),), 0.25)
+        return pipeline.step(model, sessions, frames, reach_override=reach, **kwargs)
+
+    client, _ = serve(step_fn=gated_step)
+    as_json = json_step(client, "gated", frames(1, 0), 0, INSTRUCTION)
+    assert as_json.status_code == 200, as_json.text
+    assert as_json.json()["goal_reach"] == 0.25
+    reply = pb.StepResponse.FromString(
+        _proto_step(client, "gated-pb", frames(1, 0), 0, INSTRUCTION).content
+    )
+    assert reply.HasField("goal_reach") and reply.goal_reach == 0.25
+    assert "STOP" not in [pb.Action.Name(a) for a in reply.actions]  # vetoed below 0.5
+    plain, _ = serve()
+    as_json = json_step(plain, "plain", frames(1, 0), 0, INSTRUCTION)
+    assert as_json.json().get("goal_reach") is None
+    reply = pb.StepResponse.FromString(
+        _proto_step(plain, "plain-pb", frames(1, 0), 0, INSTRUCTION).content
+    )
+    assert not reply.HasField("goal_reach")
