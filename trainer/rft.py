@@ -34,6 +34,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from mapdream.model.config import ModelConfig
 from mapdream.model.mapdream_model import MapDreamModel
 from mapdream_trainer import train_utils as tu
 from mapdream_trainer.evaluate import DEFAULT_CHECKPOINT
@@ -311,18 +312,19 @@ def validate(model: MapDreamModel, checkpoint: Path, cfg: RFTConfig, step: int) 
 
 
 def _write_checkpoint(
-    model: MapDreamModel, cfg: RFTConfig, step: int, final: bool, dreams: tuple[int, float]
+    model: MapDreamModel, cfg: RFTConfig, step: int, final: bool, served: ModelConfig
 ) -> Path:
-    """Save the model as it is served: acting on `dreams` (samples, temperature) maps."""
+    """Save the model as it is served: acting on as many dreamed maps, and gated at the same
+    threshold, as `served` (the init's config) says."""
     version = f"rft-seed{cfg.seed}-step{step:05d}"
     root = Path(cfg.out)
     path = root / "checkpoint" if final else root / "checkpoints" / f"step-{step:05d}"
-    trained = (model.config.map_samples, model.config.map_temperature)
-    model.set_map_dreams(*dreams)
+    trained = model.config
+    _serve_as(model, served)
     try:
         model.save(path, version, " ".join(sys.argv))
     finally:
-        model.set_map_dreams(*trained)
+        _serve_as(model, trained)
     MapDreamModel.load(path)  # verify what was written
     kept = sorted((root / "checkpoints").glob("step-*"))
     for old in kept[: max(0, len(kept) - cfg.keep_checkpoints)]:
@@ -338,6 +340,14 @@ def run_rft(cfg: RFTConfig, progress: bool = True) -> MapDreamModel:
         return _run(cfg, d, progress)
     finally:
         tu.teardown_distributed()
+
+
+def _serve_as(model: MapDreamModel, config: ModelConfig) -> None:
+    """Set what RFT changes for its rollouts (the dreamed maps, the gate's threshold) to
+    `config`'s."""
+    model.set_map_dreams(config.map_samples, config.map_temperature)
+    if model.stop_gate is not None:
+        model.set_stop_gate_threshold(config.stop_gate_threshold, config.stop_gate_force)
 
 
 def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
@@ -359,10 +369,13 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
             f"{cfg.init} decodes maps with guidance {model.config.map_guidance}: RFT can train "
             "its map module only unguided (pass --freeze-map)"
         )
-    # GRPO's ratio needs each sampled map's log-probs: rollouts act on one map a step, and
-    # the checkpoints are written to act as the init did
-    dreams = (model.config.map_samples, model.config.map_temperature)
+    # GRPO's ratio needs each sampled token's log-probs teacher forced, which know neither
+    # several maps nor a stop gate's veto: rollouts act on one map a step, ungated, and the
+    # checkpoints are written to act as the init did (its gate unchanged)
+    served = model.config
     model.set_map_dreams(1)
+    if model.stop_gate is not None:
+        model.set_stop_gate_threshold(0.0)
     ref = JointLogprobs(copy.deepcopy(model).requires_grad_(False), cfg) if cfg.kl_coef else None
     model.requires_grad_(False)
     if not cfg.freeze_policy:
@@ -436,8 +449,8 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
                 acc, t_roll, t_upd = torch.zeros(N_BATCH_STATS, dtype=torch.float64), 0.0, 0.0
             bar.update(1)
             if done % cfg.checkpoint_every == 0 and done < cfg.steps:
-                _save(model, opt, cfg, d, done, pusher, metrics, dreams, final=False)
-        _save(model, opt, cfg, d, cfg.steps, pusher, metrics, dreams, final=True)
+                _save(model, opt, cfg, d, done, pusher, metrics, served, final=False)
+        _save(model, opt, cfg, d, cfg.steps, pusher, metrics, served, final=True)
     finally:
         bar.close()
         sim.close()
@@ -448,10 +461,10 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
     return model.eval()
 
 
-def _save(model, opt, cfg: RFTConfig, d: tu.Dist, step: int, pusher, metrics, dreams, final):
+def _save(model, opt, cfg: RFTConfig, d: tu.Dist, step: int, pusher, metrics, served, final):
     """Rank 0: the checkpoint (pushed), the training state, and maybe a validation."""
     if d.is_main:
-        path = _write_checkpoint(model, cfg, step, final, dreams)
+        path = _write_checkpoint(model, cfg, step, final, served)
         pusher.push(path, model.version)
         opt_tensors, opt_meta = tu.optimizer_tensors(opt)
         scalars = {"step": step, "init": str(cfg.init), "world": d.world, "optimizer": opt_meta}

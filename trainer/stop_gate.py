@@ -313,8 +313,8 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
         differ = sorted(k for k, v in settings.items() if saved.get(k) != v)
         raise ValueError(f"--resume with other settings than the saved run's: {differ}")
     model = MapDreamModel.load(cfg.checkpoint)
-    if model.stop_gate is not None:
-        raise ValueError(f"{cfg.checkpoint} has a stop gate already: gate the model it came from")
+    replaced = model.stop_gate is not None
+    model.remove_stop_gate()  # a gated checkpoint gets the new gate instead of its own
     model.requires_grad_(False)
     reader = MapDreamModel.load(cfg.reader) if cfg.reader else model
     gate = build_gate(model, reader, cfg.seed, len(ROOM_TYPES) if cfg.target == "room" else 0)
@@ -380,11 +380,14 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     bar.close()
     summary: dict = {"config": asdict(cfg), "train_states": len(train_rows)}
     summary["train_policy_stops"] = len(stops)
+    summary["replaced_gate"] = replaced
     held_rows = torch.nonzero(held).squeeze(1)
     summary |= validate(gate, model, table, features, near, held_rows, cfg, rooms)
     tu.plot_losses(metrics.read(), out / "plots")
     model.add_stop_gate(gate.eval(), cfg.threshold)
-    model.save(out / "checkpoint", f"{model.version}+stop-gate", " ".join(sys.argv))
+    suffix = "room-gate" if cfg.target == "room" else "stop-gate"
+    base = model.version.rsplit("+", 1)[0] if replaced else model.version
+    model.save(out / "checkpoint", f"{base}+{suffix}", " ".join(sys.argv))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -89,6 +89,13 @@ class MapDreamModel(nn.Module):
         )
         self.stop_gate = gate
 
+    def remove_stop_gate(self) -> None:
+        """Step ungated from now on (the config says so too); no-op without a gate."""
+        self.config = dataclasses.replace(
+            self.config, stop_gate=False, stop_gate_force=None, stop_gate_room_types=0
+        )
+        self.stop_gate = None
+
     def set_stop_gate_threshold(self, threshold: float, force: float | None = None) -> None:
         """Veto STOP below this reach probability from now on (0: never), and stop the episode
         at `force` or above (None: never); needs a gate."""

@@ -379,3 +379,17 @@ def test_a_dreaming_model_trains_on_one_map_and_is_saved_dreaming(init_checkpoin
     for path in (tmp_path / "run" / "checkpoint", tmp_path / "run" / "checkpoints" / "step-00001"):
         saved = MapDreamModel.load(path).config
         assert (saved.map_samples, saved.map_temperature) == (4, 0.5)
+
+
+def test_a_gated_init_keeps_its_gate_and_threshold(init_checkpoint, tmp_path):
+    from mapdream.model.stop_gate import StopGate
+
+    model = MapDreamModel.load(init_checkpoint)
+    gate = StopGate(model.config, model.config.map_module.d_model)
+    model.add_stop_gate(gate.eval(), threshold=0.7)
+    model.save(tmp_path / "gated", "gated", "test")
+    run_rft(_cfg(tmp_path / "gated", tmp_path / "run", steps=2), progress=False)
+    loaded = MapDreamModel.load(tmp_path / "run" / "checkpoint")
+    assert loaded.config.stop_gate and loaded.config.stop_gate_threshold == 0.7
+    for k, v in gate.state_dict().items():  # RFT trains the map and policy, not the gate
+        assert torch.equal(loaded.stop_gate.state_dict()[k], v)

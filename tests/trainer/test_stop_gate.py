@@ -105,6 +105,20 @@ def test_a_run_writes_a_gated_checkpoint_and_resumes(collected, checkpoint, tmp_
         assert torch.equal(v, again.stop_gate.state_dict()[k])
 
 
+def test_a_gated_checkpoint_gets_the_new_gate_instead_of_its_own(collected, checkpoint, tmp_path):
+    run(_config(collected, checkpoint, tmp_path / "a"), progress=False)
+    first = MapDreamModel.load(tmp_path / "a" / "checkpoint")
+    again = _config(collected, tmp_path / "a" / "checkpoint", tmp_path / "b", target="room")
+    assert run(again, progress=False)["replaced_gate"]
+    model = MapDreamModel.load(tmp_path / "b" / "checkpoint")
+    assert model.version == MapDreamModel.load(checkpoint).version + "+room-gate"
+    assert model.config.stop_gate_room_types > 0 and model.stop_gate.head.out_features > 1
+    assert first.stop_gate.head.out_features == 1
+    for name in ("frame_encoder", "map_module", "policy"):
+        a, b = first.components()[name].state_dict(), model.components()[name].state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_held_out_houses_are_scored(collected, checkpoint, tmp_path):
     table = SampleTable(str(collected), 4, progress=False)
     split = [v for v in range(1, 10) if 0 < held_out(table, v).sum() < table.n_real]
@@ -117,11 +131,6 @@ def test_held_out_houses_are_scored(collected, checkpoint, tmp_path):
 
 
 def test_bad_runs_are_refused(collected, checkpoint, tmp_path, tokenizer):
-    gated = _config(collected, checkpoint, tmp_path / "a")
-    run(gated, progress=False)
-    again = _config(collected, tmp_path / "a" / "checkpoint", tmp_path / "b")
-    with pytest.raises(ValueError, match="has a stop gate already"):
-        run(again, progress=False)
     wide = tiny_config(tokenizer.vocab_size)
     wide = dataclasses.replace(wide, policy=dataclasses.replace(wide.policy, d_model=48))
     build_model(wide, tokenizer).save(tmp_path / "wide")
@@ -203,6 +212,7 @@ def test_a_room_run_writes_a_room_gate_and_scores_its_room_types(collected, chec
     summary = run(cfg, progress=False)
     model = MapDreamModel.load(tmp_path / "run" / "checkpoint")
     assert model.config.stop_gate_room_types == len(ROOM_TYPES)
+    assert model.version.endswith("+room-gate")
     acc = summary["room_accuracy"]
     assert all(0.0 <= acc[k] <= 1.0 for k in ("here", "goal", "match", "match_share"))
     (result,) = step(
