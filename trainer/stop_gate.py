@@ -65,6 +65,11 @@ class StopGateConfig:
         "", "checkpoint whose policy starts the gate's reader, best a no-map one (default: "
         "--checkpoint's own policy, read without its map)",
     )  # fmt: skip
+    gate_from: str = _f(
+        "", "a gated checkpoint whose gate to give --checkpoint as it is, without training"
+        " (the two must share their frame encoder, which the gate reads): e.g. to gate a"
+        " no-map twin with the shipped model's gate",
+    )  # fmt: skip
     data: str = _f("data/samples", "collected samples; several: a,b (DAgger rounds help most)")
     features_from: str = _f("", "a run directory to read cached trunk features from (an spt --out)")
     out: str = _f("runs/stop-gate", "output: state/, metrics.jsonl, summary.json, checkpoint/")
@@ -315,6 +320,8 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     model = MapDreamModel.load(cfg.checkpoint)
     replaced = model.stop_gate is not None
     model.remove_stop_gate()  # a gated checkpoint gets the new gate instead of its own
+    if cfg.gate_from:
+        return _transplant(model, replaced, cfg)
     model.requires_grad_(False)
     reader = MapDreamModel.load(cfg.reader) if cfg.reader else model
     gate = build_gate(model, reader, cfg.seed, len(ROOM_TYPES) if cfg.target == "room" else 0)
@@ -389,6 +396,29 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     base = model.version.rsplit("+", 1)[0] if replaced else model.version
     model.save(out / "checkpoint", f"{base}+{suffix}", " ".join(sys.argv))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _transplant(model: MapDreamModel, replaced: bool, cfg: StopGateConfig) -> dict:
+    """Give `model` the gate of `cfg.gate_from` (its threshold unless --threshold says
+    otherwise), write OUT/checkpoint; the summary."""
+    donor = MapDreamModel.load(cfg.gate_from)
+    if donor.stop_gate is None:
+        raise ValueError(f"--gate-from: {cfg.gate_from} has no stop gate")
+    mine, theirs = model.frame_encoder.state_dict(), donor.frame_encoder.state_dict()
+    if mine.keys() != theirs.keys() or not all(torch.equal(mine[k], theirs[k]) for k in mine):
+        raise ValueError(
+            f"--gate-from: {cfg.gate_from}'s frame encoder is not --checkpoint's, and its gate"
+            " reads that encoder's features"
+        )
+    gate = build_gate(model, model, cfg.seed, donor.stop_gate.room_types)
+    gate.load_state_dict(donor.stop_gate.state_dict())
+    model.add_stop_gate(gate.eval(), cfg.threshold)
+    suffix = donor.version.rsplit("+", 1)[-1] if "+" in donor.version else "stop-gate"
+    base = model.version.rsplit("+", 1)[0] if replaced else model.version
+    model.save(Path(cfg.out) / "checkpoint", f"{base}+{suffix}", " ".join(sys.argv))
+    summary = {"config": asdict(cfg), "gate_from": cfg.gate_from, "replaced_gate": replaced}
+    (Path(cfg.out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 

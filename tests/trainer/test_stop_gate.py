@@ -221,3 +221,26 @@ def test_a_room_run_writes_a_room_gate_and_scores_its_room_types(collected, chec
     assert 0.0 <= result.goal_reach <= 1.0
     with pytest.raises(ValueError, match="--target must be one of reach, room"):
         _config(collected, checkpoint, tmp_path / "x", target="rooms")
+
+
+def test_a_gate_from_another_checkpoint_is_given_as_it_is(
+    collected, checkpoint, tmp_path, tokenizer
+):
+    run(_config(collected, checkpoint, tmp_path / "a", target="room"), progress=False)
+    donor = MapDreamModel.load(tmp_path / "a" / "checkpoint")
+    twin = build_model(tiny_config(tokenizer.vocab_size, use_map=False), tokenizer, seed=3)
+    twin.frame_encoder.load_state_dict(donor.frame_encoder.state_dict())
+    twin.save(tmp_path / "twin", "twin")
+    cfg = _config(checkpoint=tmp_path / "twin", collected=collected, out=tmp_path / "b",
+                  gate_from=str(tmp_path / "a" / "checkpoint"))  # fmt: skip
+    run(cfg, progress=False)
+    gated = MapDreamModel.load(tmp_path / "b" / "checkpoint")
+    assert gated.version == "twin+room-gate" and not gated.config.use_map
+    for k, v in donor.stop_gate.state_dict().items():
+        assert torch.equal(gated.stop_gate.state_dict()[k], v)
+    other = build_model(tiny_config(tokenizer.vocab_size), tokenizer, seed=4)
+    other.save(tmp_path / "other", "other")
+    with pytest.raises(ValueError, match="frame encoder is not"):
+        run(dataclasses.replace(cfg, checkpoint=str(tmp_path / "other"), out=str(tmp_path / "c")))
+    with pytest.raises(ValueError, match="has no stop gate"):
+        run(dataclasses.replace(cfg, gate_from=str(checkpoint), out=str(tmp_path / "d")))
