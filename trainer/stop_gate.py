@@ -292,7 +292,7 @@ def room_accuracy(gate: StopGate, model, table, features, rows, labels) -> dict[
         h, g = gate.room_logits(ctx)
         here.append(h.argmax(-1))
         goal.append(g.argmax(-1))
-        reach.append(torch.sigmoid(gate(ctx)))
+        reach.append(gate.match(h, g))
     gate.train(was)
     same = labels[:, 0] == labels[:, 1]
     return {

@@ -43,9 +43,12 @@ class StopGate(nn.Module):
         """The reach logits (B,), differentiable (`instruction_kv`: as the policy's)."""
         if not self.room_types:
             return self.head(self.reader.bos_hidden(ctx, None, instruction_kv)).squeeze(-1)
-        here, goal = self.room_logits(ctx, instruction_kv)
-        same = (here.softmax(-1) * goal.softmax(-1)).sum(-1)
-        return torch.logit(same, eps=1e-6)
+        return torch.logit(self.match(*self.room_logits(ctx, instruction_kv)), eps=1e-6)
+
+    @staticmethod
+    def match(here: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The chance that the two room types agree, (B,), from their logits (B, K) each."""
+        return (here.softmax(-1) * goal.softmax(-1)).sum(-1)
 
     def room_logits(
         self, ctx: StepContext, instruction_kv: PrefixKV | None = None
