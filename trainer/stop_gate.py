@@ -393,10 +393,15 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     tu.plot_losses(metrics.read(), out / "plots")
     model.add_stop_gate(gate.eval(), cfg.threshold)
     suffix = "room-gate" if cfg.target == "room" else "stop-gate"
-    base = model.version.rsplit("+", 1)[0] if replaced else model.version
-    model.save(out / "checkpoint", f"{base}+{suffix}", " ".join(sys.argv))
+    model.save(out / "checkpoint", _gated_version(model, replaced, suffix), " ".join(sys.argv))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _gated_version(model: MapDreamModel, replaced: bool, suffix: str) -> str:
+    """The gated checkpoint's version: the model's, its old gate's suffix dropped, + suffix."""
+    base = model.version.rsplit("+", 1)[0] if replaced else model.version
+    return f"{base}+{suffix}"
 
 
 def _transplant(model: MapDreamModel, replaced: bool, cfg: StopGateConfig) -> dict:
@@ -415,8 +420,8 @@ def _transplant(model: MapDreamModel, replaced: bool, cfg: StopGateConfig) -> di
     gate.load_state_dict(donor.stop_gate.state_dict())
     model.add_stop_gate(gate.eval(), cfg.threshold)
     suffix = donor.version.rsplit("+", 1)[-1] if "+" in donor.version else "stop-gate"
-    base = model.version.rsplit("+", 1)[0] if replaced else model.version
-    model.save(Path(cfg.out) / "checkpoint", f"{base}+{suffix}", " ".join(sys.argv))
+    version = _gated_version(model, replaced, suffix)
+    model.save(Path(cfg.out) / "checkpoint", version, " ".join(sys.argv))
     summary = {"config": asdict(cfg), "gate_from": cfg.gate_from, "replaced_gate": replaced}
     (Path(cfg.out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
