@@ -3,6 +3,8 @@ changes nothing else."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -191,6 +193,36 @@ def test_a_room_gate_reaches_where_the_two_room_types_agree(tokenizer, tmp_path)
     loaded = MapDreamModel.load(tmp_path / "room")
     assert loaded.config.stop_gate_room_types == 3 and loaded.stop_gate.room_types == 3
     torch.testing.assert_close(loaded.stop_gate.head.bias, gate.head.bias)
+
+
+def test_a_room_near_gate_reaches_by_the_room_match_times_its_near_head(tokenizer, tmp_path):
+    cfg = tiny_config(tokenizer.vocab_size, stop_gate=True, stop_gate_room_types=3)
+    model = build_model(dataclasses.replace(cfg, stop_gate_near=True), tokenizer, 0).eval()
+    gate = model.stop_gate
+    s = new_session(model, INSTRUCTION)
+    (result,) = step(model, [s], [_frames(1, 0)])
+    ctx = step_context(model, [s])
+    with torch.no_grad():
+        here, goal, near = gate.heads(ctx)
+        expected = gate.match(here, goal) * torch.sigmoid(near)
+        torch.testing.assert_close(torch.sigmoid(gate(ctx)), expected, atol=1e-5, rtol=0)
+    assert result.goal_reach == pytest.approx(float(expected), abs=1e-4)
+    with torch.no_grad():  # the same room type for sure, but the goal is not near: no reach
+        gate.head.weight.zero_()
+        gate.head.bias.copy_(torch.tensor([9.0, 0, 0, 9.0, 0, 0]))
+        gate.near_head.weight.zero_()
+        gate.near_head.bias.fill_(-9.0)
+        assert float(torch.sigmoid(gate(ctx))) < 1e-3
+        gate.near_head.bias.fill_(9.0)
+        assert float(torch.sigmoid(gate(ctx))) > 0.99
+    model.save(tmp_path / "near")
+    loaded = MapDreamModel.load(tmp_path / "near")
+    assert loaded.config.stop_gate_near and loaded.stop_gate.near_head is not None
+    torch.testing.assert_close(loaded.stop_gate.near_head.bias, gate.near_head.bias)
+    loaded.remove_stop_gate()
+    assert not loaded.config.stop_gate_near
+    with pytest.raises(ValueError, match="stop_gate_near needs a room gate"):
+        tiny_config(tokenizer.vocab_size, stop_gate=True, stop_gate_near=True)
 
 
 def test_a_reach_gate_has_no_room_types_and_bad_counts_are_refused(tokenizer):

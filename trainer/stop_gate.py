@@ -14,7 +14,10 @@ shares of far states vetoed and near states let through at the threshold.
 `--target room` trains a room gate instead: at every state, the room type the agent stands
 in and the room type of the goal (both the simulator's, cached per run like the distances),
 each by cross-entropy; its reach is the chance that they match. Its validation adds both
-accuracies.
+accuracies. `--target room-near` adds a third head, trained only on the states in a room of
+the goal's type: is the goal within `radius_m` there? The reach is the room match times it.
+`--init-gate C` starts the gate from C's (reader and room heads; a new near head starts from
+nothing), and its validation reports C's gate on the same held-out states beside the new one.
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ from mapdream_trainer.sample_table import (
 _f = tu.flag
 GOAL_DISTANCE = "goal_distance"  # a file per collected directory (`sample_table.Part`)
 ROOM_LABELS = "room_labels"  # the same, (N, 2): the room type here and the goal's
-TARGETS = ("reach", "room")
+TARGETS = ("reach", "room", "room-near")
 STATE = "state"
 _RUN_CONTROL = ("resume", "threads", "log_every", "checkpoint_every")  # a resume may change them
 
@@ -80,7 +83,12 @@ class StopGateConfig:
     weight_decay: float = _f(0.01, "AdamW weight decay")
     target: str = _f(
         "reach", "reach: one logit, the goal within --radius-m; room: the room type here and"
-        " the goal's, the reach their chance to match",
+        " the goal's, the reach their chance to match; room-near: room, times a head's chance"
+        " that the goal is within --radius-m given a room of the goal's type",
+    )  # fmt: skip
+    init_gate: str = _f(
+        "", "a gated checkpoint whose gate starts this one's reader and heads (a room gate's"
+        " for --target room-near: its near head starts from nothing); same frame encoder",
     )  # fmt: skip
     radius_m: float = _f(3.0, "the goal counts as within reach this near (R2R-CE's success radius)")
     threshold: float = _f(0.5, "the gated model vetoes STOP below this reach probability")
@@ -108,6 +116,8 @@ class StopGateConfig:
             raise ValueError(f"--val-houses must be in 0..9, got {self.val_houses}")
         if self.target not in TARGETS:
             raise ValueError(f"--target must be one of {', '.join(TARGETS)}, got {self.target!r}")
+        if self.init_gate and (self.gate_from or self.reader):
+            raise ValueError("--init-gate starts the reader itself: drop --gate-from / --reader")
 
 
 def goal_distances(table: SampleTable, dirs: list[str], progress: bool = True) -> torch.Tensor:
@@ -221,12 +231,17 @@ def _average_ranks(x: np.ndarray) -> np.ndarray:
 
 
 def build_gate(
-    model: MapDreamModel, reader: MapDreamModel, seed: int, room_types: int = 0
+    model: MapDreamModel,
+    reader: MapDreamModel,
+    seed: int,
+    room_types: int = 0,
+    near: bool = False,
 ) -> StopGate:
     """A gate for `model` whose reader starts as `reader`'s policy, a room gate of
-    `room_types` types if > 0 (raises ValueError if the two policies differ in shape)."""
+    `room_types` types if > 0, with a near head if `near` (raises ValueError if the two
+    policies differ in shape)."""
     torch.manual_seed(seed)
-    cfg = dataclasses.replace(model.config, stop_gate_room_types=room_types)
+    cfg = dataclasses.replace(model.config, stop_gate_room_types=room_types, stop_gate_near=near)
     gate = StopGate(cfg, model.config.map_module.d_model)
     try:
         gate.reader.load_state_dict(reader.policy.state_dict())
@@ -234,6 +249,35 @@ def build_gate(
         first = str(err).splitlines()[0]
         raise ValueError(f"--reader: its policy is not shaped like the model's: {first}") from None
     return gate
+
+
+def init_from_gate(gate: StopGate, model: MapDreamModel, checkpoint: str) -> MapDreamModel:
+    """Load `checkpoint`'s gate into `gate` (all of it but a near head it lacks); the donor
+    model (raises ValueError without a gate, on another frame encoder or head shapes)."""
+    donor = _gate_donor(model, checkpoint, "--init-gate")
+    theirs = donor.stop_gate.state_dict()
+    mine = gate.state_dict()
+    fresh = {k for k in mine if k.startswith("near_head.")}
+    if set(theirs) - set(mine) or set(mine) - fresh - set(theirs):
+        raise ValueError(f"--init-gate: {checkpoint}'s gate has other heads than this one")
+    if any(theirs[k].shape != mine[k].shape for k in theirs):
+        raise ValueError(f"--init-gate: {checkpoint}'s gate is shaped unlike --target's")
+    gate.load_state_dict(theirs, strict=False)
+    return donor
+
+
+def _gate_donor(model: MapDreamModel, checkpoint: str, flag: str) -> MapDreamModel:
+    """The gated model at `checkpoint`, checked to read `model`'s frame encoder."""
+    donor = MapDreamModel.load(checkpoint)
+    if donor.stop_gate is None:
+        raise ValueError(f"{flag}: {checkpoint} has no stop gate")
+    mine, theirs = model.frame_encoder.state_dict(), donor.frame_encoder.state_dict()
+    if mine.keys() != theirs.keys() or not all(torch.equal(mine[k], theirs[k]) for k in mine):
+        raise ValueError(
+            f"{flag}: {checkpoint}'s frame encoder is not --checkpoint's, and its gate"
+            " reads that encoder's features"
+        )
+    return donor
 
 
 @torch.no_grad()
@@ -260,7 +304,8 @@ def validate(
 ) -> dict:
     """Scores on up to `val_states` of the held-out `rows`, all of them ("val") and their
     DAgger states ("val_dagger"); a set that is all near or all far is left out. A room gate
-    (`rooms`: its labels) adds the accuracy of both room types ("room_accuracy")."""
+    (`rooms`: its labels) adds the accuracy of both room types ("room_accuracy"), a near
+    head its scores on the states in a room of the goal's type ("val_near_in_room")."""
     if len(rows) == 0:
         return {}
     pick = torch.randperm(len(rows), generator=torch.Generator().manual_seed(cfg.seed))
@@ -276,7 +321,27 @@ def validate(
             }
     if rooms is not None:
         out["room_accuracy"] = room_accuracy(gate, model, table, features, rows, rooms[rows])
+        same = rooms[rows, 0] == rooms[rows, 1]
+        labels = near[rows][same]
+        if gate.near_head is not None and labels.any() and not labels.all():
+            scores = near_given_room(gate, model, table, features, rows[same])
+            out["val_near_in_room"] = reach_scores(scores, labels, cfg.threshold) | {
+                "states": int(same.sum())
+            }
     return out
+
+
+@torch.no_grad()
+def near_given_room(gate: StopGate, model, table, features, rows: torch.Tensor) -> torch.Tensor:
+    """A room-near gate's near head at `rows`: P(within reach | a room of the goal's type)."""
+    was = gate.training
+    gate.eval()
+    out = [
+        torch.sigmoid(gate.heads(features.context(model, table, c, "cpu"))[2])
+        for c in rows.split(256)
+    ]
+    gate.train(was)
+    return torch.cat(out)
 
 
 @torch.no_grad()
@@ -324,12 +389,17 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
         return _transplant(model, replaced, cfg)
     model.requires_grad_(False)
     reader = MapDreamModel.load(cfg.reader) if cfg.reader else model
-    gate = build_gate(model, reader, cfg.seed, len(ROOM_TYPES) if cfg.target == "room" else 0)
+    by_room = cfg.target in ("room", "room-near")
+    room_types = len(ROOM_TYPES) if by_room else 0
+    gate = build_gate(model, reader, cfg.seed, room_types, cfg.target == "room-near")
+    init = None
+    if cfg.init_gate:
+        init = init_from_gate(gate, model, cfg.init_gate).stop_gate.eval()
     table = SampleTable(cfg.data, model.config.history_frames, progress=progress)
     dirs = [str(out), cfg.features_from or None]
     features = TrunkFeatures.load_or_compute(model.frame_encoder, table, dirs, "cpu")
     near = goal_distances(table, [str(out)], progress) <= cfg.radius_m
-    rooms = room_labels(table, [str(out)], progress) if cfg.target == "room" else None
+    rooms = room_labels(table, [str(out)], progress) if by_room else None
     held = held_out(table, cfg.val_houses)
     train_rows = torch.nonzero(~held).squeeze(1)
     if len(train_rows) == 0:
@@ -363,8 +433,12 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
         if rooms is None:
             loss = F.binary_cross_entropy_with_logits(gate(ctx), near[idx].float())
         else:
-            here, goal = gate.room_logits(ctx)
+            here, goal, near_logit = gate.heads(ctx)
             loss = F.cross_entropy(here, rooms[idx, 0]) + F.cross_entropy(goal, rooms[idx, 1])
+            same = rooms[idx, 0] == rooms[idx, 1]
+            if near_logit is not None and same.any():  # P(near | the goal's room type)
+                target = near[idx][same].float()
+                loss = loss + F.binary_cross_entropy_with_logits(near_logit[same], target)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(gate.parameters(), 1.0)
@@ -390,9 +464,11 @@ def run(cfg: StopGateConfig, progress: bool = True) -> dict:
     summary["replaced_gate"] = replaced
     held_rows = torch.nonzero(held).squeeze(1)
     summary |= validate(gate, model, table, features, near, held_rows, cfg, rooms)
+    if init is not None:  # the starting gate on the same states, to compare
+        summary["init_gate"] = validate(init, model, table, features, near, held_rows, cfg, rooms)
     tu.plot_losses(metrics.read(), out / "plots")
     model.add_stop_gate(gate.eval(), cfg.threshold)
-    suffix = "room-gate" if cfg.target == "room" else "stop-gate"
+    suffix = {"reach": "stop-gate", "room": "room-gate", "room-near": "room-near-gate"}[cfg.target]
     model.save(out / "checkpoint", _gated_version(model, replaced, suffix), " ".join(sys.argv))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
@@ -407,16 +483,9 @@ def _gated_version(model: MapDreamModel, replaced: bool, suffix: str) -> str:
 def _transplant(model: MapDreamModel, replaced: bool, cfg: StopGateConfig) -> dict:
     """Give `model` the gate of `cfg.gate_from` (its threshold unless --threshold says
     otherwise), write OUT/checkpoint; the summary."""
-    donor = MapDreamModel.load(cfg.gate_from)
-    if donor.stop_gate is None:
-        raise ValueError(f"--gate-from: {cfg.gate_from} has no stop gate")
-    mine, theirs = model.frame_encoder.state_dict(), donor.frame_encoder.state_dict()
-    if mine.keys() != theirs.keys() or not all(torch.equal(mine[k], theirs[k]) for k in mine):
-        raise ValueError(
-            f"--gate-from: {cfg.gate_from}'s frame encoder is not --checkpoint's, and its gate"
-            " reads that encoder's features"
-        )
-    gate = build_gate(model, model, cfg.seed, donor.stop_gate.room_types)
+    donor = _gate_donor(model, cfg.gate_from, "--gate-from")
+    near = donor.stop_gate.near_head is not None
+    gate = build_gate(model, model, cfg.seed, donor.stop_gate.room_types, near)
     gate.load_state_dict(donor.stop_gate.state_dict())
     model.add_stop_gate(gate.eval(), cfg.threshold)
     suffix = donor.version.rsplit("+", 1)[-1] if "+" in donor.version else "stop-gate"
@@ -440,14 +509,16 @@ def run_cli(args: argparse.Namespace) -> int:
         summary = run(cfg, progress=not args.no_progress)
     except (ValueError, FileNotFoundError) as err:
         raise SystemExit(f"error: {err}") from None
-    for name in ("val", "val_dagger", "room_accuracy"):
-        if name in summary:
-            print(
-                name,
-                " ".join(
-                    f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
-                    for k, v in summary[name].items()
-                ),
-            )
+    names = ("val", "val_dagger", "room_accuracy", "val_near_in_room")
+    for prefix, scores in (("", summary), ("init_gate ", summary.get("init_gate", {}))):
+        for name in names:
+            if name in scores:
+                print(
+                    prefix + name,
+                    " ".join(
+                        f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                        for k, v in scores[name].items()
+                    ),
+                )
     print(f"wrote {Path(cfg.out) / 'checkpoint'} and {Path(cfg.out) / 'summary.json'}")
     return 0

@@ -107,8 +107,14 @@ class ModelConfig:
     # K > 0: the gate reads the room type the agent is in and the goal's, of K types, and its
     # reach is the chance they match (a room gate); 0: one logit, "the goal is within reach"
     stop_gate_room_types: int = 0
+    # a room gate's reach times a third head's P(the goal within reach | the agent is in a
+    # room of the goal's type): a room tells the far side of a big room from the goal's side
+    # only with it (a room-near gate)
+    stop_gate_near: bool = False
 
     def __post_init__(self) -> None:
+        if self.stop_gate_near and not self.stop_gate_room_types:
+            raise ValueError("stop_gate_near needs a room gate (stop_gate_room_types >= 2)")
         if self.stop_gate_room_types < 0 or self.stop_gate_room_types == 1:
             raise ValueError(
                 f"stop_gate_room_types must be 0 or >= 2, got {self.stop_gate_room_types}"

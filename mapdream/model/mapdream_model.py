@@ -86,13 +86,18 @@ class MapDreamModel(nn.Module):
             stop_gate=True,
             stop_gate_threshold=threshold,
             stop_gate_room_types=gate.room_types,
+            stop_gate_near=gate.near_head is not None,
         )
         self.stop_gate = gate
 
     def remove_stop_gate(self) -> None:
         """Step ungated from now on (the config says so too); no-op without a gate."""
         self.config = dataclasses.replace(
-            self.config, stop_gate=False, stop_gate_force=None, stop_gate_room_types=0
+            self.config,
+            stop_gate=False,
+            stop_gate_force=None,
+            stop_gate_room_types=0,
+            stop_gate_near=False,
         )
         self.stop_gate = None
 

@@ -15,6 +15,12 @@ in, and its reach is the chance that they are the same. Why: most wrong STOPs of
 learned agents end in a room of another type than the goal's (docs/training.md, "A room
 gate"), rooms of a type share one look, and both are facts the data labels at every state,
 where "within 3 m" taught a one-logit gate little that told a wrong STOP from a right one.
+
+A room-near gate (`ModelConfig.stop_gate_near`) multiplies a room gate's reach by a third
+head's P(the goal within reach | the agent is in a room of the goal's type), trained only on
+such states. Why: most wrong STOPs the room gate lets through end in the goal's room or one
+of its type, far from the goal (docs/training.md, "A room-near gate"); the instruction names
+what to stop by, a fact about the room's inside that the room type cannot carry.
 """
 
 from __future__ import annotations
@@ -38,12 +44,17 @@ class StopGate(nn.Module):
         self.reader = Policy(dataclasses.replace(cfg, use_map=False), d_frame, cfg.bev.code_dim)
         self.room_types = cfg.stop_gate_room_types
         self.head = nn.Linear(cfg.policy.d_model, 2 * self.room_types or 1)
+        self.near_head = nn.Linear(cfg.policy.d_model, 1) if cfg.stop_gate_near else None
 
     def forward(self, ctx: StepContext, instruction_kv: PrefixKV | None = None) -> torch.Tensor:
         """The reach logits (B,), differentiable (`instruction_kv`: as the policy's)."""
         if not self.room_types:
             return self.head(self.reader.bos_hidden(ctx, None, instruction_kv)).squeeze(-1)
-        return torch.logit(self.match(*self.room_logits(ctx, instruction_kv)), eps=1e-6)
+        here, goal, near = self.heads(ctx, instruction_kv)
+        reach = self.match(here, goal)
+        if near is not None:
+            reach = reach * torch.sigmoid(near)
+        return torch.logit(reach, eps=1e-6)
 
     @staticmethod
     def match(here: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -55,10 +66,20 @@ class StopGate(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """A room gate's logits over the room types (B, K) each: where the agent stands, and
         where the instruction's goal lies."""
+        here, goal, _ = self.heads(ctx, instruction_kv)
+        return here, goal
+
+    def heads(
+        self, ctx: StepContext, instruction_kv: PrefixKV | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """A room gate's room logits (B, K) here and at the goal, and its near head's logit
+        (B,) of "within reach, given a room of the goal's type" (None without one)."""
         if not self.room_types:
             raise ValueError("this gate reads no room types (stop_gate_room_types is 0)")
-        out = self.head(self.reader.bos_hidden(ctx, None, instruction_kv))
-        return out[:, : self.room_types], out[:, self.room_types :]
+        hidden = self.reader.bos_hidden(ctx, None, instruction_kv)
+        out = self.head(hidden)
+        near = None if self.near_head is None else self.near_head(hidden).squeeze(-1)
+        return out[:, : self.room_types], out[:, self.room_types :], near
 
     def instruction_kv(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> PrefixKV:
         """The instruction's keys and values, cached per episode like the policy's."""

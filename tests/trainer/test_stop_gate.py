@@ -223,6 +223,36 @@ def test_a_room_run_writes_a_room_gate_and_scores_its_room_types(collected, chec
         _config(collected, checkpoint, tmp_path / "x", target="rooms")
 
 
+def test_a_room_near_run_starts_from_a_room_gate_and_scores_both(collected, checkpoint, tmp_path):
+    table = SampleTable(str(collected), 4, progress=False)
+    split = [v for v in range(1, 10) if 0 < held_out(table, v).sum() < table.n_real]
+    run(_config(collected, checkpoint, tmp_path / "room", target="room"), progress=False)
+    room = MapDreamModel.load(tmp_path / "room" / "checkpoint")
+    cfg = _config(collected, checkpoint, tmp_path / "near", target="room-near", steps=1,
+                  init_gate=str(tmp_path / "room" / "checkpoint"), val_houses=split[0], lr=1e-9)  # fmt: skip
+    summary = run(cfg, progress=False)
+    model = MapDreamModel.load(tmp_path / "near" / "checkpoint")
+    assert model.version.endswith("+room-near-gate") and model.config.stop_gate_near
+    for k, v in room.stop_gate.state_dict().items():  # started from it; an LR of 1e-9 kept it
+        torch.testing.assert_close(model.stop_gate.state_dict()[k], v, atol=1e-6, rtol=0)
+    assert set(summary["init_gate"]) >= {"room_accuracy"}
+    assert summary["init_gate"]["room_accuracy"] == pytest.approx(summary["room_accuracy"])
+    if "val_near_in_room" in summary:  # both near and far states in the goal's room type
+        assert 0.0 <= summary["val_near_in_room"]["auc"] <= 1.0
+
+
+def test_a_room_near_gate_is_refused_a_start_it_cannot_take(collected, checkpoint, tmp_path):
+    run(_config(collected, checkpoint, tmp_path / "reach"), progress=False)
+    reach = str(tmp_path / "reach" / "checkpoint")
+    with pytest.raises(ValueError, match="shaped unlike --target"):
+        run(_config(collected, checkpoint, tmp_path / "a", target="room-near", init_gate=reach))
+    with pytest.raises(ValueError, match="has no stop gate"):
+        run(_config(collected, checkpoint, tmp_path / "b", target="room-near",
+                    init_gate=str(checkpoint)))  # fmt: skip
+    with pytest.raises(ValueError, match="--init-gate starts the reader itself"):
+        _config(collected, checkpoint, tmp_path / "c", init_gate=reach, reader=reach)
+
+
 def test_a_gate_from_another_checkpoint_is_given_as_it_is(
     collected, checkpoint, tmp_path, tokenizer
 ):
