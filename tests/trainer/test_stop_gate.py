@@ -249,6 +249,10 @@ def test_a_room_near_gate_is_refused_a_start_it_cannot_take(collected, checkpoin
     with pytest.raises(ValueError, match="has no stop gate"):
         run(_config(collected, checkpoint, tmp_path / "b", target="room-near",
                     init_gate=str(checkpoint)))  # fmt: skip
+    run(_config(collected, checkpoint, tmp_path / "near", target="room-near"), progress=False)
+    with pytest.raises(ValueError, match="has other heads"):  # a room gate has no near head
+        run(_config(collected, checkpoint, tmp_path / "e", target="room",
+                    init_gate=str(tmp_path / "near" / "checkpoint")))  # fmt: skip
     with pytest.raises(ValueError, match="--init-gate starts the reader itself"):
         _config(collected, checkpoint, tmp_path / "c", init_gate=reach, reader=reach)
 
