@@ -228,8 +228,9 @@ def test_a_room_near_run_starts_from_a_room_gate_and_scores_both(collected, chec
     split = [v for v in range(1, 10) if 0 < held_out(table, v).sum() < table.n_real]
     run(_config(collected, checkpoint, tmp_path / "room", target="room"), progress=False)
     room = MapDreamModel.load(tmp_path / "room" / "checkpoint")
+    start = str(tmp_path / "room" / "checkpoint")
     cfg = _config(collected, checkpoint, tmp_path / "near", target="room-near", steps=1,
-                  init_gate=str(tmp_path / "room" / "checkpoint"), val_houses=split[0], lr=1e-9)  # fmt: skip
+                  init_gate=start, val_houses=split[0], lr=1e-9)  # fmt: skip
     summary = run(cfg, progress=False)
     model = MapDreamModel.load(tmp_path / "near" / "checkpoint")
     assert model.version.endswith("+room-near-gate") and model.config.stop_gate_near
