@@ -20,7 +20,8 @@ A room-near gate (`ModelConfig.stop_gate_near`) multiplies a room gate's reach b
 head's P(the goal within reach | the agent is in a room of the goal's type), trained only on
 such states. Why: most wrong STOPs the room gate lets through end in the goal's room or one
 of its type, far from the goal (docs/training.md, "A room-near gate"); the instruction names
-what to stop by, a fact about the room's inside that the room type cannot carry.
+what to stop by, a fact about the room's inside that the room type cannot carry. It did
+no better closed loop than the room gate, which ships without one.
 """
 
 from __future__ import annotations
