@@ -280,16 +280,30 @@ def _gate_donor(model: MapDreamModel, checkpoint: str, flag: str) -> MapDreamMod
     return donor
 
 
-@torch.no_grad()
 def predict(
     gate: StopGate, model: MapDreamModel, table, features, rows: torch.Tensor
 ) -> torch.Tensor:
     """The gate's reach probabilities of `rows`, (len(rows),)."""
+    return torch.sigmoid(torch.cat(_over_rows(gate, model, table, features, rows, gate)))
+
+
+def room_heads(
+    gate: StopGate, model: MapDreamModel, table, features, rows: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """A room gate's `StopGate.heads` at `rows`, in one pass of its reader."""
+    parts = _over_rows(gate, model, table, features, rows, gate.heads)
+    here, goal, near = zip(*parts, strict=True)
+    return torch.cat(here), torch.cat(goal), None if near[0] is None else torch.cat(near)
+
+
+@torch.no_grad()
+def _over_rows(gate: StopGate, model, table, features, rows: torch.Tensor, read) -> list:
+    """`read(ctx)` of each chunk of `rows`, the gate in eval mode."""
     was = gate.training
     gate.eval()
-    out = [torch.sigmoid(gate(features.context(model, table, c, "cpu"))) for c in rows.split(256)]
+    out = [read(features.context(model, table, c, "cpu")) for c in rows.split(256)]
     gate.train(was)
-    return torch.cat(out)
+    return out
 
 
 def validate(
@@ -310,7 +324,11 @@ def validate(
         return {}
     pick = torch.randperm(len(rows), generator=torch.Generator().manual_seed(cfg.seed))
     rows = rows[pick[: cfg.val_states]]
-    reach = predict(gate, model, table, features, rows)
+    if rooms is None:
+        reach = predict(gate, model, table, features, rows)
+    else:
+        here, goal, near_logit = room_heads(gate, model, table, features, rows)
+        reach = StopGate.reach(here, goal, near_logit)
     dagger = torch.tensor([table.kinds[int(table.rollout[i])] == "dagger" for i in rows])
     out = {}
     for name, keep in (("val", torch.ones_like(dagger)), ("val_dagger", dagger)):
@@ -320,50 +338,26 @@ def validate(
                 "states": int(keep.sum())
             }
     if rooms is not None:
-        out["room_accuracy"] = room_accuracy(gate, model, table, features, rows, rooms[rows])
+        out["room_accuracy"] = room_accuracy(here, goal, rooms[rows])
         same = rooms[rows, 0] == rooms[rows, 1]
         labels = near[rows][same]
-        if gate.near_head is not None and labels.any() and not labels.all():
-            scores = near_given_room(gate, model, table, features, rows[same])
+        if near_logit is not None and labels.any() and not labels.all():
+            scores = torch.sigmoid(near_logit[same])  # P(within reach | the goal's room type)
             out["val_near_in_room"] = reach_scores(scores, labels, cfg.threshold) | {
                 "states": int(same.sum())
             }
     return out
 
 
-@torch.no_grad()
-def near_given_room(gate: StopGate, model, table, features, rows: torch.Tensor) -> torch.Tensor:
-    """A room-near gate's near head at `rows`: P(within reach | a room of the goal's type)."""
-    was = gate.training
-    gate.eval()
-    out = [
-        torch.sigmoid(gate.heads(features.context(model, table, c, "cpu"))[2])
-        for c in rows.split(256)
-    ]
-    gate.train(was)
-    return torch.cat(out)
-
-
-@torch.no_grad()
-def room_accuracy(gate: StopGate, model, table, features, rows, labels) -> dict[str, float]:
-    """How often a room gate's most likely room types are right at `rows`: where the agent
-    stands ("here"), where the goal lies ("goal"), and whether the two match ("match",
-    the reach at 0.5 against the labels' match)."""
-    was = gate.training
-    gate.eval()
-    here, goal, reach = [], [], []
-    for c in rows.split(256):
-        ctx = features.context(model, table, c, "cpu")
-        h, g = gate.room_logits(ctx)
-        here.append(h.argmax(-1))
-        goal.append(g.argmax(-1))
-        reach.append(gate.match(h, g))
-    gate.train(was)
+def room_accuracy(here: torch.Tensor, goal: torch.Tensor, labels: torch.Tensor) -> dict[str, float]:
+    """How often a room gate's most likely room types (`here`, `goal`: its logits, (N, K))
+    are right against `labels` (N, 2): where the agent stands ("here"), where the goal lies
+    ("goal"), and whether the two match ("match", the room match at 0.5 against the labels')."""
     same = labels[:, 0] == labels[:, 1]
     return {
-        "here": float((torch.cat(here) == labels[:, 0]).double().mean()),
-        "goal": float((torch.cat(goal) == labels[:, 1]).double().mean()),
-        "match": float(((torch.cat(reach) >= 0.5) == same).double().mean()),
+        "here": float((here.argmax(-1) == labels[:, 0]).double().mean()),
+        "goal": float((goal.argmax(-1) == labels[:, 1]).double().mean()),
+        "match": float(((StopGate.match(here, goal) >= 0.5) == same).double().mean()),
         "match_share": float(same.double().mean()),
     }
 

@@ -51,11 +51,14 @@ class StopGate(nn.Module):
         """The reach logits (B,), differentiable (`instruction_kv`: as the policy's)."""
         if not self.room_types:
             return self.head(self.reader.bos_hidden(ctx, None, instruction_kv)).squeeze(-1)
-        here, goal, near = self.heads(ctx, instruction_kv)
-        reach = self.match(here, goal)
-        if near is not None:
-            reach = reach * torch.sigmoid(near)
-        return torch.logit(reach, eps=1e-6)
+        return torch.logit(self.reach(*self.heads(ctx, instruction_kv)), eps=1e-6)
+
+    @staticmethod
+    def reach(here: torch.Tensor, goal: torch.Tensor, near: torch.Tensor | None) -> torch.Tensor:
+        """A room gate's reach probabilities (B,) from its `heads`: the room match, times the
+        near head's probability where there is one."""
+        match = StopGate.match(here, goal)
+        return match if near is None else match * torch.sigmoid(near)
 
     @staticmethod
     def match(here: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
