@@ -16,7 +16,7 @@ import json
 import multiprocessing as mp
 import sys
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Protocol
 
@@ -29,6 +29,7 @@ from mapdream.sim.episode import Action, Episode, EpisodeGT
 from mapdream.sim.metrics import SUCCESS_DISTANCE_M, build_record, summarize, write_records
 from mapdream.sim.simulator import Observations
 from mapdream.sim.splits import SPLITS, get_split
+from mapdream_trainer.eval_progress import EvalProgress, checkpoint_digest
 
 DEFAULT_CHECKPOINT = Path(mapdream.__file__).resolve().parent / "checkpoints" / "default"
 AGENTS = ("model", "random", "expert")
@@ -58,6 +59,7 @@ class EvalConfig:
     map_temperature: float | None = None  # and their temperature; None: the checkpoint's
     stop_gate_threshold: float | None = None  # None: the checkpoint's (gated models only)
     stop_gate_force: float | None = None  # None: the checkpoint's
+    fresh: bool = False  # discard a cut-off run's finished episodes in `out` (else: resume)
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -437,8 +439,23 @@ def _run_in_worker(jobs: list[tuple[int, Episode, EpisodeGT]]) -> list[EpisodeRe
     return _WORKER.run_many(jobs)
 
 
+def identity(cfg: EvalConfig) -> dict:
+    """What decides an evaluation's records (not where they go nor how fast they come): a
+    cut-off run resumes only into the same identity."""
+    fixed = asdict(cfg)
+    for key in ("out", "workers", "batch", "pictures", "data_dir", "fresh"):
+        del fixed[key]
+    checkpoint = cfg.checkpoint_path() if cfg.agent == "model" else None
+    fixed["checkpoint"] = None if checkpoint is None else str(checkpoint)
+    fixed["checkpoint_manifest"] = None if checkpoint is None else checkpoint_digest(checkpoint)
+    return fixed
+
+
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
-    """Run the evaluation; writes OUT/episodes.jsonl and OUT/summary.json; returns the summary."""
+    """Run the evaluation; writes OUT/episodes.jsonl and OUT/summary.json; returns the summary.
+
+    Finished episodes go to OUT/progress.jsonl as they finish: the same evaluation rerun
+    after a cut-off runs only the episodes it lacks (`cfg.fresh`: all of them again)."""
     from tqdm import tqdm
 
     model = load_model(cfg) if cfg.agent == "model" else None  # fail here, not in workers
@@ -446,30 +463,39 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     if not pairs:
         after = f" after its first {cfg.skip_episodes}" if cfg.skip_episodes else ""
         raise ValueError(f"split {cfg.split!r} has no episodes{after}")
-    jobs = [(i, e, g) for i, (e, g) in enumerate(pairs)]
+    saved = EvalProgress(cfg.out, identity(cfg), fresh=cfg.fresh)
+    resumed = {i: EpisodeResult(**r) for i, r in saved.done.items() if i < len(pairs)}
+    jobs = [(i, e, g) for i, (e, g) in enumerate(pairs) if i not in resumed]
     # a unit of work: one episode, or (batched) a few batches' worth so that slots refill
     size = 1 if cfg.batch == 1 else 3 * cfg.batch
     units = [jobs[i : i + size] for i in range(0, len(jobs), size)]
     desc = f"eval {cfg.agent} {cfg.split}"
-    bar = tqdm(total=len(jobs), desc=desc, unit="ep", file=sys.stderr, disable=not progress)
+    bar = tqdm(total=len(pairs), initial=len(resumed), desc=desc, unit="ep", file=sys.stderr,
+               disable=not progress)  # fmt: skip
     t0 = time.perf_counter()
-    results: list[EpisodeResult] = []
-    if cfg.workers <= 1 or len(units) == 1:
+    finished = dict(resumed)
+
+    def keep(unit: list, results: list[EpisodeResult]) -> None:
+        for (index, _, _), result in zip(unit, results, strict=True):
+            saved.add(index, asdict(result))
+            finished[index] = result
+        bar.update(len(results))
+
+    if len(units) == 1 or (units and cfg.workers <= 1):
         runner = Runner(cfg, model)
         try:
             for unit in units:
-                results += runner.run_many(unit)
-                bar.update(len(unit))
+                keep(unit, runner.run_many(unit))
         finally:
             runner.close()
-    else:
+    elif units:
         ctx = mp.get_context("spawn")  # GL contexts and torch threads do not survive fork
         n = min(cfg.workers, len(units))
         with ctx.Pool(n, initializer=_init_worker, initargs=(cfg,)) as pool:
-            for done in pool.imap(_run_in_worker, units):  # in episode order
-                results += done
-                bar.update(len(done))
+            for unit, done in zip(units, pool.imap(_run_in_worker, units), strict=True):
+                keep(unit, done)  # in episode order
     bar.close()
+    results = [finished[i] for i in range(len(pairs))]
     wall = time.perf_counter() - t0
     records = [r.record for r in results]
     summary = summarize(records)
@@ -489,9 +515,10 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "stop_gate_force": None if model is None else model.config.stop_gate_force,
         "seed": cfg.seed,
         "skip_episodes": cfg.skip_episodes,
+        "resumed_episodes": len(resumed),
         "decisions": sum(r.decisions for r in results),
         "wall_s": round(wall, 3),
-        "episodes_per_s": round(len(records) / wall, 4),
+        "episodes_per_s": round(len(jobs) / wall, 4) if jobs else None,  # this run's
     }
     if cfg.agent == "model":
         valid = [v for r in results for v in r.valid]
@@ -501,6 +528,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     write_records(cfg.out / "episodes.jsonl", records)
     (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    saved.finish()
     return summary
 
 
@@ -581,6 +609,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "at least F (default: the checkpoint's; none unless set)",
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=d.seed, help="seed (random agent, sampling)")
+    p.add_argument(
+        "--fresh", action="store_true",
+        help="run every episode again: without it, an evaluation cut off before its end "
+        "(its finished episodes are in OUT/progress.jsonl) resumes where it stopped",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

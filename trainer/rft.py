@@ -303,8 +303,8 @@ def validate(model: MapDreamModel, checkpoint: Path, cfg: RFTConfig, step: int) 
     from mapdream_trainer.evaluate import EvalConfig, evaluate
 
     out = Path(cfg.out) / "val" / f"step-{step:05d}"
-    ecfg = EvalConfig(
-        split=cfg.val_split, checkpoint=checkpoint, episodes=cfg.val_episodes, out=out
+    ecfg = EvalConfig(  # fresh: a resumed RFT rewrites this step's checkpoint
+        split=cfg.val_split, checkpoint=checkpoint, episodes=cfg.val_episodes, out=out, fresh=True
     )
     s = evaluate(ecfg, progress=False)
     keys = ("sr", "spl", "osr", "ne", "ndtw", "steps", "format_valid_rate")

@@ -270,3 +270,51 @@ def test_the_oracle_gate_lets_the_agent_stop_only_near_the_goal(data_dir, tokeni
         assert not r["stop_called"] or r["distance_final_m"] <= 3.0
     with pytest.raises(ValueError, match="--oracle-gate needs the model agent"):
         EvalConfig(agent="expert", oracle_gate=True)
+
+
+def test_a_cut_off_evaluation_resumes_where_it_stopped(data_dir, tmp_path, monkeypatch):
+    whole = tmp_path / "whole"
+    evaluate(cfg_for(data_dir, whole, agent="random"), progress=False)  # the tiny split's 2
+    out, ran = tmp_path / "cut", []
+    run_many = ev.Runner.run_many
+
+    def cut_after_one(self, jobs):
+        if ran:
+            raise KeyboardInterrupt  # the machine went away mid-run
+        ran.extend(index for index, _, _ in jobs)
+        return run_many(self, jobs)
+
+    monkeypatch.setattr(ev.Runner, "run_many", cut_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(cfg_for(data_dir, out, agent="random"), progress=False)
+    assert not (out / "episodes.jsonl").exists()
+    assert len((out / "progress.jsonl").read_text().splitlines()) == 1 + 1  # header, episode 1
+
+    with pytest.raises(ValueError, match="differs in seed.*--fresh"):
+        evaluate(cfg_for(data_dir, out, agent="random", seed=5), progress=False)
+    ran.clear()
+    monkeypatch.setattr(ev.Runner, "run_many", lambda self, jobs: ran.extend(jobs) or
+                        run_many(self, jobs))  # fmt: skip
+    summary = evaluate(cfg_for(data_dir, out, agent="random"), progress=False)
+    assert [index for index, _, _ in ran] == [1]  # only the episode that had not finished
+    assert summary["resumed_episodes"] == 1 and summary["episodes"] == 2
+    assert read_records(out / "episodes.jsonl") == read_records(whole / "episodes.jsonl")
+    assert not (out / "progress.jsonl").exists()
+
+
+def test_fresh_discards_a_cut_off_run_and_a_torn_line_runs_again(data_dir, tmp_path):
+    out = tmp_path / "e"
+    evaluate(cfg_for(data_dir, out, agent="random"), progress=False)
+    first = read_records(out / "episodes.jsonl")
+    progress = out / "progress.jsonl"
+    progress.write_text("not json\n")
+    with pytest.raises(ValueError, match="not an evaluation's progress file.*--fresh"):
+        evaluate(cfg_for(data_dir, out, agent="random"), progress=False)
+    summary = evaluate(cfg_for(data_dir, out, agent="random", fresh=True), progress=False)
+    assert summary["resumed_episodes"] == 0 and read_records(out / "episodes.jsonl") == first
+
+    header = json.dumps({"identity": ev.identity(cfg_for(data_dir, out, agent="random"))})
+    line = json.dumps({"index": 0, "result": {"record": first[0], "decisions": 1}})
+    progress.write_text(f"{header}\n{line}\n{line[:20]}")  # killed while writing episode 2
+    summary = evaluate(cfg_for(data_dir, out, agent="random"), progress=False)
+    assert summary["resumed_episodes"] == 1 and read_records(out / "episodes.jsonl") == first
