@@ -633,9 +633,11 @@ def _stage_prefixes(stages: list[str]) -> tuple[str, ...]:
 
 def same_weights(saved: dict, config: ModelConfig) -> bool:
     """Whether a run's saved model config (a dict, maybe from before a field existed) is
-    `config` but for how maps are decoded (map_guidance): the same weights fit both."""
-    theirs = dataclasses.replace(ModelConfig.from_dict(saved), map_guidance=config.map_guidance)
-    return theirs == config
+    `config` but for how maps are decoded (map_guidance) and its stop gate (a component SPT
+    neither trains nor carries over: `stop-gate --gate-from` puts it back): the same weights
+    fit both."""
+    ours = {name: getattr(config, name) for name in ("map_guidance", *ModelConfig.GATE_FIELDS)}
+    return dataclasses.replace(ModelConfig.from_dict(saved), **ours) == config
 
 
 def _init_weights(

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 BEV_STRIDE = 16
 
@@ -111,6 +111,12 @@ class ModelConfig:
     # room of the goal's type): a room tells the far side of a big room from the goal's side
     # only with it (a room-near gate)
     stop_gate_near: bool = False
+
+    # the gate's fields: a component of its own beside the weights the other fields shape
+    GATE_FIELDS: ClassVar[tuple[str, ...]] = (
+        "stop_gate", "stop_gate_threshold", "stop_gate_force", "stop_gate_room_types",
+        "stop_gate_near",
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
         if self.stop_gate_near and not self.stop_gate_room_types:

@@ -639,7 +639,7 @@ def test_a_guided_policy_stage_starts_from_an_unguided_run(full_run, samples, tm
         run_spt(smoke(samples, tmp_path / "bad", map_guidance=-1.0))
 
 
-def test_same_weights_ignores_decoding_and_fields_from_later_versions(tokenizer):
+def test_same_weights_ignores_decoding_the_gate_and_fields_from_later_versions(tokenizer):
     from mapdream_trainer.spt import same_weights
 
     config = model_config(SPTConfig(tiny_model=True), 32, 96)
@@ -647,6 +647,8 @@ def test_same_weights_ignores_decoding_and_fields_from_later_versions(tokenizer)
     del old["map_guidance"]  # a run saved before the field existed
     assert same_weights(old, config)
     assert same_weights(old, dataclasses.replace(config, map_guidance=2.0))
+    gated = old | {"stop_gate": True, "stop_gate_room_types": 8, "stop_gate_threshold": 0.4}
+    assert same_weights(gated, config)  # a gated model's policy and map fine-tune ungated
     assert not same_weights(old, dataclasses.replace(config, use_poses=not config.use_poses))
 
 
