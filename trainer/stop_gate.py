@@ -485,7 +485,10 @@ def _transplant(model: MapDreamModel, replaced: bool, cfg: StopGateConfig) -> di
     suffix = donor.version.rsplit("+", 1)[-1] if "+" in donor.version else "stop-gate"
     version = _gated_version(model, replaced, suffix)
     model.save(Path(cfg.out) / "checkpoint", version, " ".join(sys.argv))
-    summary = {"config": asdict(cfg), "gate_from": cfg.gate_from, "replaced_gate": replaced}
+    # nothing trains here: the summary names only what a transplant reads
+    used = {k: getattr(cfg, k) for k in ("checkpoint", "gate_from", "out", "threshold")}
+    summary = {"config": used, "gate_from": cfg.gate_from, "replaced_gate": replaced,
+               "model_version": version}  # fmt: skip
     (Path(cfg.out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

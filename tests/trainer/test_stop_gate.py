@@ -268,9 +268,11 @@ def test_a_gate_from_another_checkpoint_is_given_as_it_is(
     twin.save(tmp_path / "twin", "twin")
     cfg = _config(checkpoint=tmp_path / "twin", collected=collected, out=tmp_path / "b",
                   gate_from=str(tmp_path / "a" / "checkpoint"))  # fmt: skip
-    run(cfg, progress=False)
+    summary = run(cfg, progress=False)
     gated = MapDreamModel.load(tmp_path / "b" / "checkpoint")
     assert gated.version == "twin+room-gate" and not gated.config.use_map
+    assert summary["model_version"] == "twin+room-gate" and "steps" not in summary["config"]
+    assert json.loads((tmp_path / "b" / "summary.json").read_text()) == summary
     for k, v in donor.stop_gate.state_dict().items():
         assert torch.equal(gated.stop_gate.state_dict()[k], v)
     other = build_model(tiny_config(tokenizer.vocab_size), tokenizer, seed=4)
