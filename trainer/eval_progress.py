@@ -23,6 +23,11 @@ def checkpoint_digest(path: Path) -> str | None:
     return hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None
 
 
+def _line(index: int, result: dict) -> str:
+    """One finished episode's line of the progress file."""
+    return json.dumps({"index": index, "result": result}, allow_nan=False) + "\n"
+
+
 class EvalProgress:
     """The episodes an evaluation has finished, read back on a rerun with the same identity."""
 
@@ -60,14 +65,13 @@ class EvalProgress:
                 break  # a line cut off mid-write: that episode runs again
         with self.path.open("w", encoding="utf-8") as f:  # without the cut-off line, if any
             f.write(lines[0] + "\n")
-            for index, result in done.items():
-                f.write(json.dumps({"index": index, "result": result}, allow_nan=False) + "\n")
+            f.writelines(_line(index, result) for index, result in done.items())
         return done
 
     def add(self, index: int, result: dict) -> None:
         """Record one finished episode (flushed at once: a kill loses at most this line)."""
         with self.path.open("a", encoding="utf-8") as f:
-            f.write(json.dumps({"index": index, "result": result}, allow_nan=False) + "\n")
+            f.write(_line(index, result))
         self.done[index] = result
 
     def finish(self) -> None:
