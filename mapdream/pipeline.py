@@ -298,14 +298,21 @@ def _stop_gate(
         kv, cached["stop_gate"] = _instruction_kv(gate, "stop_gate", sessions)
         reach = torch.sigmoid(gate(ctx, kv))
     reach = reach.to(ctx.current.device, torch.float32)
-    bias = torch.zeros(len(sessions), model.config.text_vocab_size, device=reach.device)
+    return reach, stop_gate_bias(model, reach)
+
+
+def stop_gate_bias(model: MapDreamModel, reach: torch.Tensor) -> torch.Tensor:
+    """The policy's logit bias (B, V) for reach probabilities (B,) under the model's gate
+    settings: STOP forbidden below the threshold, all but STOP at `stop_gate_force`. RFT
+    replays it to score gated rollouts' chunks under the distribution they were drawn from."""
+    bias = torch.zeros(len(reach), model.config.text_vocab_size, device=reach.device)
     stop = model.actions.action_ids[0]  # habitat's STOP is action 0
     bias[reach < model.config.stop_gate_threshold, stop] = float("-inf")
     if model.config.stop_gate_force is not None:  # only STOP (or an empty chunk) is left
         only_stop = torch.full_like(bias[0], float("-inf"))
         only_stop[[stop, model.actions.end_id]] = 0.0
         bias[reach >= model.config.stop_gate_force] = only_stop
-    return reach, bias
+    return bias
 
 
 @torch.inference_mode()

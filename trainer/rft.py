@@ -102,6 +102,11 @@ class RFTConfig:
         "(3 m) from the goal: else a wrong STOP scores no worse than a wrong turn and better "
         "than a step away, and RFT teaches early stops (0: off; beyond the paper, docs/rft.md)",
     )
+    ungated_rollouts: bool = _f(
+        False,
+        "an init with a stop gate: roll out without its veto of STOP (the gate is still "
+        "written into the checkpoints); by default rollouts act as the model is served",
+    )
     start_trajectories: str = _f(
         "",
         "an `eval --out` dir of an agent on --split: start states on its own recorded "
@@ -183,7 +188,9 @@ class JointLogprobs(nn.Module):
                 codes = m.bev_tokenizer.embed_codes(batch.map_tokens)
         if cfg.freeze_policy:
             return batch.action_logp_old, map_lp  # frozen: its ratio is exactly 1
-        policy_lp = m.policy.logprobs(batch.ctx, codes, batch.action_tokens, cfg.policy_temperature)
+        policy_lp = m.policy.logprobs(
+            batch.ctx, codes, batch.action_tokens, cfg.policy_temperature, batch.action_bias
+        )
         return policy_lp, map_lp
 
 
@@ -240,13 +247,17 @@ def update(
     return stats
 
 
-N_BATCH_STATS = 9
+N_BATCH_STATS = 10
 
 
 def batch_stats(batch: RolloutBatch) -> torch.Tensor:
     """Sums to all-reduce (`N_BATCH_STATS`): samples, reward, its action and format parts,
-    entropies, ended rollouts, STOPs at the goal, the progress part."""
+    entropies, ended rollouts, STOPs at the goal, the progress part, samples drawn with STOP
+    vetoed by the stop gate."""
     v = batch.sample_mask.float()
+    vetoed = 0.0
+    if batch.action_bias is not None:
+        vetoed = float((torch.isinf(batch.action_bias).any(1).float() * v).sum())
     pol_h = -(batch.action_logp_old.mean(1) * v).sum()
     map_h = 0.0 if batch.map_logp_old is None else -(batch.map_logp_old.mean(1) * v).sum()
     return torch.tensor(
@@ -260,6 +271,7 @@ def batch_stats(batch: RolloutBatch) -> torch.Tensor:
             batch.rollouts_ended,
             batch.stops_at_goal,
             float((batch.progress_reward * v).sum()),
+            vetoed,
         ],
         dtype=torch.float64,
     )
@@ -369,12 +381,13 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
             f"{cfg.init} decodes maps with guidance {model.config.map_guidance}: RFT can train "
             "its map module only unguided (pass --freeze-map)"
         )
-    # GRPO's ratio needs each sampled token's log-probs teacher forced, which know neither
-    # several maps nor a stop gate's veto: rollouts act on one map a step, ungated, and the
+    # GRPO's ratio needs each sampled token's log-probs teacher forced, which do not know
+    # several maps: rollouts act on one map a step. A stop gate vetoes STOP in them as
+    # served (the update replays each chunk's veto), unless --ungated-rollouts. The
     # checkpoints are written to act as the init did (its gate unchanged)
     served = model.config
     model.set_map_dreams(1)
-    if model.stop_gate is not None:
+    if model.stop_gate is not None and cfg.ungated_rollouts:
         model.set_stop_gate_threshold(0.0)
     ref = JointLogprobs(copy.deepcopy(model).requires_grad_(False), cfg) if cfg.kl_coef else None
     model.requires_grad_(False)
@@ -441,6 +454,7 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
                     "format_valid_rate": s[3] / n, "policy_entropy": s[4] / n,
                     "map_entropy": s[5] / n, "rollouts_ended": int(s[6]),
                     "stops_at_goal": int(s[7]), "progress_reward": s[8] / n,
+                    "stop_vetoed_rate": s[9] / n,
                     "rollout_s": t_roll / cfg.log_every,
                     "update_s": t_upd / cfg.log_every, **stats,
                 }  # fmt: skip

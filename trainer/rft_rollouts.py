@@ -41,7 +41,7 @@ import torch
 from mapdream.model.context import StepContext
 from mapdream.model.decoding import SamplingConfig
 from mapdream.model.mapdream_model import MapDreamModel
-from mapdream.pipeline import new_session, observe, step, step_context
+from mapdream.pipeline import new_session, observe, step, step_context, stop_gate_bias
 from mapdream.sim.episode import Action, Episode, EpisodeGT
 from mapdream.sim.expert import ExpertConfig, ShortestPathExpert
 from mapdream.sim.metrics import SUCCESS_DISTANCE_M, read_records
@@ -85,6 +85,9 @@ class RolloutBatch:
     group_size: int
     rollouts_ended: int = 0  # rollouts that ended (STOP or budget) within their K steps
     stops_at_goal: int = 0  # of those, STOPs within 3 m of the goal
+    # (B, V) the stop gate's veto each chunk was sampled under (`pipeline.stop_gate_bias`),
+    # replayed by the update; None: ungated rollouts
+    action_bias: torch.Tensor | None = None
 
     @property
     def rewards(self) -> torch.Tensor:
@@ -114,6 +117,7 @@ class RolloutBatch:
             batches[0].group_size,
             sum(b.rollouts_ended for b in batches),
             sum(b.stops_at_goal for b in batches),
+            cat("action_bias"),
         )
 
 
@@ -230,12 +234,15 @@ def sample_group(
         )  # fmt: skip
         ctx = step_context(model, live)
         guided = rng.random() < cfg.expert_in_group
+        bias = _veto(model, results)
         rewards = []
         for j, (g, result) in enumerate(zip(idx, results, strict=True)):
             sim.restore(snaps[g])
             if guided and j == 0:
                 expert_chunk = labeler.chunk(sim.pose, n_act)
                 result = results[0] = _as_expert(model, ctx, result, expert_chunk, cfg)
+                if bias is not None:  # scored as the policy's own chunk, unvetoed
+                    bias[0] = 0.0
             else:
                 expert_chunk = labeler.chunk(
                     sim.pose, n_act, result.actions, cfg.accept_stop_within_m
@@ -260,10 +267,25 @@ def sample_group(
                 ended += 1
                 at_goal += int(stopped and near)
             snaps[g] = sim.snapshot()
-        groups.append(_group_rows(idx, g_size, ctx, results, rewards))
+        groups.append(_group_rows(idx, g_size, ctx, results, rewards, bias))
     batch = RolloutBatch.concat([_as_batch(rows, g_size) for rows in groups])
     batch.rollouts_ended, batch.stops_at_goal = ended, at_goal
     return batch
+
+
+def gated_rollouts(model: MapDreamModel) -> bool:
+    """Whether the model's stop gate acts in its rollouts (a gate with a threshold or force)."""
+    c = model.config
+    return model.stop_gate is not None and (
+        c.stop_gate_threshold > 0 or c.stop_gate_force is not None
+    )
+
+
+def _veto(model: MapDreamModel, results) -> torch.Tensor | None:
+    """The logit bias (B, V) each result's chunk was sampled under; None when ungated."""
+    if not gated_rollouts(model):
+        return None
+    return stop_gate_bias(model, torch.tensor([r.goal_reach for r in results]))
 
 
 @torch.no_grad()
@@ -285,7 +307,9 @@ def _as_expert(model: MapDreamModel, ctx: StepContext, result, expert_chunk, cfg
     )
 
 
-def _group_rows(idx: list[int], g_size: int, ctx: StepContext, results, rewards) -> dict:
+def _group_rows(
+    idx: list[int], g_size: int, ctx: StepContext, results, rewards, bias: torch.Tensor | None
+) -> dict:
     """One decision's samples laid out as G rows: rollouts that ended reuse row 0, masked."""
     rows = [idx.index(g) if g in idx else 0 for g in range(g_size)]
     pick = torch.tensor(rows)
@@ -304,6 +328,7 @@ def _group_rows(idx: list[int], g_size: int, ctx: StepContext, results, rewards)
         "format_reward": torch.tensor([r.format for r, _ in rewards])[pick],
         "progress_reward": torch.tensor([p for _, p in rewards], dtype=torch.float32)[pick],
         "sample_mask": torch.tensor([g in idx for g in range(g_size)]),
+        "action_bias": None if bias is None else bias[pick],
     }
 
 

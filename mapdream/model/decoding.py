@@ -176,9 +176,14 @@ def teacher_forced_log_softmax(
     head: Head,
     tokens: torch.Tensor,
     temperature: float = 1.0,
+    logit_bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """log p(. | tokens before it, prefix) at every position, (B, n, V); one forward pass."""
+    """log p(. | tokens before it, prefix) at every position, (B, n, V); one forward pass.
+
+    `logit_bias` (B, V): added at every position, as `generate` adds it."""
     logits = teacher_forced_logits(net, prefix, prefix_mask, bos, embed, head, tokens)
+    if logit_bias is not None:
+        logits = logits + logit_bias[:, None]
     return F.log_softmax(logits / temperature, dim=-1)
 
 
@@ -191,10 +196,11 @@ def teacher_forced_logprobs(
     head: Head,
     tokens: torch.Tensor,
     temperature: float = 1.0,
+    logit_bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """log p(tokens | prefix) per token, (B, n), differentiable; one full forward pass."""
     logp = teacher_forced_log_softmax(
-        net, prefix, prefix_mask, bos, embed, head, tokens, temperature
+        net, prefix, prefix_mask, bos, embed, head, tokens, temperature, logit_bias
     )
     return logp.gather(-1, tokens[..., None]).squeeze(-1)
 

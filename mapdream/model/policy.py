@@ -190,12 +190,15 @@ class Policy(nn.Module):
         map_codes: torch.Tensor | None,
         tokens: torch.Tensor,
         temperature: float = 1.0,
+        logit_bias: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Teacher-forced log pi(tokens), (B, N + 1), differentiable."""
+        """Teacher-forced log pi(tokens), (B, N + 1), differentiable; `logit_bias` (B, V) as
+        in `generate` (the stop gate's veto)."""
         prefix, mask = self._prefix(ctx, map_codes)
         return teacher_forced_logprobs(
-            self.net, prefix, mask, self.bos, self.text, self._head, tokens, temperature
-        )
+            self.net, prefix, mask, self.bos, self.text, self._head, tokens, temperature,
+            logit_bias,
+        )  # fmt: skip
 
     def loss(
         self, ctx: StepContext, map_codes: torch.Tensor | None, tokens: torch.Tensor

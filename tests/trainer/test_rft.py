@@ -188,7 +188,7 @@ def test_the_job_writes_a_verified_checkpoint_metrics_and_plots(init_checkpoint,
     steps = [r for r in rows if r["stage"] == "rft"]
     assert [r["step"] for r in steps] == [1, 2, 3, 4]
     for key in ("reward", "action_reward", "format_valid_rate", "clip_frac", "approx_kl",
-                "policy_entropy", "map_entropy"):  # fmt: skip
+                "policy_entropy", "map_entropy", "stop_vetoed_rate"):  # fmt: skip
         assert all(np.isfinite(r[key]) for r in steps), key
     assert [p.name for p in sorted((out / "checkpoints").iterdir())] == ["step-00002"]
     assert {p.name for p in (out / "plots").iterdir()} >= {"rft_reward.png", "rft_ratio.png"}
@@ -393,3 +393,73 @@ def test_a_gated_init_keeps_its_gate_and_threshold(init_checkpoint, tmp_path):
     assert loaded.config.stop_gate and loaded.config.stop_gate_threshold == 0.7
     for k, v in gate.state_dict().items():  # RFT trains the map and policy, not the gate
         assert torch.equal(loaded.stop_gate.state_dict()[k], v)
+
+
+def _gated(init_checkpoint, path: Path, threshold: float) -> MapDreamModel:
+    from mapdream.model.stop_gate import StopGate
+
+    model = MapDreamModel.load(init_checkpoint)
+    model.add_stop_gate(StopGate(model.config, model.config.map_module.d_model).eval(), threshold)
+    model.save(path, "gated", "test")
+    return MapDreamModel.load(path)
+
+
+def test_gated_rollouts_never_sample_a_vetoed_stop_and_replay_the_veto(
+    init_checkpoint, episode, tmp_path
+):
+    # threshold 1: the gate's reach is always below it, so STOP is vetoed at every decision
+    model = _gated(init_checkpoint, tmp_path / "gated", threshold=1.0)
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
+    cfg = RolloutSettings(group_size=4, rollout_steps=3, policy_temperature=2.0)
+    try:
+        batch = sample_group(
+            model, sim, *episode, cfg, np.random.default_rng(2), torch.Generator().manual_seed(2)
+        )
+    finally:
+        sim.close()
+    stop = model.actions.action_ids[int(Action.STOP)]
+    assert batch.action_bias.shape == (len(batch), model.config.text_vocab_size)
+    assert torch.isinf(batch.action_bias[:, stop]).all()
+    assert not (batch.action_tokens[batch.sample_mask] == stop).any()
+    rft = RFTConfig(init=str(tmp_path / "gated"), policy_temperature=2.0)
+    with torch.no_grad():
+        policy_lp, _ = JointLogprobs(model, rft)(batch)
+        unvetoed, _ = JointLogprobs(model, rft)(dataclasses.replace(batch, action_bias=None))
+    # the update scores each chunk under the distribution it was drawn from (ratio 1), and
+    # that is not the unvetoed one: STOP's share is moved onto the other actions
+    torch.testing.assert_close(policy_lp, batch.action_logp_old, atol=1e-4, rtol=0)
+    assert (unvetoed < policy_lp - 1e-4).any()
+
+
+def test_the_expert_in_a_gated_group_is_scored_unvetoed(init_checkpoint, episode, tmp_path):
+    model = _gated(init_checkpoint, tmp_path / "gated", threshold=1.0)
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
+    cfg = RolloutSettings(group_size=3, rollout_steps=2, expert_in_group=1.0)
+    try:
+        batch = sample_group(
+            model, sim, *episode, cfg, np.random.default_rng(1), torch.Generator().manual_seed(1)
+        )
+    finally:
+        sim.close()
+    experts = torch.arange(len(batch)) % cfg.group_size == 0
+    assert (batch.action_bias[experts] == 0).all()  # a*'s STOP is not the policy's to veto
+    sampled = ~experts & batch.sample_mask  # (ended rollouts' holes repeat row 0)
+    assert torch.isinf(batch.action_bias[sampled]).any(dim=1).all()
+    rft = RFTConfig(init=str(tmp_path / "gated"), map_temperature=cfg.map_temperature)
+    with torch.no_grad():
+        policy_lp, _ = JointLogprobs(model, rft)(batch)
+    torch.testing.assert_close(policy_lp, batch.action_logp_old, atol=1e-4, rtol=0)
+
+
+def test_ungated_rollouts_switch_the_veto_off_and_still_ship_the_gate(init_checkpoint, tmp_path):
+    _gated(init_checkpoint, tmp_path / "gated", threshold=1.0)
+    rates = {}
+    for ungated in (False, True):
+        out = tmp_path / f"run-{ungated}"
+        run_rft(_cfg(tmp_path / "gated", out, steps=2, ungated_rollouts=ungated), progress=False)
+        assert MapDreamModel.load(out / "checkpoint").config.stop_gate_threshold == 1.0
+        rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        rates[ungated] = {r["stop_vetoed_rate"] for r in rows if r["stage"] == "rft"}
+    assert rates == {False: {1.0}, True: {0.0}}
+    with pytest.raises(SystemExit):  # a bool flag: no value
+        main(["rft", "--ungated-rollouts", "yes"])
