@@ -113,11 +113,13 @@ class SampleTable:
         counterfactual: float = 0.0,
         start: float = 0.0,
         turn: float = 0.0,
+        stop: float = 0.0,
     ) -> torch.Tensor:
         """Sample indices of one batch, uniform over all collected samples (a seed per step),
         each replaced by its rollout's first state with probability `start`, or else by a
-        bend of a route (`turn_rows`) with probability `turn`, then by its counterfactual
-        row with probability `counterfactual`."""
+        bend of a route (`turn_rows`) with probability `turn`, or else by a state where the
+        expert STOPs (`stop_rows`) with probability `stop`, then by its counterfactual row
+        with probability `counterfactual`."""
         g = torch.Generator().manual_seed(hash_seed(seed, stage, step, rank))
         idx = torch.randint(self.n_real, (batch_size,), generator=g)
         if start > 0:
@@ -130,6 +132,12 @@ class SampleTable:
             pick = rows[torch.randint(len(rows), (batch_size,), generator=g)]
             flip = (torch.rand(batch_size, generator=g) < turn) & (self.t[idx] > 0)
             idx = torch.where(flip, pick, idx)
+        if stop > 0:
+            rows = self.stop_rows()
+            if len(rows) == 0:
+                raise ValueError("STOP draws: no sample where the expert's first action is STOP")
+            pick = rows[torch.randint(len(rows), (batch_size,), generator=g)]
+            idx = torch.where(torch.rand(batch_size, generator=g) < stop, pick, idx)
         if counterfactual > 0:
             if not self._cf:
                 raise ValueError("counterfactual draws need SampleTable(counterfactual=True)")
@@ -146,6 +154,10 @@ class SampleTable:
             before = torch.cat([now.new_zeros(1), now[:-1]])  # the previous row's label
             self._turns = torch.nonzero(bend_onset(now, before, self.t[: self.n_real])).flatten()
         return self._turns
+
+    def stop_rows(self) -> torch.Tensor:
+        """The collected rows where the expert's first action is STOP."""
+        return torch.nonzero(self.labels[: self.n_real, 0] == int(Action.STOP)).flatten()
 
     def bev(self) -> torch.Tensor:
         """Every sample's GT BEV map, (N, S, S, 3) uint8, decoded once."""

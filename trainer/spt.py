@@ -157,6 +157,11 @@ class SPTConfig:
         " instead of the generated map: a map worth reading, so that the policy learns to"
         " read its map at all (it is served generated maps only)",
     )  # fmt: skip
+    policy_stop_share: float = _f(
+        0.0, "share of the policy stage's samples drawn from the states where the expert"
+        " STOPs (0: uniform): keeps STOP at its share when added data (a DAgger round of long"
+        " gated walks) has few of them",
+    )  # fmt: skip
     no_poses: bool = _f(False, "the model reads no history poses (RGB alone, as the paper)")
     codebook_size: int = _f(
         0, "BEV tokenizer codes (0: the model's default, 256; the codebook ablation's 1024)"
@@ -538,7 +543,8 @@ def run_stage(
     while step < total and done_here < budget:
         share = cfg.counterfactual if stage in ("map", "policy") else 0.0
         start, turn = (cfg.map_start_share, cfg.map_turn_share) if stage == "map" else (0, 0)
-        idx = data.table.draw(cfg.batch_size, cfg.seed, i, step, d.rank, share, start, turn)
+        stop = cfg.policy_stop_share if stage == "policy" else 0.0
+        idx = data.table.draw(cfg.batch_size, cfg.seed, i, step, d.rank, share, start, turn, stop)
         lr = tu.cosine_lr(step, total, base_lr, warmup, cfg.min_lr_frac)
         for g in opt.param_groups:
             g["lr"] = lr
@@ -782,7 +788,7 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         raise ValueError(
             f"--map-drop-instruction must be in [0, 1), got {cfg.map_drop_instruction}"
         )
-    for name in ("map_start_share", "map_turn_share"):
+    for name in ("map_start_share", "map_turn_share", "policy_stop_share"):
         if not 0.0 <= getattr(cfg, name) <= 1.0:
             flag = "--" + name.replace("_", "-")
             raise ValueError(f"{flag} must be in [0, 1], got {getattr(cfg, name)}")

@@ -282,6 +282,20 @@ def test_turn_share_draws_states_where_the_expert_turns(samples, tmp_path):
         run_spt(smoke(samples, tmp_path / "bad", map_turn_share=-0.1))
 
 
+def test_stop_share_draws_states_where_the_expert_stops(samples, tmp_path):
+    table = SampleTable(str(samples), 4, progress=False)
+    rows = table.stop_rows()
+    assert len(rows) > 0 and (table.labels[rows, 0] == 0).all()  # STOP
+    assert (table.labels[: table.n_real, 0] == 0).sum() == len(rows)
+    plain = table.draw(64, seed=0, stage=3, step=1, rank=0)
+    assert torch.equal(plain, table.draw(64, seed=0, stage=3, step=1, rank=0, stop=0.0))
+    assert torch.isin(table.draw(64, seed=0, stage=3, step=1, rank=0, stop=1.0), rows).all()
+    some = table.draw(64, seed=0, stage=3, step=1, rank=0, stop=0.5)
+    assert 0 < torch.isin(some, rows).sum() < 64
+    with pytest.raises(ValueError, match="policy-stop-share"):
+        run_spt(smoke(samples, tmp_path / "bad", policy_stop_share=2.0))
+
+
 def test_resume_continues_and_matches_an_uninterrupted_run(samples, full_run, tmp_path):
     out = tmp_path / "run"
     assert run_spt(smoke(samples, out, stop_after_steps=27)) is None  # 12 + 12 frame + 3 map
