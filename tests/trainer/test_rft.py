@@ -53,16 +53,20 @@ def episode():
     return first_episodes(get_split("train", n_scenes=1), None, 1)[0]
 
 
-def test_a_group_is_g_rollouts_from_one_state_scored_against_the_expert(init_checkpoint, episode):
-    model = MapDreamModel.load(init_checkpoint)
+def _one_group(model: MapDreamModel, episode, cfg: RolloutSettings, seed: int):
+    """`sample_group` from one start state of `episode` in a fresh simulator."""
     sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
-    cfg = RolloutSettings(group_size=4, rollout_steps=3)
     try:
-        batch = sample_group(
-            model, sim, *episode, cfg, np.random.default_rng(0), torch.Generator().manual_seed(0)
-        )
+        rng, gen = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+        return sample_group(model, sim, *episode, cfg, rng, gen)
     finally:
         sim.close()
+
+
+def test_a_group_is_g_rollouts_from_one_state_scored_against_the_expert(init_checkpoint, episode):
+    model = MapDreamModel.load(init_checkpoint)
+    cfg = RolloutSettings(group_size=4, rollout_steps=3)
+    batch = _one_group(model, episode, cfg, seed=0)
     n = len(batch)
     assert n % 4 == 0 and 4 <= n <= 12 and batch.group_size == 4
     assert batch.sample_mask[:4].all()  # every rollout takes its first decision
@@ -80,14 +84,8 @@ def test_a_group_is_g_rollouts_from_one_state_scored_against_the_expert(init_che
 
 def test_an_expert_in_the_group_follows_a_star_and_replays_its_log_probs(init_checkpoint, episode):
     model = MapDreamModel.load(init_checkpoint)
-    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
     cfg = RolloutSettings(group_size=3, rollout_steps=2, expert_in_group=1.0)
-    try:
-        batch = sample_group(
-            model, sim, *episode, cfg, np.random.default_rng(1), torch.Generator().manual_seed(1)
-        )
-    finally:
-        sim.close()
+    batch = _one_group(model, episode, cfg, seed=1)
     firsts = batch.action_tokens[:: cfg.group_size]
     action_ids = set(model.actions.action_ids)
     for tokens in firsts.tolist():  # a* as a well-formed chunk: three actions, then the end
@@ -409,14 +407,8 @@ def test_gated_rollouts_never_sample_a_vetoed_stop_and_replay_the_veto(
 ):
     # threshold 1: the gate's reach is always below it, so STOP is vetoed at every decision
     model = _gated(init_checkpoint, tmp_path / "gated", threshold=1.0)
-    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
     cfg = RolloutSettings(group_size=4, rollout_steps=3, policy_temperature=2.0)
-    try:
-        batch = sample_group(
-            model, sim, *episode, cfg, np.random.default_rng(2), torch.Generator().manual_seed(2)
-        )
-    finally:
-        sim.close()
+    batch = _one_group(model, episode, cfg, seed=2)
     stop = model.actions.action_ids[int(Action.STOP)]
     assert batch.action_bias.shape == (len(batch), model.config.text_vocab_size)
     assert torch.isinf(batch.action_bias[:, stop]).all()
@@ -433,14 +425,8 @@ def test_gated_rollouts_never_sample_a_vetoed_stop_and_replay_the_veto(
 
 def test_the_expert_in_a_gated_group_is_scored_unvetoed(init_checkpoint, episode, tmp_path):
     model = _gated(init_checkpoint, tmp_path / "gated", threshold=1.0)
-    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
     cfg = RolloutSettings(group_size=3, rollout_steps=2, expert_in_group=1.0)
-    try:
-        batch = sample_group(
-            model, sim, *episode, cfg, np.random.default_rng(1), torch.Generator().manual_seed(1)
-        )
-    finally:
-        sim.close()
+    batch = _one_group(model, episode, cfg, seed=1)
     experts = torch.arange(len(batch)) % cfg.group_size == 0
     assert (batch.action_bias[experts] == 0).all()  # a*'s STOP is not the policy's to veto
     sampled = ~experts & batch.sample_mask  # (ended rollouts' holes repeat row 0)
