@@ -73,6 +73,7 @@ class SampleTable:
         self.progress = progress
         self._bev: torch.Tensor | None = None
         self._turns: torch.Tensor | None = None
+        self._stops: torch.Tensor | None = None
         self._cf: list[Counterfactuals] = []
         if counterfactual:
             self._add_counterfactuals()
@@ -157,7 +158,9 @@ class SampleTable:
 
     def stop_rows(self) -> torch.Tensor:
         """The collected rows where the expert's first action is STOP."""
-        return torch.nonzero(self.labels[: self.n_real, 0] == int(Action.STOP)).flatten()
+        if self._stops is None:
+            self._stops = torch.nonzero(self.labels[: self.n_real, 0] == int(Action.STOP))[:, 0]
+        return self._stops
 
     def bev(self) -> torch.Tensor:
         """Every sample's GT BEV map, (N, S, S, 3) uint8, decoded once."""
