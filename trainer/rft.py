@@ -102,10 +102,11 @@ class RFTConfig:
         "(3 m) from the goal: else a wrong STOP scores no worse than a wrong turn and better "
         "than a step away, and RFT teaches early stops (0: off; beyond the paper, docs/rft.md)",
     )
-    ungated_rollouts: bool = _f(
+    gated_rollouts: bool = _f(
         False,
-        "an init with a stop gate: roll out without its veto of STOP (the gate is still "
-        "written into the checkpoints); by default rollouts act as the model is served",
+        "an init with a stop gate: roll out with its veto of STOP, as the model is served "
+        "(the update replays each chunk's veto); by default the rollouts are ungated, which "
+        "measured better (docs/training.md, 'RFT of the gated model')",
     )
     start_trajectories: str = _f(
         "",
@@ -382,12 +383,12 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
             "its map module only unguided (pass --freeze-map)"
         )
     # GRPO's ratio needs each sampled token's log-probs teacher forced, which do not know
-    # several maps: rollouts act on one map a step. A stop gate vetoes STOP in them as
-    # served (the update replays each chunk's veto), unless --ungated-rollouts. The
-    # checkpoints are written to act as the init did (its gate unchanged)
+    # several maps: rollouts act on one map a step. A stop gate vetoes STOP in them only
+    # with --gated-rollouts (the update then replays each chunk's veto). The checkpoints
+    # are written to act as the init did (its gate unchanged)
     served = model.config
     model.set_map_dreams(1)
-    if model.stop_gate is not None and cfg.ungated_rollouts:
+    if model.stop_gate is not None and not cfg.gated_rollouts:
         model.set_stop_gate_threshold(0.0)
     ref = JointLogprobs(copy.deepcopy(model).requires_grad_(False), cfg) if cfg.kl_coef else None
     model.requires_grad_(False)

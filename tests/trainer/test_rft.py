@@ -437,15 +437,15 @@ def test_the_expert_in_a_gated_group_is_scored_unvetoed(init_checkpoint, episode
     torch.testing.assert_close(policy_lp, batch.action_logp_old, atol=1e-4, rtol=0)
 
 
-def test_ungated_rollouts_switch_the_veto_off_and_still_ship_the_gate(init_checkpoint, tmp_path):
+def test_gated_rollouts_switch_the_veto_on_and_either_way_ship_the_gate(init_checkpoint, tmp_path):
     _gated(init_checkpoint, tmp_path / "gated", threshold=1.0)
     rates = {}
-    for ungated in (False, True):
-        out = tmp_path / f"run-{ungated}"
-        run_rft(_cfg(tmp_path / "gated", out, steps=2, ungated_rollouts=ungated), progress=False)
+    for gated in (True, False):
+        out = tmp_path / f"run-{gated}"
+        run_rft(_cfg(tmp_path / "gated", out, steps=2, gated_rollouts=gated), progress=False)
         assert MapDreamModel.load(out / "checkpoint").config.stop_gate_threshold == 1.0
         rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-        rates[ungated] = {r["stop_vetoed_rate"] for r in rows if r["stage"] == "rft"}
-    assert rates == {False: {1.0}, True: {0.0}}
+        rates[gated] = {r["stop_vetoed_rate"] for r in rows if r["stage"] == "rft"}
+    assert rates == {True: {1.0}, False: {0.0}}
     with pytest.raises(SystemExit):  # a bool flag: no value
-        main(["rft", "--ungated-rollouts", "yes"])
+        main(["rft", "--gated-rollouts", "yes"])
