@@ -273,7 +273,7 @@ def sample_group(
     return batch
 
 
-def gated_rollouts(model: MapDreamModel) -> bool:
+def _gate_acts(model: MapDreamModel) -> bool:
     """Whether the model's stop gate acts in its rollouts (a gate with a threshold or force)."""
     c = model.config
     return model.stop_gate is not None and (
@@ -283,7 +283,7 @@ def gated_rollouts(model: MapDreamModel) -> bool:
 
 def _veto(model: MapDreamModel, results) -> torch.Tensor | None:
     """The logit bias (B, V) each result's chunk was sampled under; None when ungated."""
-    if not gated_rollouts(model):
+    if not _gate_acts(model):
         return None
     return stop_gate_bias(model, torch.tensor([r.goal_reach for r in results]))
 
