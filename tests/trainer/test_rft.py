@@ -172,8 +172,8 @@ def test_the_job_writes_a_verified_checkpoint_metrics_and_plots(init_checkpoint,
     model = run_rft(cfg, progress=False)
     out = tmp_path / "run"
     loaded = MapDreamModel.load(out / "checkpoint")
-    assert loaded.version == model.version == "rft-seed0-step00004"
     start = MapDreamModel.load(DEFAULT_CHECKPOINT)
+    assert loaded.version == model.version == f"{start.version}+rft-seed0-step00004"
     moved = any(
         not torch.equal(a, b)
         for a, b in zip(loaded.policy.parameters(), start.policy.parameters(), strict=True)
