@@ -324,17 +324,25 @@ def validate(model: MapDreamModel, checkpoint: Path, cfg: RFTConfig, step: int) 
     return {"stage": "val", "step": step, **{k: s[k] for k in keys if k in s}}
 
 
+@dataclass(frozen=True)
+class _Init:
+    """What every checkpoint keeps of the init: how it is served, and its name."""
+
+    config: ModelConfig
+    version: str
+
+
 def _write_checkpoint(
-    model: MapDreamModel, cfg: RFTConfig, step: int, final: bool, served: ModelConfig, init: str
+    model: MapDreamModel, cfg: RFTConfig, step: int, final: bool, init: _Init
 ) -> Path:
     """Save the model as it is served: acting on as many dreamed maps, and gated at the same
-    threshold, as `served` (the init's config) says. Its version names the init's (`init`),
-    so that an RFT model's eval summaries still say what it was made from (its gate, say)."""
-    version = f"{init}+rft-seed{cfg.seed}-step{step:05d}"
+    threshold, as the init's config says. Its version names the init's, so that an RFT
+    model's eval summaries still say what it was made from (its gate, say)."""
+    version = f"{init.version}+rft-seed{cfg.seed}-step{step:05d}"
     root = Path(cfg.out)
     path = root / "checkpoint" if final else root / "checkpoints" / f"step-{step:05d}"
     trained = model.config
-    _serve_as(model, served)
+    _serve_as(model, init.config)
     try:
         model.save(path, version, " ".join(sys.argv))
     finally:
@@ -387,7 +395,7 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
     # several maps: rollouts act on one map a step. A stop gate vetoes STOP in them only
     # with --gated-rollouts (the update then replays each chunk's veto). The checkpoints
     # are written to act as the init did (its gate unchanged)
-    served, init_version = model.config, model.version
+    init = _Init(model.config, model.version)
     model.set_map_dreams(1)
     if model.stop_gate is not None and not cfg.gated_rollouts:
         model.set_stop_gate_threshold(0.0)
@@ -465,8 +473,8 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
                 acc, t_roll, t_upd = torch.zeros(N_BATCH_STATS, dtype=torch.float64), 0.0, 0.0
             bar.update(1)
             if done % cfg.checkpoint_every == 0 and done < cfg.steps:
-                _save(model, opt, cfg, d, done, pusher, metrics, served, init_version, final=False)
-        _save(model, opt, cfg, d, cfg.steps, pusher, metrics, served, init_version, final=True)
+                _save(model, opt, cfg, d, done, pusher, metrics, init, final=False)
+        _save(model, opt, cfg, d, cfg.steps, pusher, metrics, init, final=True)
     finally:
         bar.close()
         sim.close()
@@ -477,10 +485,10 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
     return model.eval()
 
 
-def _save(model, opt, cfg: RFTConfig, d: tu.Dist, step: int, pusher, metrics, served, init, final):
+def _save(model, opt, cfg: RFTConfig, d: tu.Dist, step: int, pusher, metrics, init: _Init, final):
     """Rank 0: the checkpoint (pushed), the training state, and maybe a validation."""
     if d.is_main:
-        path = _write_checkpoint(model, cfg, step, final, served, init)
+        path = _write_checkpoint(model, cfg, step, final, init)
         pusher.push(path, model.version)
         opt_tensors, opt_meta = tu.optimizer_tensors(opt)
         scalars = {"step": step, "init": str(cfg.init), "world": d.world, "optimizer": opt_meta}
