@@ -112,6 +112,12 @@ class SPTConfig:
     pixel_loss_weight: float = _f(
         0.5, "weight of the map stage's pixel-space loss through the frozen BEV decoder"
     )
+    map_code_temperature: float = _f(
+        0.0, "soft targets for the map stage's cross-entropy: each GT code spread over the"
+        " codebook by the softmax of its cosines over this temperature (0: one-hot), so that a"
+        " near-identical code is not fully wrong (the codebook ablation; 0.07: about two"
+        " thirds of the mass stays on the code)",
+    )  # fmt: skip
     map_distance_weight: float = _f(
         5.0, "weight of the distance term in the map stage's pixel loss (the tokenizer's is"
         " 5): the channel that only the instruction can decide",
@@ -262,9 +268,10 @@ def map_loss(
     generator: torch.Generator | None = None,
     goal_head: GoalHead | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """L_Map (cross-entropy over the GT codes) with scheduled sampling, plus the pixel loss,
-    the auxiliary goal-direction loss (with `goal_head`) and the loss on the goal direction
-    the free-running map draws (`map_goal_weight`)."""
+    """L_Map (cross-entropy over the GT codes, one-hot or spread over their neighbours:
+    `map_code_temperature`) with scheduled sampling, plus the pixel loss, the auxiliary
+    goal-direction loss (with `goal_head`) and the loss on the goal direction the
+    free-running map draws (`map_goal_weight`)."""
     mm, tok = model.map_module, model.bev_tokenizer
     if cfg.map_drop_instruction > 0:
         drop = torch.rand(ctx.batch_size, generator=generator) < cfg.map_drop_instruction
@@ -279,8 +286,12 @@ def map_loss(
     h = mm.hidden(ctx, inputs)
     logits = mm.code_logits(h)  # (B, n, K)
     ce = F.cross_entropy(logits.flatten(0, 1), targets.flatten())
-    parts = {"map_ce": ce.item()}
+    parts = {"map_ce": ce.item()}  # one-hot in the log either way, so that runs compare
     total = ce
+    if cfg.map_code_temperature > 0:
+        soft = tok.neighbour_targets(targets, cfg.map_code_temperature)
+        total = F.cross_entropy(logits.flatten(0, 1), soft.flatten(0, 1))
+        parts["map_soft_ce"] = total.item()
     head_on = goal_head is not None and cfg.goal_loss_weight > 0
     if head_on or cfg.map_goal_weight > 0:
         want, valid = goal_targets(bev)
@@ -784,6 +795,8 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
         raise ValueError("--policy-gt-share mixes GT maps into generated ones: variant map only")
     if cfg.map_guidance < 0:
         raise ValueError(f"--map-guidance must be >= 0, got {cfg.map_guidance}")
+    if cfg.map_code_temperature < 0:
+        raise ValueError(f"--map-code-temperature must be >= 0, got {cfg.map_code_temperature}")
     if not 0.0 <= cfg.map_drop_instruction < 1.0:
         raise ValueError(
             f"--map-drop-instruction must be in [0, 1), got {cfg.map_drop_instruction}"

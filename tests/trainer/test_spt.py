@@ -631,6 +631,27 @@ def test_dropped_instructions_are_not_read_by_the_map_loss(tiny_model):
     assert torch.allclose(dropped[0], dropped[1]) and torch.allclose(dropped[0], want)
 
 
+def test_soft_code_targets_count_a_near_code_as_nearly_right(tiny_model, tmp_path):
+    from tests.tiny_models import random_context
+
+    model, n = tiny_model, tiny_model.config.bev.n_tokens
+    ctx = random_context(model.config, batch=4, seed=3)
+    targets = torch.randint(model.config.bev.codebook_size, (4, n))
+    bev = torch.zeros(4, 96, 96, 3, dtype=torch.uint8)
+    plain = SPTConfig(scheduled_sampling=0.0, pixel_loss_weight=0.0)
+    with torch.no_grad():
+        hard, hard_parts = map_loss(model, ctx, targets, bev, plain)
+        sharp, _ = map_loss(model, ctx, targets, bev, dataclasses.replace(
+            plain, map_code_temperature=1e-4))  # fmt: skip
+        soft, soft_parts = map_loss(model, ctx, targets, bev, dataclasses.replace(
+            plain, map_code_temperature=0.3))  # fmt: skip
+    assert sharp.item() == pytest.approx(hard.item(), rel=1e-4)  # one-hot in the limit
+    assert soft_parts["map_ce"] == pytest.approx(hard_parts["map_ce"])  # the log compares
+    assert soft_parts["map_soft_ce"] == pytest.approx(soft.item()) and soft.item() != hard.item()
+    with pytest.raises(ValueError, match="map-code-temperature"):
+        run_spt(SPTConfig(data="unused", out=str(tmp_path), map_code_temperature=-1.0))
+
+
 def test_drop_instruction_share_must_be_below_one(samples, tmp_path):
     with pytest.raises(ValueError, match="map-drop-instruction"):
         run_spt(smoke(samples, tmp_path / "bad", map_drop_instruction=1.0))
