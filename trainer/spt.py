@@ -52,6 +52,7 @@ from mapdream.model.config import (
     FrameEncoderConfig,
     ModelConfig,
     TransformerConfig,
+    with_history,
 )
 from mapdream.model.context import StepContext
 from mapdream.model.frame_encoder import resize_frames
@@ -172,6 +173,14 @@ class SPTConfig:
     codebook_size: int = _f(
         0, "BEV tokenizer codes (0: the model's default, 256; the codebook ablation's 1024)"
     )
+    history_frames: int = _f(
+        0, "history frames the model reads (0: the model's default, 8; the history ablation,"
+        " with --init-keep tokenizer,frame: a fresh map stage on the same frame trunk)",
+    )  # fmt: skip
+    history_grid: int = _f(
+        0, "tokens per history frame, as a grid side (0: the model's default, 3; at most the"
+        " current frame's 6)",
+    )  # fmt: skip
     warmup_steps: int = _f(100, "linear LR warm-up steps (at most a fifth of a stage)")
     min_lr_frac: float = _f(0.1, "the cosine decays to this fraction of the peak LR")
     weight_decay: float = _f(0.01, "AdamW weight decay")
@@ -240,6 +249,10 @@ def model_config(cfg: SPTConfig, frame_px: int, bev_px: int) -> ModelConfig:
         )  # fmt: skip
         frame = FrameEncoderConfig(channels=(8, 8, 16, 16), current_grid=2, history_grid=2)
         mc = ModelConfig(frame, bev, tc, tc, history_frames=4, instruction_max_tokens=24)
+    if cfg.history_frames or cfg.history_grid:
+        mc = with_history(
+            mc, cfg.history_frames or mc.history_frames, cfg.history_grid or mc.frame.history_grid
+        )
     frame = dataclasses.replace(mc.frame, frame_size_px=frame_px)
     bev = dataclasses.replace(mc.bev, bev_size_px=bev_px)
     if cfg.codebook_size:
@@ -675,8 +688,13 @@ def _init_weights(
     if policy and "policy" not in their_done:
         raise ValueError(f"--init-from {run}: its policy stage is not done (--init-policy)")
     theirs = {**their_config, "use_map": their_config["use_map"] if policy else config.use_map}
-    if "map" not in keep and not everything:  # a fresh map stage may read poses or not
+    if "map" not in keep and not everything:  # a fresh map stage may read poses or not,
+        ours = json.loads(config.to_json())  # and another number or grid of history frames
         theirs["use_poses"] = config.use_poses
+        theirs["history_frames"] = config.history_frames
+        theirs["frame"] = {**theirs["frame"], "history_grid": config.frame.history_grid}
+        for name in ("map_module",) + (() if policy else ("policy",)):
+            theirs[name] = {**theirs[name], "max_len": ours[name]["max_len"]}
     if "tokenizer" not in keep and not everything:  # a fresh tokenizer: another codebook
         theirs["bev"] = json.loads(config.to_json())["bev"]
     if not same_weights(theirs, config):

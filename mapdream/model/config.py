@@ -176,6 +176,23 @@ def _has_defaults(cls: type) -> bool:
     )
 
 
+def with_history(config: ModelConfig, frames: int, grid: int) -> ModelConfig:
+    """The same model reading `frames` history frames of `grid` x `grid` tokens each (the
+    history ablation); both transformers' sequences grow by the extra history tokens."""
+    if frames < 1 or grid < 1 or grid > config.frame.current_grid:
+        raise ValueError(
+            f"need history frames >= 1 and a grid in [1, {config.frame.current_grid}] (the"
+            f" trunk's), got {frames} frames of {grid}x{grid}"
+        )
+    extra = frames * grid**2 - config.history_frames * config.frame.history_grid**2
+    frame = dataclasses.replace(config.frame, history_grid=grid)
+    map_module = dataclasses.replace(config.map_module, max_len=config.map_module.max_len + extra)
+    policy = dataclasses.replace(config.policy, max_len=config.policy.max_len + extra)
+    return dataclasses.replace(
+        config, frame=frame, history_frames=frames, map_module=map_module, policy=policy
+    )
+
+
 def with_bev_size(config: ModelConfig, bev_size_px: int) -> ModelConfig:
     """The same model at another token budget (96 -> 36, 192 -> 144, 384 -> 576 tokens).
 

@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 import torch
 
-from mapdream.model.config import ModelConfig, with_bev_size
+from mapdream.model.config import ModelConfig, with_bev_size, with_history
 from mapdream.model.decoding import SamplingConfig
 from mapdream.model.map_module import MapModule
 from mapdream.model.policy import ActionVocab, Policy
@@ -86,6 +86,31 @@ def test_default_budgets_fit_the_default_layout():
         cfg = with_bev_size(ModelConfig(), size)
         MapModule(cfg)
         Policy(cfg, cfg.map_module.d_model, cfg.bev.code_dim)
+
+
+@pytest.mark.parametrize("frames,grid", [(16, 1), (8, 2), (2, 2)])
+def test_more_history_fits_the_layout_and_is_read(tokenizer, frames, grid):
+    cfg = with_history(tiny_config(tokenizer.vocab_size), frames, grid)  # its trunk grid: 2
+    assert cfg.history_frames == frames and cfg.frame.history_grid == grid
+    module = MapModule(cfg).eval()
+    ctx = random_context(cfg, batch=1)
+    assert ctx.history.shape[1] == frames * grid**2  # every history token reaches the prefix
+    assert module.generate(ctx).tokens.shape == (1, cfg.bev.n_tokens)
+    Policy(cfg, cfg.map_module.d_model, cfg.bev.code_dim)
+
+
+@pytest.mark.parametrize("frames,grid", [(16, 3), (8, 6)])
+def test_more_history_fits_the_default_layout(frames, grid):
+    cfg = with_history(ModelConfig(), frames, grid)
+    MapModule(cfg)
+    Policy(cfg, cfg.map_module.d_model, cfg.bev.code_dim)
+
+
+def test_history_beyond_the_trunk_grid_is_refused():
+    with pytest.raises(ValueError, match="grid in"):
+        with_history(ModelConfig(), 8, 7)  # the trunk's grid is 6
+    with pytest.raises(ValueError, match="history frames"):
+        with_history(ModelConfig(), 0, 3)
 
 
 def test_a_tiny_model_overfits_a_small_batch(tiny_model):

@@ -501,6 +501,26 @@ def test_init_keep_frame_trains_a_fresh_tokenizer_of_another_codebook(full_run, 
                       init_continue=True, codebook_size=32))  # fmt: skip
 
 
+def test_a_fresh_map_stage_may_read_more_history_frames(full_run, samples, tmp_path):
+    common = {"init_from": str(full_run), "until": "map", "map_steps": 2, "history_frames": 6}
+    model = run_spt(smoke(samples, tmp_path / "a", init_keep="tokenizer,frame", **common))
+    source = MapDreamModel.load(full_run / "checkpoint")
+    saved = MapDreamModel.load(tmp_path / "a" / "checkpoint")
+    assert saved.config.history_frames == model.config.history_frames == 6
+    assert source.config.history_frames == 4  # the tiny model's
+    grow = 2 * source.config.frame.history_grid**2
+    assert saved.config.map_module.max_len == source.config.map_module.max_len + grow
+    for name, value in model.state_dict().items():
+        if name.startswith("frame_encoder.stages."):  # the same trunk
+            assert torch.equal(value, source.state_dict()[name]), name
+    with pytest.raises(ValueError, match="another model config"):
+        run_spt(smoke(samples, tmp_path / "b", **common))  # the map stage kept: 4 frames
+    with pytest.raises(ValueError, match="grid in"):
+        run_spt(
+            smoke(samples, tmp_path / "c", init_keep="tokenizer,frame", **common, history_grid=3)
+        )  # fmt: skip  (the tiny trunk's grid is 2)
+
+
 def test_a_fresh_map_stage_may_drop_the_poses_of_its_init_run(full_run, samples, tmp_path):
     common = {"init_from": str(full_run), "until": "map", "map_steps": 2, "no_poses": True}
     model = run_spt(smoke(samples, tmp_path / "a", init_keep="tokenizer,frame", **common))
