@@ -688,15 +688,15 @@ def _init_weights(
     if policy and "policy" not in their_done:
         raise ValueError(f"--init-from {run}: its policy stage is not done (--init-policy)")
     theirs = {**their_config, "use_map": their_config["use_map"] if policy else config.use_map}
+    ours = json.loads(config.to_json())
     if "map" not in keep and not everything:  # a fresh map stage may read poses or not,
-        ours = json.loads(config.to_json())  # and another number or grid of history frames
-        theirs["use_poses"] = config.use_poses
+        theirs["use_poses"] = config.use_poses  # and another number or grid of history frames
         theirs["history_frames"] = config.history_frames
         theirs["frame"] = {**theirs["frame"], "history_grid": config.frame.history_grid}
         for name in ("map_module",) + (() if policy else ("policy",)):
             theirs[name] = {**theirs[name], "max_len": ours[name]["max_len"]}
     if "tokenizer" not in keep and not everything:  # a fresh tokenizer: another codebook
-        theirs["bev"] = json.loads(config.to_json())["bev"]
+        theirs["bev"] = ours["bev"]
     if not same_weights(theirs, config):
         raise ValueError(f"--init-from {run}: saved with another model config")
     shared = ("bev_tokenizer.", "frame_encoder.", "map_module.")

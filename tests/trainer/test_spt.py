@@ -515,10 +515,9 @@ def test_a_fresh_map_stage_may_read_more_history_frames(full_run, samples, tmp_p
             assert torch.equal(value, source.state_dict()[name]), name
     with pytest.raises(ValueError, match="another model config"):
         run_spt(smoke(samples, tmp_path / "b", **common))  # the map stage kept: 4 frames
+    fresh = {"init_keep": "tokenizer,frame", "history_grid": 3}  # the tiny trunk's grid: 2
     with pytest.raises(ValueError, match="grid in"):
-        run_spt(
-            smoke(samples, tmp_path / "c", init_keep="tokenizer,frame", **common, history_grid=3)
-        )  # fmt: skip  (the tiny trunk's grid is 2)
+        run_spt(smoke(samples, tmp_path / "c", **common, **fresh))
 
 
 def test_a_fresh_map_stage_may_drop_the_poses_of_its_init_run(full_run, samples, tmp_path):
