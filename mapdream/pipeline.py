@@ -226,9 +226,8 @@ def _encode(
     counts = [len(f) for f in new_frames]
     if min(counts) < 1:
         raise ValueError("every session needs at least one new frame per step")
-    flat = np.concatenate(
-        [resize_frames(np.stack(f) if len(f) > 1 else f[0], size) for f in new_frames]
-    )
+    # frame by frame: the frames of one request may differ in size (a robot's camera modes)
+    flat = np.concatenate([resize_frames(f, size) for frames in new_frames for f in frames])
     device = next(model.parameters()).device  # inputs follow the model (CPU or GPU)
     current, hist = model.frame_encoder(torch.from_numpy(flat).to(device))
     return counts, current, hist

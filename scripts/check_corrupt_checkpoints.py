@@ -3,7 +3,9 @@
 Every variant of tests/server/corrupt.py (truncated weights, safetensors headers that lie,
 links out of the checkpoint, NaN/Inf weights, a warm-up that overflows, ...) is announced
 over one keep-alive HTTP connection (each followed by a step on the same connection) and
-over Zenoh. Prints each answer, the refusals, the connection resets and the Zenoh results.
+over Zenoh. Prints each answer with the refusal's time and the server's resident memory
+after it (issue 39: a config that lies about d_model must be refused in < 1 s, RSS + < 50
+MB), the refusals, the connection resets and the Zenoh results.
 
     .venv/bin/python scripts/check_corrupt_checkpoints.py [--checkpoint DIR]
 """
@@ -49,7 +51,15 @@ def serve(checkpoint: Path, log: Path) -> subprocess.Popen:
     raise SystemExit(f"the server did not get ready; see {log}")
 
 
-def over_http(bad: dict[str, Path]) -> None:
+def rss_mb(pid: int) -> float:
+    """A process's resident memory now, MB (Linux /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def over_http(bad: dict[str, Path], pid: int) -> None:
     frame = np.full((128, 128, 3), 100, np.uint8)
     image = base64.b64encode(cv2.imencode(".png", frame)[1].tobytes()).decode()
     transport, resets, refused, served = httpx.HTTPTransport(), 0, 0, 0
@@ -57,9 +67,13 @@ def over_http(bad: dict[str, Path]) -> None:
     with httpx.Client(
         base_url=f"http://127.0.0.1:{HTTP_PORT}", transport=transport, timeout=60
     ) as c:
+        rss0 = rss_mb(pid)
+        print(f"  server RSS before: {rss0:.0f} MB")
         for variant, path in bad.items():
             try:
+                t0 = time.perf_counter()
                 load = c.post("/v1/admin/checkpoint", json={"path": str(path)}, headers=auth)
+                load_s = time.perf_counter() - t0
                 step = c.post("/step", json={
                     "session_id": f"check-{variant}", "instruction": "walk forward and stop",
                     "frames": [{"image": image, "sequence": 0}],
@@ -71,8 +85,9 @@ def over_http(bad: dict[str, Path]) -> None:
             code = load.json().get("code", "")
             refused += (load.status_code, code) == (422, "bad_checkpoint")
             served += step.status_code == 200
-            print(f"  {variant:28s} load {load.status_code} {code:15s} next step "
-                  f"{step.status_code} on {step.json().get('model_version')}")  # fmt: skip
+            print(f"  {variant:28s} load {load.status_code} {code:15s} in {load_s:6.3f} s, "
+                  f"RSS {rss_mb(pid) - rss0:+6.1f} MB; next step {step.status_code} on "
+                  f"{step.json().get('model_version')}")  # fmt: skip
         connections = len(transport._pool.connections)
     print(
         f"HTTP: {refused} of {len(bad)} refused with 422 bad_checkpoint; the next step "
@@ -116,7 +131,7 @@ def main() -> None:
         bad = {v: corrupt_copy(args.checkpoint, Path(tmp) / v, v) for v in sorted(VARIANTS)}
         server = serve(args.checkpoint, Path(tmp) / "server.log")
         try:
-            over_http(bad)
+            over_http(bad, server.pid)
             over_zenoh(bad)
         finally:
             server.terminate()

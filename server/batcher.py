@@ -227,11 +227,11 @@ class Batcher:
             job.queue_ms = (start - job.enqueued_s) * 1e3
         first = jobs[0]
         model = first.loaded.model
-        generator = None
-        if first.seed:
-            device = next(model.parameters()).device
-            generator = torch.Generator(device=device).manual_seed(first.seed)
-        try:
+        try:  # everything that may fail sits here: a job's future must always be set
+            generator = None
+            if first.seed:
+                device = next(model.parameters()).device
+                generator = torch.Generator(device=device).manual_seed(first.seed)
             results = self._step_fn(
                 model,
                 [j.state for j in jobs],
@@ -244,9 +244,7 @@ class Batcher:
         except Exception:  # a model failure must not kill the worker; the waiters get a 500
             log.exception("pipeline step of %d session(s) failed", len(jobs))
             for job in jobs:
-                job.future.set_exception(
-                    StepError(500, errors.INTERNAL, "the model failed on this step (logged)")
-                )
+                job.future.set_exception(errors.internal("the model failed on this step (logged)"))
             return
         self._call_s = time.perf_counter() - start
         self._on_batch(len(jobs))
@@ -257,8 +255,6 @@ class Batcher:
                 job.commit(result)
             except Exception:
                 log.exception("committing a step failed")
-                job.future.set_exception(
-                    StepError(500, errors.INTERNAL, "the session update failed (logged)")
-                )
+                job.future.set_exception(errors.internal("the session update failed (logged)"))
                 continue
             job.future.set_result(result)

@@ -71,3 +71,8 @@ class StepError(Exception):
 
     def __repr__(self) -> str:
         return f"StepError({self.status}, {self.code!r}, {self.message!r})"
+
+
+def internal(message: str = "internal error (logged)") -> StepError:
+    """The 500 of a bug (its traceback goes to the log, never to the client)."""
+    return StepError(500, INTERNAL, message)

@@ -21,6 +21,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import mapdream
@@ -35,6 +36,7 @@ from mapdream_server.settings import ServerSettings, get_settings
 from mapdream_server.zenoh_bridge import ZenohBridge
 
 log = logging.getLogger(__name__)
+HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
 CLIENT_CLOSED_REQUEST = 499  # the metrics' status label of a client gone mid-request
 DESCRIPTION = """MapDream's inference service: a robot sends its newest camera frame(s) and
 the instruction, the server keeps the episode's history and answers the next 3 actions (and,
@@ -80,6 +82,9 @@ def _openapi(app: FastAPI) -> Callable[[], dict]:
                 ref_template="#/components/schemas/{model}"
             )
             components.update(body.pop("$defs", {}))
+            limits = app.state.service.settings  # this server's own bounds, as it checks them
+            body["properties"]["frames"]["maxItems"] = limits.max_frames_per_request
+            body["properties"]["instruction"]["maxLength"] = limits.max_instruction_chars
             components["StepRequest"] = body
             components["CheckpointLoad"] = schemas.CheckpointLoad.model_json_schema()
             app.openapi_schema = spec
@@ -105,7 +110,7 @@ def create_app(
         settings, registry = service.settings, service.registry
     settings = settings or get_settings()
     load_at_start = registry is None
-    registry = registry or ModelRegistry(settings.device)
+    registry = registry or ModelRegistry(settings.device, limits=settings.checkpoint_limits())
     service = service or StepService(settings, registry)
 
     @asynccontextmanager
@@ -153,7 +158,10 @@ def _add_handlers(app: FastAPI, service: StepService) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def on_http(request: Request, err: StarletteHTTPException) -> Response:
         code = {404: "not_found", 405: "method_not_allowed"}.get(err.status_code, "http_error")
-        return error_reply(request, StepError(err.status_code, code, str(err.detail)))
+        headers = dict(err.headers or {})
+        if err.status_code == 405:  # RFC 9110: Allow lists every method of the path
+            headers["Allow"] = ", ".join(_allowed_methods(request))
+        return error_reply(request, StepError(err.status_code, code, str(err.detail)), headers)
 
     @app.exception_handler(ClientDisconnect)
     async def on_disconnect(request: Request, err: ClientDisconnect) -> Response:
@@ -168,9 +176,20 @@ def _add_handlers(app: FastAPI, service: StepService) -> None:
     app.add_middleware(RequestMetrics, metrics=service.metrics)
 
 
+def _allowed_methods(request: Request) -> list[str]:
+    """The methods some route of the request's path answers (Starlette's own 405 names only
+    the first route's methods, and a session's GET and DELETE are two routes)."""
+    scope = {**request.scope, "type": "http"}
+    return [
+        method
+        for method in HTTP_METHODS
+        if any(r.matches({**scope, "method": method})[0] is Match.FULL for r in request.app.routes)
+    ]
+
+
 def _internal_error(request: Request) -> Response:
     log.exception("unhandled error on %s %s", request.method, request.url.path)
-    return error_reply(request, StepError(500, errors.INTERNAL, "internal error (logged)"))
+    return error_reply(request, errors.internal())
 
 
 class RequestMetrics:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from mapdream import pipeline
-from mapdream.model.checkpoint import CheckpointError
+from mapdream.model.checkpoint import CheckpointError, CheckpointLimits
 from mapdream.model.mapdream_model import MapDreamModel
 from mapdream.pipeline import StepResult
 from mapdream_server import errors
@@ -89,11 +89,18 @@ class ModelRegistry:
     Args:
         device: torch device the models are loaded to.
         step_fn: the pipeline step used for the warm-up (tests wrap it).
+        limits: the largest checkpoint it loads (default: `CheckpointLimits()`).
     """
 
-    def __init__(self, device: str = "cpu", step_fn: StepFn = pipeline.step) -> None:
+    def __init__(
+        self,
+        device: str = "cpu",
+        step_fn: StepFn = pipeline.step,
+        limits: CheckpointLimits | None = None,
+    ) -> None:
         self.device = device
         self._step_fn = step_fn
+        self.limits = limits or CheckpointLimits()
         self._lock = threading.Lock()  # guards live/previous/generation
         self._load_lock = threading.Lock()  # one load at a time
         self._live: LoadedModel | None = None
@@ -151,7 +158,7 @@ class ModelRegistry:
 
     def _verify(self, path: Path, expected_version: str) -> MapDreamModel:
         try:
-            model = MapDreamModel.load(path, map_location=self.device)
+            model = MapDreamModel.load(path, map_location=self.device, limits=self.limits)
         except CheckpointError as err:
             raise StepError(422, errors.BAD_CHECKPOINT, f"refused: {err}") from None
         except Exception as err:  # a foreign file may break any loader: refuse, never 500

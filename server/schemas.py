@@ -14,6 +14,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, WithJsonSchema
 
+from mapdream.model.decoding import MAX_TEMPERATURE, MIN_TEMPERATURE
+
 
 def _from_base64(value: object) -> bytes:
     if isinstance(value, bytes):
@@ -35,6 +37,13 @@ Base64Bytes = Annotated[
 ActionName = Literal["STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"]
 SESSION_ID_PATTERN = r"^[A-Za-z0-9._:@-]{1,128}$"  # validation.py checks protobuf bodies too
 UINT32_MAX, UINT64_MAX, INT64_MAX = 2**32 - 1, 2**64 - 1, 2**63 - 1
+# documented here, checked by validation.py (one code, bad_sampling, for JSON and protobuf)
+TEMPERATURE_SCHEMA = {
+    "anyOf": [
+        {"type": "number", "enum": [0]},
+        {"type": "number", "minimum": MIN_TEMPERATURE, "maximum": MAX_TEMPERATURE},
+    ]
+}
 
 
 class _Wire(BaseModel):
@@ -72,7 +81,11 @@ class Sampling(_Wire):
     """How the server chooses tokens (map and actions)."""
 
     sample: bool = Field(False, description="false: greedy decoding (the evaluated behaviour)")
-    temperature: float = Field(0.0, description="> 0 when sampling; 0 means 1.0")
+    temperature: Annotated[float, WithJsonSchema(TEMPERATURE_SCHEMA)] = Field(
+        0.0,
+        description=f"0 (meaning 1.0) or in [{MIN_TEMPERATURE}, {MAX_TEMPERATURE}]; "
+        "other values get 422 bad_sampling",
+    )
     top_k: int = Field(
         0, ge=0, le=UINT32_MAX, description="sample among the k likeliest; 0: no restriction"
     )
@@ -89,6 +102,12 @@ class StepOptions(_Wire):
 class StepRequest(_Wire):
     """A robot's step: its newest frame(s) of the session's episode."""
 
+    model_config = ConfigDict(
+        extra="forbid",
+        protected_namespaces=(),
+        json_schema_extra=lambda schema: schema.setdefault("required", []).append("frames"),
+    )
+
     session_id: str = Field(
         pattern=SESSION_ID_PATTERN,
         description="the episode's id, chosen by the client: 1-128 letters, digits and . _ : @ -",
@@ -98,8 +117,19 @@ class StepRequest(_Wire):
         description="who is asking (metrics, Zenoh key expressions): empty, or 1-128 letters, "
         "digits and . _ : - but not 'server' or 'admin' (one rule for HTTP and Zenoh)",
     )
-    instruction: str = Field("", description="required to start a session or with reset")
-    frames: list[Frame] = Field(default_factory=list, description="new frames, oldest first")
+    instruction: str = Field(
+        "",
+        description="required to start a session or with reset; empty to go on, never only "
+        "whitespace (422 empty_instruction)",
+        json_schema_extra={"pattern": r"^$|\S"},
+    )
+    # the server answers no frames with 422 no_frames (one code for JSON and protobuf), so
+    # the document, not the model, says that frames are required
+    frames: list[Frame] = Field(
+        default_factory=list,
+        description="new frames, oldest first: at least one (422 no_frames)",
+        json_schema_extra={"minItems": 1},
+    )
     reset: bool = Field(False, description="start a new episode under this session id")
     options: StepOptions | None = Field(None, description="options; absent: defaults")
 
@@ -188,5 +218,8 @@ class Error(_Wire):
 class CheckpointLoad(_Wire):
     """Admin body: load this checkpoint directory (the HTTP form of CheckpointAnnouncement)."""
 
-    path: str = Field(description="checkpoint directory, as the server sees it")
+    path: str = Field(
+        description="checkpoint directory, as the server sees it",
+        json_schema_extra={"minLength": 1, "pattern": "^[^\\x00]*$"},
+    )
     version: str = Field("", description="expected model version; empty: any")

@@ -23,7 +23,6 @@ on the model that started it until reset (see registry.py).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import hmac
 import logging
 import time
@@ -142,11 +141,11 @@ class StepService:
     async def step_async(self, request: pb.StepRequest) -> pb.StepResponse:
         """`step` for an event loop: the waiting is an await, not a blocked thread."""
         pending = self.submit(request)
-        waiting = asyncio.wrap_future(pending.future)
-        # shield: a timeout must not cancel the worker's future (it still owns the state);
-        # on a timeout finish() answers 503 and releases the session once the worker is done
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(asyncio.shield(waiting), self.settings.request_timeout_s)
+        # asyncio.wait neither raises the step's failure nor cancels the worker's future on a
+        # timeout (the worker still owns the state): finish() reads either, releases the
+        # session and answers, so a failed step never leaves its session checked out
+        await asyncio.wait([asyncio.wrap_future(pending.future)],
+                           timeout=self.settings.request_timeout_s)  # fmt: skip
         return self.finish(pending, timeout_s=0.0)
 
     def submit(self, request: pb.StepRequest) -> PendingStep:
@@ -160,6 +159,9 @@ class StepService:
             return self._submit(request, t0)
         except StepError as err:
             raise self._counted(err, request) from None
+        except Exception:  # a bug: the transport answers 500, counted here like the others
+            log.exception("step of session %r failed before the model", request.session_id)
+            raise self._counted(errors.internal(), request) from None
 
     def finish(self, pending: PendingStep, timeout_s: float) -> pb.StepResponse:
         """Wait (at most `timeout_s`) for the worker, release the session, build the answer.
@@ -181,14 +183,23 @@ class StepService:
                 retry_after_s=1.0,
             )
             raise self._counted(timeout, pending.request) from None
-        except StepError as err:
+        except Exception as err:  # the worker's StepError, or any other failure of the step
             if owner:
                 self.sessions.release(pending.session)
+            if not isinstance(err, StepError):
+                log.error("step of session %r failed", pending.request.session_id, exc_info=err)
+                err = errors.internal()
             raise self._counted(err, pending.request) from None
         committed = pending.session.committed  # read while the step still holds the session
         if owner:
             self.sessions.release(pending.session)
-        return self._response(pending, result, committed)
+        try:
+            return self._response(pending, result, committed)
+        except StepError:
+            raise
+        except Exception:
+            log.exception("answering session %r failed", pending.request.session_id)
+            raise self._counted(errors.internal(), pending.request) from None
 
     def _counted(self, err: StepError, request: pb.StepRequest) -> StepError:
         err.session_id = err.session_id or request.session_id

@@ -18,6 +18,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 import mapdream
+from mapdream.model.checkpoint import CheckpointLimits
 
 ENV_PREFIX = "MAPDREAM_"
 
@@ -102,6 +103,17 @@ class ServerSettings(BaseSettings):
     queue_limit: int = Field(
         64, ge=1, description="steps waiting for the model at most; more get 503 + Retry-After"
     )
+    max_checkpoint_parameters: int = Field(
+        1_000_000_000,
+        ge=1,
+        description="parameters a loaded checkpoint may have at most, checked on its config and"
+        " file headers before any weight is allocated (more get 422 bad_checkpoint)",
+    )
+    max_checkpoint_bytes: int = Field(
+        4 * 2**30,
+        ge=1,
+        description="bytes a loaded checkpoint's files may hold together at most (more get 422)",
+    )
     request_timeout_s: float = Field(
         60.0, gt=0, description="longest wait for the model before a step gets 503"
     )
@@ -182,6 +194,10 @@ class ServerSettings(BaseSettings):
     def admin_enabled(self) -> bool:
         """Whether the admin routes exist (a non-empty token is configured)."""
         return self.admin_token is not None and bool(self.admin_token.get_secret_value())
+
+    def checkpoint_limits(self) -> CheckpointLimits:
+        """What a checkpoint this server loads may hold (model/checkpoint.py checks it)."""
+        return CheckpointLimits(self.max_checkpoint_parameters, self.max_checkpoint_bytes)
 
     def summary(self) -> dict[str, object]:
         """The resolved settings, for the start-up log (the admin token masked)."""

@@ -12,7 +12,7 @@ import re
 
 import numpy as np
 
-from mapdream.model.decoding import GREEDY, SamplingConfig
+from mapdream.model.decoding import GREEDY, MAX_TEMPERATURE, MIN_TEMPERATURE, SamplingConfig
 from mapdream_client import mapdream_pb2 as pb
 from mapdream_server import codec, errors
 from mapdream_server import zenoh_keys as keys
@@ -58,6 +58,12 @@ def validate_request(
             errors.INSTRUCTION_TOO_LONG,
             f"the instruction has {len(request.instruction)} characters; at most "
             f"{s.max_instruction_chars}",
+        )
+    if request.instruction and not request.instruction.strip():
+        raise StepError(
+            422,
+            errors.EMPTY_INSTRUCTION,
+            "the instruction is only whitespace: send the words, or leave it empty to go on",
         )
     n = len(request.frames)
     if n == 0:
@@ -108,13 +114,27 @@ def odometry_of(request: pb.StepRequest) -> list[tuple[float, float, float]] | N
 
 
 def sampling_of(options: pb.StepOptions) -> tuple[SamplingConfig, int]:
-    """The sampling settings of a request: greedy unless `sample`; (config, seed or 0)."""
-    if not options.HasField("sampling") or not options.sampling.sample:
+    """The sampling settings of a request: greedy unless `sample`; (config, seed or 0).
+
+    The temperature is checked even when greedy, so one rule holds: 0 (meaning 1.0) or in
+    the decoder's range (decoding.MIN_TEMPERATURE..MAX_TEMPERATURE, as float32 rounds them).
+    """
+    if not options.HasField("sampling"):
         return GREEDY, 0
     s = options.sampling
-    if not math.isfinite(s.temperature) or s.temperature < 0:
+    temperature = s.temperature or 1.0  # 0 (unset) means 1.0
+    if not _LOWEST <= temperature <= _HIGHEST:  # NaN fails this too
         raise StepError(
-            422, errors.BAD_SAMPLING, f"temperature must be >= 0 (0: 1.0), got {s.temperature}"
+            422,
+            errors.BAD_SAMPLING,
+            f"temperature must be 0 (meaning 1.0) or in [{MIN_TEMPERATURE}, {MAX_TEMPERATURE}],"
+            f" got {s.temperature}",
         )
-    temperature = s.temperature or 1.0
+    if not s.sample:
+        return GREEDY, 0
+    temperature = min(max(temperature, MIN_TEMPERATURE), MAX_TEMPERATURE)  # float32's 0.01
     return SamplingConfig(greedy=False, temperature=temperature, top_k=s.top_k), s.seed
+
+
+# the wire's temperature is a float32: its nearest values to the bounds count as the bounds
+_LOWEST, _HIGHEST = float(np.float32(MIN_TEMPERATURE)), float(np.float32(MAX_TEMPERATURE))

@@ -329,7 +329,7 @@ class ZenohBridge:
             result.error.CopyFrom(err.to_proto())
         except Exception:
             log.exception("zenoh: checkpoint announcement failed")
-            result.error.CopyFrom(_internal().to_proto())
+            result.error.CopyFrom(errors.internal().to_proto())
         assert self._result_publisher is not None  # declared in start()
         self._result_publisher.put(result.SerializeToString(), encoding=keys.PROTOBUF_ENCODING)
 
@@ -347,7 +347,7 @@ class ZenohBridge:
     ) -> pb.StepReply:
         if not isinstance(err, StepError):
             log.error("zenoh: unhandled error serving %s of robot %r", route, robot, exc_info=err)
-            err = _internal()
+            err = errors.internal()
         return self._counted(pb.StepReply(error=err.to_proto()), route, t0)
 
     def _counted(self, reply: pb.StepReply, route: str, t0: float) -> pb.StepReply:
@@ -413,7 +413,3 @@ class ZenohBridge:
                 actions.undeclare()
                 bev.undeclare()
             return pair
-
-
-def _internal() -> StepError:
-    return StepError(500, errors.INTERNAL, "internal error (logged)")

@@ -36,8 +36,47 @@ from torch import nn
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 CONFIG = "config.json"
-# the safetensors library's own limit: a larger header is a corrupt or hostile file
-MAX_SAFETENSORS_HEADER_BYTES = 100_000_000
+# a header names each tensor's dtype, shape and offsets: a few hundred bytes per tensor, so
+# 16 MiB is room for ~50,000 tensors; a larger one is a corrupt or hostile file
+MAX_SAFETENSORS_HEADER_BYTES = 16 * 2**20
+MAX_CONFIG_BYTES = 2**20  # config.json is a few kB
+
+
+@dataclass(frozen=True)
+class CheckpointLimits:
+    """The largest checkpoint a loader accepts, checked before any weight is allocated.
+
+    The defaults hold the compact model many times over and a 1B-parameter backbone in
+    float32; a server sets its own (`MAPDREAM_MAX_CHECKPOINT_PARAMETERS`, `..._BYTES`).
+    """
+
+    max_parameters: int = 1_000_000_000
+    max_bytes: int = 4 * 2**30  # all files together, as the manifest lists them
+
+    def check_files(self, directory: Path, manifest: Manifest) -> None:
+        """The files' total size (the manifest's, verified) and config.json's."""
+        total = sum(entry["bytes"] for entry in manifest.files.values())
+        if total > self.max_bytes:
+            raise CheckpointError(
+                f"checkpoint {directory} holds {total:,} bytes; this loader accepts at most "
+                f"{self.max_bytes:,}"
+            )
+        config_bytes = manifest.files[CONFIG]["bytes"]
+        if config_bytes > MAX_CONFIG_BYTES:
+            raise CheckpointError(
+                f"checkpoint {directory}: {CONFIG} has {config_bytes:,} bytes; at most "
+                f"{MAX_CONFIG_BYTES:,}"
+            )
+
+    def check_parameters(self, directory: Path, count: int) -> None:
+        if count > self.max_parameters:
+            raise CheckpointError(
+                f"checkpoint {directory}: its config.json builds a model of {count:,} "
+                f"parameters; this loader accepts at most {self.max_parameters:,}"
+            )
+
+
+Shapes = dict[str, tuple[int, ...]]  # tensor name -> shape
 
 
 class CheckpointError(ValueError):
@@ -234,8 +273,8 @@ def load_component(directory: Path, name: str, module: nn.Module) -> None:
         ) from None
 
 
-def _check_header_length(path: Path) -> None:
-    """The safetensors header length (first 8 bytes, little-endian) must fit the file."""
+def _check_header_length(path: Path) -> int:
+    """The safetensors header length (first 8 bytes, little-endian), which must fit the file."""
     size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(8)
@@ -245,6 +284,52 @@ def _check_header_length(path: Path) -> None:
             f"checkpoint {path.parent}: {path.name} is not a valid safetensors file: its "
             f"header length is {length} bytes, the file has {size}"
         )
+    return length
+
+
+def header_shapes(directory: Path, name: str) -> Shapes:
+    """The tensor shapes `<name>.safetensors` declares, read from its header alone (no
+    tensor is loaded). Raises CheckpointError for a missing file or a malformed header."""
+    path = directory / f"{name}.safetensors"
+    if path.is_symlink() or not path.is_file():
+        raise CheckpointError(f"checkpoint {directory} has no {path.name} (a regular file)")
+    length = _check_header_length(path)
+    with open(path, "rb") as f:
+        f.seek(8)
+        raw = f.read(length)
+    try:
+        header = json.loads(raw)
+        shapes = {
+            key: tuple(int(n) for n in entry["shape"])
+            for key, entry in header.items()
+            if key != "__metadata__"
+        }
+    except (ValueError, TypeError, KeyError, AttributeError) as err:
+        raise CheckpointError(
+            f"checkpoint {directory}: {path.name} has a malformed safetensors header ({err})"
+        ) from None
+    return shapes
+
+
+def check_shapes(directory: Path, name: str, expected: Shapes, found: Shapes) -> None:
+    """The tensors a config builds against the ones a file declares: the same names and
+    shapes, or a CheckpointError naming the first differences."""
+    if expected == found:
+        return
+    missing = sorted(set(expected) - set(found))
+    extra = sorted(set(found) - set(expected))
+    wrong = [
+        f"{k}: config.json {expected[k]}, file {found[k]}"
+        for k in sorted(set(expected) & set(found))
+        if expected[k] != found[k]
+    ]
+    details = [f"missing {k}" for k in missing] + [f"unexpected {k}" for k in extra] + wrong
+    more = f" (and {len(details) - 3} more)" if len(details) > 3 else ""
+    raise CheckpointError(
+        f"checkpoint {directory}: {name}.safetensors does not fit config.json: "
+        + "; ".join(details[:3])
+        + more
+    )
 
 
 def _check_finite(directory: Path, file_name: str, tensors: dict[str, torch.Tensor]) -> None:

@@ -134,6 +134,18 @@ class ModelConfig:
                 f"stop_gate_force must be in (0, 1] or None, got {self.stop_gate_force}"
             )
 
+    def repeated_blocks(self) -> int:
+        """How many blocks the model repeats (transformer layers, CNN stages, res blocks):
+        each holds a tensor at least, so a checkpoint's tensor count bounds it before the
+        model is built."""
+        return (
+            self.map_module.n_layers
+            + self.policy.n_layers
+            + len(self.frame.channels)
+            + len(self.bev.channels)
+            + self.bev.bottleneck_blocks
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists)."""
         return dataclasses.asdict(self)

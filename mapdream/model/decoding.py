@@ -18,18 +18,27 @@ import torch.nn.functional as F
 
 from mapdream.model.transformer import KVCache, PrefixKV, Transformer
 
+# The temperatures a sampler accepts. Below 1e-6 sampling is greedy in all but name (a logit
+# gap of 1e-4 is a factor e^100) and ever nearer float32's overflow (issue 39: 1e-45 made
+# inf - inf = NaN probabilities); above 100 every distribution is flat to float precision.
+MIN_TEMPERATURE = 1e-6
+MAX_TEMPERATURE = 100.0
+
 
 @dataclass(frozen=True)
 class SamplingConfig:
     """How tokens are chosen: greedy (argmax), or sampled with temperature and top-k."""
 
     greedy: bool = True
-    temperature: float = 1.0
+    temperature: float = 1.0  # in [MIN_TEMPERATURE, MAX_TEMPERATURE]
     top_k: int = 0  # 0: no restriction
 
     def __post_init__(self) -> None:
-        if self.temperature <= 0:
-            raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if not MIN_TEMPERATURE <= self.temperature <= MAX_TEMPERATURE:  # False for NaN too
+            raise ValueError(
+                f"temperature must be in [{MIN_TEMPERATURE}, {MAX_TEMPERATURE}], "
+                f"got {self.temperature}"
+            )
         if self.top_k < 0:
             raise ValueError(f"top_k must be >= 0, got {self.top_k}")
 
@@ -65,7 +74,8 @@ def _choose(
     Gumbel noise to sample with, the Gumbel-max trick, instead of drawing from `generator`)."""
     if sampling.temperature != 1.0:
         logits = logits / sampling.temperature
-    logp = F.log_softmax(logits, dim=-1)
+    # finite whatever the logits: an overflowing model must not turn into NaN probabilities
+    logp = F.log_softmax(logits.nan_to_num(nan=0.0, posinf=1e30, neginf=-1e30), dim=-1)
     if sampling.greedy:
         token = logp.argmax(dim=-1)
     elif gumbel is not None:

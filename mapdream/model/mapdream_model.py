@@ -19,7 +19,10 @@ from mapdream.model.bev_tokenizer import BEVTokenizer
 from mapdream.model.checkpoint import (
     CONFIG,
     CheckpointError,
+    CheckpointLimits,
     Manifest,
+    check_shapes,
+    header_shapes,
     load_component,
     read_manifest,
     write_checkpoint,
@@ -134,10 +137,18 @@ class MapDreamModel(nn.Module):
         )
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, map_location: str = "cpu") -> MapDreamModel:
-        """Load a checkpoint after verifying every file's hash; raises CheckpointError."""
+    def load(
+        cls,
+        directory: str | os.PathLike,
+        map_location: str = "cpu",
+        limits: CheckpointLimits | None = None,
+    ) -> MapDreamModel:
+        """Load a checkpoint after verifying every file's hash, and its config against the
+        files' headers and `limits` before any weight is allocated; raises CheckpointError."""
         d = Path(directory)
+        limits = limits or CheckpointLimits()
         manifest: Manifest = read_manifest(d)
+        limits.check_files(d, manifest)
         try:
             config = ModelConfig.from_dict(json.loads((d / CONFIG).read_text()))
         except (ValueError, TypeError) as err:
@@ -148,10 +159,36 @@ class MapDreamModel(nn.Module):
             tokenizer = TextTokenizer.load(d)
         except Exception as err:  # the tokenizers library raises its own exception types
             raise CheckpointError(f"checkpoint {d}: the tokenizer does not load: {err}") from None
+        cls._check_against_files(d, config, tokenizer, limits)
         model = cls(config, tokenizer, manifest.model_version)
         for name, module in model.components().items():
             load_component(d, name, module)
         return model.to(map_location).eval()
+
+    @classmethod
+    def _check_against_files(
+        cls, d: Path, config: ModelConfig, tokenizer: TextTokenizer, limits: CheckpointLimits
+    ) -> None:
+        """Build the model a config describes on the meta device (shapes, no memory) and hold
+        it against the limits and the tensors the files declare: a config that lies about a
+        size (d_model 10^6) is refused in milliseconds, not after building it for real."""
+        names = COMPONENTS + ((GATE,) if config.stop_gate else ())
+        found = {name: header_shapes(d, name) for name in names}
+        n_tensors = sum(len(shapes) for shapes in found.values())
+        if config.repeated_blocks() > n_tensors:  # each block holds a tensor at least
+            raise CheckpointError(
+                f"checkpoint {d}: config.json asks for {config.repeated_blocks()} layers and "
+                f"stages, more than the {n_tensors} tensors its files hold"
+            )
+        try:
+            with torch.device("meta"):
+                meta = cls(config, tokenizer)
+        except (ValueError, RuntimeError, AssertionError) as err:
+            raise CheckpointError(f"checkpoint {d}: {CONFIG} builds no model: {err}") from None
+        limits.check_parameters(d, sum(p.numel() for p in meta.parameters()))
+        for name, module in meta.components().items():
+            expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+            check_shapes(d, name, expected, found[name])
 
     def n_parameters(self) -> dict[str, int]:
         """Parameter count per component."""

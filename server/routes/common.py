@@ -8,6 +8,7 @@ or its JSON model, with `Retry-After` on 429 and 503 and `WWW-Authenticate` on 4
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Annotated
 
 from fastapi import Depends, Request, Response
@@ -72,9 +73,13 @@ def reply(request: Request, message: Message, status_code: int = 200) -> Respons
     return JSONResponse(codec.to_schema(message).model_dump(mode="json"), status_code)
 
 
-def error_reply(request: Request, err: StepError) -> Response:
-    """A `StepError` in the request's format, with its retry and auth headers."""
+def error_reply(
+    request: Request, err: StepError, headers: Mapping[str, str] | None = None
+) -> Response:
+    """A `StepError` in the request's format, with its retry and auth headers (and `headers`:
+    a 405's `Allow`)."""
     response = reply(request, err.to_proto(), err.status)
+    response.headers.update(headers or {})
     if err.status in (429, 503) and err.retry_after_s > 0:
         response.headers["Retry-After"] = str(max(1, math.ceil(err.retry_after_s)))
     if err.status == 401:

@@ -8,7 +8,7 @@ import shutil
 import pytest
 import torch
 
-from mapdream.model.checkpoint import CheckpointError, read_manifest, sha256_of
+from mapdream.model.checkpoint import CheckpointError, CheckpointLimits, read_manifest, sha256_of
 from mapdream.model.mapdream_model import COMPONENTS, MapDreamModel
 from tests.tiny_models import random_context
 
@@ -87,6 +87,57 @@ def test_mismatched_config_is_refused(saved, tmp_path):
     manifest["files"]["config.json"] = {"sha256": sha256_of(path), "bytes": path.stat().st_size}
     (other / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(
-        CheckpointError, match=r"\.safetensors does not fit config.json: size mismatch"
+        CheckpointError, match=r"\.safetensors does not fit config.json: .*config.json \(48"
     ):
         MapDreamModel.load(other)
+
+
+def _vouched_config(saved, out, **edits) -> None:
+    """A copy of `saved` whose config.json says `edits` (section -> fields), rehashed."""
+    shutil.copytree(saved, out)
+    cfg = json.loads((out / "config.json").read_text())
+    for section, fields in edits.items():
+        cfg[section].update(fields)
+    (out / "config.json").write_text(json.dumps(cfg))
+    manifest = json.loads((out / "manifest.json").read_text())
+    for name in manifest["files"]:
+        p = out / name
+        manifest["files"][name] = {"sha256": sha256_of(p), "bytes": p.stat().st_size}
+    (out / "manifest.json").write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize(
+    ("edits", "message"),
+    [
+        ({"map_module": {"d_model": 10**6}}, "parameters; this loader accepts at most"),
+        ({"map_module": {"d_model": 4096}}, "does not fit config.json"),
+        ({"policy": {"n_layers": 10**9}}, "more than the .* tensors its files hold"),
+        ({"policy": {"max_len": 10**12}}, "parameters; this loader accepts at most"),
+    ],
+)
+def test_a_config_that_lies_about_sizes_is_refused_before_any_weight_exists(
+    saved, tmp_path, monkeypatch, edits, message
+):
+    """Issue 39: d_model 10^6 built 9 GB of model before a shape check refused it."""
+    built = []
+    real_init = MapDreamModel.__init__
+
+    def counting_init(self, *args, **kwargs):
+        built.append(str(torch.get_default_device()))
+        real_init(self, *args, **kwargs)
+
+    monkeypatch.setattr(MapDreamModel, "__init__", counting_init)
+    _vouched_config(saved, tmp_path / "lies", **edits)
+    with pytest.raises(CheckpointError, match=message):
+        MapDreamModel.load(tmp_path / "lies")
+    assert all(device == "meta" for device in built), built
+
+
+def test_limits_bound_parameters_and_bytes(saved):
+    total = sum(f["bytes"] for f in read_manifest(saved).files.values())
+    n = sum(MapDreamModel.load(saved).n_parameters().values())
+    assert MapDreamModel.load(saved, limits=CheckpointLimits(n, total)).version == "v-test"
+    with pytest.raises(CheckpointError, match=f"{n:,} parameters; .* at most {n - 1:,}"):
+        MapDreamModel.load(saved, limits=CheckpointLimits(max_parameters=n - 1))
+    with pytest.raises(CheckpointError, match=f"holds {total:,} bytes"):
+        MapDreamModel.load(saved, limits=CheckpointLimits(max_bytes=total - 1))

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mapdream.model.config import ModelConfig, with_bev_size, with_history
-from mapdream.model.decoding import SamplingConfig
+from mapdream.model.decoding import MAX_TEMPERATURE, MIN_TEMPERATURE, SamplingConfig, _choose
 from mapdream.model.map_module import MapModule
 from mapdream.model.policy import ActionVocab, Policy
 from tests.tiny_models import random_context, tiny_config
@@ -51,6 +51,24 @@ def test_greedy_is_deterministic_and_sampling_is_seeded(tiny_model):
     x = tiny_model.map_module.generate(ctx, s, torch.Generator().manual_seed(5))
     y = tiny_model.map_module.generate(ctx, s, torch.Generator().manual_seed(5))
     assert torch.equal(x.tokens, y.tokens)
+
+
+@pytest.mark.parametrize("temperature", [0.0, 1e-45, 9e-7, 100.5, float("nan"), float("inf")])
+def test_a_temperature_outside_the_decoders_range_is_refused(temperature):
+    with pytest.raises(ValueError, match="temperature must be in"):
+        SamplingConfig(greedy=False, temperature=temperature)
+
+
+@pytest.mark.parametrize("temperature", [MIN_TEMPERATURE, MAX_TEMPERATURE])
+def test_the_range_edges_sample_finite_tokens_even_from_overflowing_logits(tiny_model, temperature):
+    ctx = random_context(tiny_model.config, batch=2, seed=3)
+    s = SamplingConfig(greedy=False, temperature=temperature)
+    out = tiny_model.map_module.generate(ctx, s, torch.Generator().manual_seed(1))
+    assert out.logprobs.isfinite().all()
+    assert ((out.tokens >= 0) & (out.tokens < tiny_model.config.bev.codebook_size)).all()
+    huge = torch.tensor([[3e38, -3e38, float("inf"), float("nan")]])  # a model overflowing
+    token, logp = _choose(huge, s, torch.Generator().manual_seed(0))
+    assert logp.isfinite().all() and 0 <= int(token) < 4
 
 
 @pytest.mark.parametrize("temperature,top_k", [(1.0, 0), (0.7, 5)])

@@ -17,6 +17,7 @@ from fastapi.testclient import TestClient
 
 from mapdream import pipeline
 from mapdream.model.mapdream_model import MapDreamModel, build_model
+from mapdream_client import mapdream_pb2 as pb
 from mapdream_server import codec
 from mapdream_server.http_app import create_app
 from mapdream_server.registry import ModelRegistry
@@ -177,3 +178,56 @@ def live_http(checkpoints) -> Iterator[tuple[str, StepService]]:
     finally:
         server.should_exit = True
         thread.join(30)
+
+
+class FailingStep:
+    """Wraps `pipeline.step`; `fail_next()` makes its next call raise (a model bug)."""
+
+    def __init__(self) -> None:
+        self.armed = False
+        self.failures = 0
+
+    def fail_next(self) -> None:
+        self.armed = True
+
+    def __call__(self, model, sessions, new_frames, **options):
+        if self.armed:
+            self.armed = False
+            self.failures += 1
+            raise RuntimeError("injected: probability tensor contains inf or nan")
+        return pipeline.step(model, sessions, new_frames, **options)
+
+
+Send = Callable[[pb.StepRequest], tuple[int, str]]  # a step over a transport: (status, code)
+
+
+def proto_step(session_id: str, image: np.ndarray, sequence: int, instruction: str = "",
+               reset: bool = False) -> pb.StepRequest:  # fmt: skip
+    """A one-frame StepRequest (PNG)."""
+    frame = pb.Frame(image=codec.encode_png(image), sequence=sequence)
+    return pb.StepRequest(
+        session_id=session_id, instruction=instruction, frames=[frame], reset=reset
+    )
+
+
+def a_failed_step_leaves_the_session_usable(send: Send, failing: FailingStep) -> int:
+    """Issue 39's scenario on one transport: after each injected failure (500 internal) the
+    session answers its next request: a retry of the same frame, a reset, another frame.
+    Returns how many 500s were answered."""
+    sid, images = "wedge", frames(3, 11)
+    assert send(proto_step(sid, images[0], 0, INSTRUCTION)) == (200, "")
+    nxt, answered_500 = 1, 0
+    for then in ("retry", "retry", "reset", "another image"):
+        failing.fail_next()
+        assert send(proto_step(sid, images[1], nxt)) == (500, "internal"), then
+        answered_500 += 1
+        if then == "retry":  # the same frame again: not 429 session_busy, not the 500 again
+            assert send(proto_step(sid, images[1], nxt)) == (200, ""), then
+            nxt += 1
+        elif then == "reset":
+            assert send(proto_step(sid, images[2], 0, INSTRUCTION, reset=True)) == (200, "")
+            nxt = 1
+        else:
+            assert send(proto_step(sid, images[2], nxt)) == (200, ""), then
+    assert failing.failures == answered_500
+    return answered_500

@@ -80,7 +80,19 @@ def _overflowing(p: Path) -> None:
 
 
 # name -> (what it breaks, applied to the checkpoint copy, rehash after?)
+def _edit_config(d: Path, section: str, **fields: object) -> None:
+    """A config.json that lies about a size: the weights stay as they were."""
+    config = json.loads((d / "config.json").read_text())
+    config[section].update(fields)
+    (d / "config.json").write_text(json.dumps(config))
+
+
 VARIANTS: dict[str, tuple[Callable[[Path], None], bool]] = {
+    # issue 39: without a check before allocating, 26 s and 9 GB to refuse
+    "config_d_model_1e6": (lambda d: _edit_config(d, "map_module", d_model=10**6), True),
+    "config_d_model_4096": (lambda d: _edit_config(d, "map_module", d_model=4096), True),
+    "config_layers_1e9": (lambda d: _edit_config(d, "policy", n_layers=10**9), True),
+    "config_max_len_1e12": (lambda d: _edit_config(d, "policy", max_len=10**12), True),
     "truncated": (lambda d: (d / POLICY).write_bytes((d / POLICY).read_bytes()[:5000]), True),
     "header_2_62": (
         lambda d: (d / POLICY).write_bytes(

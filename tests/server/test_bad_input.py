@@ -96,6 +96,24 @@ CASES = {
         422,
         "bad_sampling",
     ),
+    **{  # issue 39: float32 denormals overflowed the decoder (500); 3.4e38 answered nothing
+        f"temperature {t:g}": (
+            _body([GOOD], options={"sampling": {"sample": True, "temperature": t}}),
+            422,
+            "bad_sampling",
+        )
+        for t in (1e-45, 1e-40, 1e-38, 1e-30, 1e-7, 200.0, 3.4e38)
+    },
+    "temperature out of range, greedy": (
+        _body([GOOD], options={"sampling": {"sample": False, "temperature": 1e-45}}),
+        422,
+        "bad_sampling",
+    ),
+    "whitespace instruction, going on": (
+        _body([GOOD], instruction=" \t\n"),
+        422,
+        "empty_instruction",
+    ),
     "unknown field": (_body([GOOD], colour="red"), 422, "invalid_request"),
     "wrong type": (_body([GOOD], frames="x"), 422, "invalid_request"),
     "reset as a string": (_body([GOOD], reset="yes"), 422, "invalid_request"),
@@ -192,6 +210,22 @@ def test_a_body_over_the_limit_gets_413(client):
     _unchanged(client)
 
 
+@pytest.mark.parametrize("temperature", [1e-6, 0.01, 1.0, 100.0])
+def test_every_temperature_in_the_documented_range_answers(client, temperature):
+    sampling = {"sample": True, "temperature": temperature, "seed": 3}
+    r = client.post("/step", json=_body([GOOD], options={"sampling": sampling}))
+    assert r.status_code == 200, r.text
+    assert client.get("/v1/sessions/s").json()["step_count"] == 2
+
+
+def test_a_whitespace_instruction_is_422_on_a_new_session_too(client):
+    """Not 404 unknown_session: the instruction is there, it is only blank."""
+    for reset in (False, True):
+        r = json_step(client, f"new-{reset}", frames(1, 0), 0, " \u3000\t", reset=reset)
+        assert r.status_code == 422 and r.json()["code"] == "empty_instruction", r.text
+    _unchanged(client)
+
+
 def test_an_unknown_session_needs_an_instruction(client):
     r = json_step(client, "never-seen", frames(1, 0), 0)
     assert r.status_code == 404 and r.json()["code"] == "unknown_session"
@@ -208,7 +242,9 @@ def test_unknown_routes_answer_json_errors(client):
     r = client.get("/nowhere")
     assert r.status_code == 404 and r.json()["code"] == "not_found"
     r = client.get("/step")
-    assert r.status_code == 405
+    assert r.status_code == 405 and r.headers["allow"] == "POST"  # RFC 9110 asks for Allow
+    r = client.post("/v1/sessions/s")
+    assert r.status_code == 405 and set(r.headers["allow"].split(", ")) == {"GET", "DELETE"}
 
 
 @pytest.mark.parametrize("session_id", ["x" * 200, "a b", "semi;colon", "rob%23x"])

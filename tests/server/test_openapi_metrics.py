@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 from fastapi.routing import APIRoute
 
 from mapdream_server.routes import admin, ops, sessions, step
@@ -73,3 +75,26 @@ def test_metrics_count_requests_stages_sessions_and_the_model(serve):
     assert 'mapdream_steps_total{model_version="v1"} 1.0' in text
     assert "mapdream_sessions 1.0" in text and "mapdream_queue_depth 0.0" in text
     assert 'mapdream_model_info{role="live",version="v1"} 1.0' in text
+
+
+def test_the_document_is_as_strict_as_the_server(serve):
+    """Issue 39: bodies the schema admitted got 422 (no frames, an empty admin path)."""
+    client, _ = serve(max_frames_per_request=3, max_instruction_chars=50)
+    spec = client.get("/openapi.json").json()["components"]["schemas"]
+    step = spec["StepRequest"]
+    assert "frames" in step["required"] and "session_id" in step["required"]
+    frames = step["properties"]["frames"]
+    assert (frames["minItems"], frames["maxItems"]) == (1, 3)
+    instruction = step["properties"]["instruction"]
+    assert instruction["maxLength"] == 50
+    pattern = re.compile(instruction["pattern"])
+    assert pattern.search("go") and pattern.search("") and not pattern.search(" \t")
+    temperature = spec["Sampling"]["properties"]["temperature"]
+    assert {"type": "number", "enum": [0]} in temperature["anyOf"]
+    assert spec["CheckpointLoad"]["properties"]["path"]["minLength"] == 1
+    # what the document refuses, the server refuses
+    assert client.post("/step", json={"session_id": "0"}).json()["code"] == "no_frames"
+    assert (
+        client.post("/step", json={"session_id": "0", "frames": [], "instruction": " "}).status_code
+        == 422
+    )

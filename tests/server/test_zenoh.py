@@ -30,9 +30,12 @@ from tests.server.conftest import (
     INSTRUCTION,
     TOKEN,
     CountingStep,
+    FailingStep,
+    a_failed_step_leaves_the_session_usable,
     frames,
     free_port,
     make_settings,
+    proto_step,
     session_idle,
 )
 from tests.server.conftest import wait_until as _wait_until
@@ -491,3 +494,29 @@ def test_a_taken_endpoint_fails_the_start_loudly(server, checkpoints):
     with pytest.raises(RuntimeError, match="cannot open the Zenoh session"):
         bridge.start()
     bridge.close()
+
+
+# --- failures inside a step (issue 39) ---------------------------------------------------------
+
+
+def test_after_a_model_failure_the_zenoh_session_takes_its_next_request(start_server, connect):
+    failing = FailingStep()
+    served = start_server(step_fn=failing)
+    robot = connect(served.endpoint)
+
+    def send(request: pb.StepRequest) -> tuple[int, str]:
+        reply = query_step(robot, request)
+        if reply.WhichOneof("result") == "response":
+            return 200, ""
+        return reply.error.status, reply.error.code
+
+    answered = a_failed_step_leaves_the_session_usable(send, failing)
+    metrics = served.service.metrics
+    counted = metrics.step_errors.labels(code="internal")._value.get()
+    assert counted == answered
+    assert metrics.requests.labels(route="zenoh/step", status="500")._value.get() == answered
+
+
+def test_a_whitespace_instruction_is_422_over_zenoh_too(server, robot):
+    reply = query_step(robot, proto_step("blank", frames(1, 0)[0], 0, "  \t"))
+    assert (reply.error.status, reply.error.code) == (422, "empty_instruction")
