@@ -33,7 +33,14 @@ def main(argv: list[str] | None = None) -> int:
     sim.add_argument("--runs", type=int, default=3, help="runs; medians are reported (default 3)")
     sim.add_argument("--rgb", type=int, default=128, help="RGB frame size in px (default 128)")
     sim.add_argument("--bev", type=int, default=96, help="BEV size in px (default 96)")
-    mdl = sub.add_parser("model", help="step latency, throughput, FLOPs and token budgets")
+    mdl = sub.add_parser(
+        "model",
+        help="step latency, throughput, FLOPs and token budgets (about 4.5 min)",
+        description="The step's latency, throughput, FLOPs and token budgets. Takes about "
+        "4.5 minutes on a 2-core CPU at the defaults (--steps 30 --threads 2; --baseline "
+        "adds about 3 min): it prints its estimate at the start, then one line per phase "
+        "with the time elapsed and left, on stderr (stdout keeps the figures).",
+    )
     mdl.add_argument("--json", action="store_true", help="print one JSON object")
     mdl.add_argument(
         "--checkpoint", type=Path, help="checkpoint directory (default: untrained model)"

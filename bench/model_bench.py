@@ -172,16 +172,98 @@ def compare_latency(
     }
 
 
+# Seconds each phase takes at the defaults (--steps 30, --threads 2) on a 2-core x86 CPU,
+# for the estimate printed at the start: the phases' shares of one run here (a busy machine,
+# 12.8 min) scaled to the 4.5 min of a quiet one (issue 40). Once the first phase has timed
+# this machine's batch-1 steps, the estimate is rescaled to them.
+REFERENCE_PHASE_S = {
+    "batch 1": 33.0,
+    "batch 8": 57.0,
+    "FLOPs of one step": 17.0,
+    "matmul peak": 2.0,
+    "144-token budget": 44.0,
+    "576-token budget": 72.0,
+    "map without KV cache": 21.0,
+    "d256 x 4 map module": 23.0,
+}
+REFERENCE_STEPS = 30
+BASELINE_ROUNDS = 3
+
+
+def estimate_s(steps: int, baseline: bool, scale: float = 1.0) -> float:
+    """The bench's expected duration: the reference phases, the step-bound ones scaled by
+    `steps` (batch 1, batch 8 and the baseline rounds), all by `scale` (this machine)."""
+    ref = REFERENCE_PHASE_S
+    per_step = ref["batch 1"] / (REFERENCE_STEPS + 9)  # 9 warm-up steps
+    total = sum(ref.values()) - ref["batch 1"] - ref["batch 8"]
+    total += per_step * (steps + 9)
+    total += ref["batch 8"] * (max(steps // 3, 5) + 9) / (max(REFERENCE_STEPS // 3, 5) + 9)
+    if baseline:
+        total += 2 * BASELINE_ROUNDS * per_step * (steps + 9)
+    return total * scale
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.1f} min"
+
+
+class Progress:
+    """One stderr line per phase: its number, name, the elapsed time and, after the first
+    phase, the estimated time left (from this machine's own batch-1 steps)."""
+
+    def __init__(self, steps: int, baseline: bool, out=None, clock=time.perf_counter) -> None:
+        self.steps, self.baseline, self.clock = steps, baseline, clock
+        self.out = out if out is not None else sys.stderr
+        self.names = [*REFERENCE_PHASE_S, *(["baseline rounds"] if baseline else [])]
+        self.t0 = clock()
+        self.scale: float | None = None
+        self.done = 0
+
+    def say(self, text: str) -> None:
+        print(text, file=self.out, flush=True)
+
+    def start(self) -> None:
+        self.say(
+            f"mapdream-bench model: {len(self.names)} phases, about "
+            f"{_minutes(estimate_s(self.steps, self.baseline))} on a 2-core CPU at "
+            "--threads 2; one line per phase follows (stderr)"
+        )
+
+    def phase(self, name: str) -> None:
+        """Call before each phase, in the order of `names`."""
+        elapsed = self.clock() - self.t0
+        if self.done == 1 and REFERENCE_PHASE_S["batch 1"] > 0:
+            ref_b1 = REFERENCE_PHASE_S["batch 1"] * (self.steps + 9) / (REFERENCE_STEPS + 9)
+            self.scale = elapsed / ref_b1
+        left = ""
+        if self.scale is not None:
+            total = estimate_s(self.steps, self.baseline, self.scale)
+            left = f", about {_minutes(max(total - elapsed, 0.0))} left"
+        self.done += 1
+        self.say(f"[{self.done}/{len(self.names)}] {name} ({_minutes(elapsed)} elapsed{left})")
+
+
 def run_model_bench(
-    checkpoint: Path | None, steps: int = 30, threads: int = 2, baseline: Path | None = None
+    checkpoint: Path | None,
+    steps: int = 30,
+    threads: int = 2,
+    baseline: Path | None = None,
+    progress: Progress | None = None,
 ) -> dict:
     """All figures of `mapdream-bench model`, as one dict (`baseline`: also the step
-    latency of that checkpoint, measured side by side)."""
+    latency of that checkpoint, measured side by side). `progress` reports each phase
+    (default: lines on stderr)."""
+    progress = progress or Progress(steps, baseline is not None)
+    progress.start()
     torch.set_num_threads(threads)
     model = load_or_build(checkpoint)
+    progress.phase("batch 1")
     b1 = time_steps(model, 1, steps)
+    progress.phase("batch 8")
     b8 = time_steps(model, 8, max(steps // 3, 5))
+    progress.phase("FLOPs of one step")
     flops = step_flops(model)
+    progress.phase("matmul peak")
     peak = matmul_gflops()
     achieved = flops / (b1["p50_ms"] / 1e3) / 1e9
     budgets = {}
@@ -193,7 +275,9 @@ def run_model_bench(
                 "map_ms": b1["stages_p50_ms"]["map_ms"],
             }
             continue
-        bigger = load_or_build(None, with_bev_size(model.config, size))
+        bigger_config = with_bev_size(model.config, size)
+        progress.phase(f"{bigger_config.bev.n_tokens}-token budget")
+        bigger = load_or_build(None, bigger_config)
         t = time_steps(bigger, 1, 5 if size == 384 else 10, warmup=2)
         budgets[str(bigger.config.bev.n_tokens)] = {
             "bev_px": size,
@@ -203,15 +287,20 @@ def run_model_bench(
     wide = dataclasses.replace(
         ModelConfig(), map_module=TransformerConfig(d_model=256, n_layers=4, n_heads=4, max_len=200)
     )
+    progress.phase("map without KV cache")
+    without_cache = no_cache_map_ms(model)
+    progress.phase("d256 x 4 map module")
     wide_model = load_or_build(None, wide)
     alternatives = {
         "map_ms_default_kv_cache": b1["stages_p50_ms"]["map_ms"],
-        "map_ms_without_kv_cache": no_cache_map_ms(model),
+        "map_ms_without_kv_cache": without_cache,
         "map_ms_d256_l4": time_steps(wide_model, 1, 10, warmup=2)["stages_p50_ms"]["map_ms"],
     }
     compared = {}
     if baseline is not None:
+        progress.phase("baseline rounds")
         compared = {"vs_baseline": compare_latency(model, MapDreamModel.load(baseline), steps)}
+    progress.say(f"done in {_minutes(progress.clock() - progress.t0)}")
     return {
         **compared,
         "model_version": model.version,

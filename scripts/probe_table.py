@@ -83,8 +83,6 @@ ROWS: list[tuple[str, Callable[[dict], str]]] = [
         "opening turn: the map puts the goal that side",
         lambda r: _opening(r, "map_goal_on_that_side"),
     ),
-    ("bend: the policy turns the expert's way", lambda r: _bend(r, "policy_turns_that_way")),
-    ("bend: the map puts the goal that side", lambda r: _bend(r, "map_goal_on_that_side")),
     (
         "first-action agreement: generated / constant maps",
         lambda r: " / ".join(
@@ -109,11 +107,6 @@ ROWS: list[tuple[str, Callable[[dict], str]]] = [
 def _opening(r: dict, key: str) -> str:
     o = r.get("opening_turn")
     return "-" if not o else f"{_pct(o[key])} of {o['episodes']}"
-
-
-def _bend(r: dict, key: str) -> str:
-    b = r.get("bend_turn")
-    return "-" if not b or not b["expert_turns"] else f"{_pct(b[key])} of {b['expert_turns']}"
 
 
 def table(reports: dict[str, dict], rows: list[tuple[str, Callable[[dict], str]]]) -> str:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The Stage-2 recipe of the shipped model (spt-map-seed9+room-gate+rft200) on a 2-core CPU
+# The Stage-2 recipe of the shipped model (mapdream-compact-v3) on a 2-core CPU
 # (about 20 min of RFT, then the evaluation; docs/rft.md): GRPO joint fine-tuning of the
 # room-gated SPT model online in the simulator on the 300 train houses for 200 steps with the
 # compact model's settings (try 10 plus the progress term), then the 600-episode evaluation.

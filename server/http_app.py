@@ -16,6 +16,7 @@ import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
+import zenoh
 from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
@@ -97,6 +98,7 @@ def create_app(
     settings: ServerSettings | None = None,
     registry: ModelRegistry | None = None,
     service: StepService | None = None,
+    zenoh_session: zenoh.Session | None = None,
 ) -> FastAPI:
     """The HTTP app over one `StepService`.
 
@@ -105,6 +107,8 @@ def create_app(
         registry: the models; None: a new one that loads `settings.checkpoint_dir` at start.
         service: a prepared service (tests pass one with a wrapped pipeline or fake clock);
             it overrides `settings` and `registry`.
+        zenoh_session: a session already open on the listen endpoints (the CLI opens it
+            first to report a taken port plainly); the bridge declares on it and closes it.
     """
     if service is not None:
         settings, registry = service.settings, service.registry
@@ -119,7 +123,7 @@ def create_app(
         bridge = ZenohBridge(service) if settings.zenoh_enabled else None
         try:
             if bridge is not None:
-                bridge.start()  # a taken endpoint fails the start-up, loudly
+                bridge.start(zenoh_session)  # a taken endpoint fails the start-up, loudly
             app.state.zenoh = bridge
             if load_at_start:
                 _load_in_background(service, str(settings.checkpoint_dir))

@@ -60,6 +60,36 @@ def zenoh_config(settings: ServerSettings) -> zenoh.Config:
     return config
 
 
+class ZenohOpenError(RuntimeError):
+    """The Zenoh session cannot open; `taken` is the listen endpoint already in use, if any."""
+
+    def __init__(self, message: str, taken: str | None = None) -> None:
+        super().__init__(message)
+        self.taken = taken
+
+
+def open_session(settings: ServerSettings) -> zenoh.Session:
+    """A Zenoh session on the settings' endpoints (`ZenohBridge.start` declares on it).
+
+    Raises:
+        ZenohOpenError: the config file or an endpoint is refused; `taken` names the listen
+            endpoint already in use when that is why.
+    """
+    try:
+        return zenoh.open(zenoh_config(settings))
+    except zenoh.ZError as err:
+        text = str(err)
+        taken = None
+        if "address already in use" in text.lower():
+            named = [e for e in settings.zenoh_listen if e.split("#", 1)[0] in text]
+            taken = named[0] if named else ", ".join(settings.zenoh_listen)
+        raise ZenohOpenError(
+            f"cannot open the Zenoh session (listen {settings.zenoh_listen}, connect "
+            f"{settings.zenoh_connect}): {text}",
+            taken,
+        ) from err
+
+
 class _Lanes:
     """One FIFO of pending work per lane (robot); at most one task drains a lane at a time.
 
@@ -142,20 +172,18 @@ class ZenohBridge:
 
     # --- life --------------------------------------------------------------------------------
 
-    def start(self) -> None:
+    def start(self, session: zenoh.Session | None = None) -> None:
         """Open the session, declare the queryables, subscribers and the liveliness token.
 
+        Args:
+            session: one already opened by `open_session` (the CLI opens it before uvicorn
+                starts, to report a taken port in one line); the bridge closes it.
+
         Raises:
-            RuntimeError: the session cannot open (e.g. a listen endpoint is taken).
+            ZenohOpenError: the session cannot open (e.g. a listen endpoint is taken).
         """
         s = self.settings
-        try:
-            session = zenoh.open(zenoh_config(s))
-        except zenoh.ZError as err:
-            raise RuntimeError(
-                f"cannot open the Zenoh session (listen {s.zenoh_listen}, connect "
-                f"{s.zenoh_connect}): {err}"
-            ) from err
+        session = session if session is not None else open_session(s)
         self.session = session
         self._result_publisher = session.declare_publisher(
             keys.ADMIN_CHECKPOINT_RESULT, encoding=keys.PROTOBUF_ENCODING, **_QOS

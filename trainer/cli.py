@@ -9,9 +9,7 @@ from pathlib import Path
 from mapdream.sim.splits import SPLITS
 from mapdream_trainer import (
     collect,
-    counterfactual,
     evaluate,
-    instruction_probe,
     probe,
     push,
     rft,
@@ -74,15 +72,6 @@ def build_parser() -> argparse.ArgumentParser:
             "labels as shards that StepSampleDataset streams. Rerunning resumes.",
         )
     )
-    counterfactual.add_arguments(
-        sub.add_parser(
-            "counterfactual",
-            help="relabel every collected state for another episode of its house (its "
-            "instruction, the expert's chunk and the GT BEV map): spt --counterfactual",
-            description=counterfactual.__doc__.split("\n\n", 2)[1],
-            formatter_class=argparse.RawDescriptionHelpFormatter,
-        )
-    )
     spt.add_arguments(
         sub.add_parser(
             "spt",
@@ -115,21 +104,12 @@ def build_parser() -> argparse.ArgumentParser:
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
     )
-    instruction_probe.add_arguments(
-        sub.add_parser(
-            "probe-instruction",
-            help="how well the instruction alone gives the path's first leg and the goal's "
-            "direction: a head on a checkpoint's frozen map module, or the same transformer "
-            "from scratch",
-            description=instruction_probe.__doc__.split("\n\n", 1)[1],
-            formatter_class=argparse.RawDescriptionHelpFormatter,
-        )
-    )
     stop_gate.add_arguments(
         sub.add_parser(
             "stop-gate",
-            help="train a stop gate for a checkpoint: STOP is vetoed where the goal is judged "
-            "out of reach from the instruction and frames (no map); writes the gated model",
+            help="train a room gate for a checkpoint: STOP is vetoed unless the agent is judged "
+            "in a room of the goal's type (from the instruction and frames, no map); writes the "
+            "gated model",
             description=stop_gate.__doc__.split("\n\n", 1)[1],
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
@@ -170,14 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         return collect.run_cli(args)
     if args.command == "spt":
         return spt.run_cli(args)
-    if args.command == "counterfactual":
-        return counterfactual.run_cli(args)
     if args.command == "eval":
         return evaluate.run_cli(args)
     if args.command == "probe":
         return probe.run_cli(args)
-    if args.command == "probe-instruction":
-        return instruction_probe.run_cli(args)
     from mapdream_trainer import data
 
     spec = data.resolve_split(args.split, args.scenes, args.episodes_per_scene)

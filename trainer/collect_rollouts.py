@@ -16,7 +16,7 @@ import multiprocessing as mp
 import queue
 import time
 import traceback
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -73,24 +73,10 @@ class ExpertLabeler:
 
         return instead
 
-    def chunk(
-        self, pose: Pose, n: int, proposed: Sequence[int] = (), accept_stop_within_m: float = 0.0
-    ) -> np.ndarray:
-        """The expert's next n actions from `pose`, STOP-padded after a STOP: (n,) int8.
-
-        A STOP that `proposed` makes where the expert's chunk has brought the agent within
-        `accept_stop_within_m` of the goal (geodesic, on the expert's field) counts as the
-        expert's: RFT's reward can score STOP by the success rule rather than by the
-        expert's own stop radius.
-        """
+    def chunk(self, pose: Pose, n: int) -> np.ndarray:
+        """The expert's next n actions from `pose`, STOP-padded after a STOP: (n,) int8."""
         out = np.zeros(n, np.int8)
         for i in range(n):
-            if (
-                i < len(proposed)
-                and int(proposed[i]) == STOP
-                and self.expert.field.at(pose.x, pose.z) <= accept_stop_within_m
-            ):
-                break  # out[i:] is STOP already
             out[i] = a = self.action(pose)
             if a == STOP:
                 break

@@ -13,13 +13,12 @@ from mapdream.sim.episode import Episode, EpisodeGT
 from mapdream.sim.r2r_format import (
     InstructionVocab,
     ReferenceDataNotFoundError,
-    read_episodes,
-    read_gt,
     read_split,
     reference_split_paths,
     split_paths,
     write_split,
 )
+from mapdream.sim.reference_stats import SHIPPED_PATH, reference_stats
 from mapdream.sim.splits import SplitSpec, get_split, iter_split
 from mapdream.sim.stats import compare_stats, split_stats
 
@@ -78,20 +77,21 @@ def cmd_stats(spec: SplitSpec, data_dir: Path | None, as_json: bool, check: bool
     else:
         print(_stats_table(synthetic, reference))
     if missing:
-        print(f"note: no comparison with R2R-CE: {missing}", file=sys.stderr)
+        print(f"note: {missing}", file=sys.stderr)
     for failure in failures:
         print(f"mismatch: {failure}", file=sys.stderr)
     return 1 if check and failures else 0
 
 
 def _reference_stats() -> tuple[dict | None, str]:
-    """(the real R2R-CE val_unseen statistics, '') or (None, how to add the reference)."""
+    """(the R2R-CE val_unseen statistics, '') from the real files when they are found, else
+    (the same numbers shipped with the package, a note on where the real files go)."""
     try:
-        ep_path, gt_path = reference_split_paths("val_unseen")
+        reference_split_paths("val_unseen")
     except ReferenceDataNotFoundError as err:
-        return None, str(err)
-    ref_episodes, _ = read_episodes(ep_path)
-    return split_stats(ref_episodes, read_gt(gt_path)), ""
+        stats, _ = reference_stats()
+        return stats, f"R2R-CE figures from the shipped {SHIPPED_PATH.name}; {err}"
+    return reference_stats()[0], ""
 
 
 def _stats_table(synthetic: dict, reference: dict | None) -> str:

@@ -12,11 +12,6 @@ the roll-in frames enter the history without decisions (`pipeline.observe`). The
 rollouts then run in lock-step, one batched `step` per decision, each in its own copy of
 the session and of the simulator state.
 
-Policy starts (`RFT --start-trajectories`, beyond the paper): the roll-in replays an
-agent's own recorded trajectory (an `eval` record on the training split) instead, so the
-groups start where that policy goes, overshoots of the goal included; with
-`goal_start_frac` the start is one of its states within 3 m of the goal, where it has any.
-
 Groups: the G samples of decision k of the G rollouts of one start form a group (their
 advantages are normalized together). A rollout that has ended (STOP, or the step budget)
 leaves a masked-out hole in its later groups.
@@ -27,13 +22,16 @@ scored and updated like the others (its old log-probs are the policy's own, teac
 on the same context and map, so its ratio starts at 1). Why: STOP is right at few states
 and a policy that under-stops rarely samples it there, so a group at the goal seldom holds
 a rewarded STOP, while wrong STOPs elsewhere are punished; the expert's chunk puts one in.
+
+Rollouts are ungated: GRPO's teacher-forced log-probs replay no stop-gate veto, so a model
+whose gate acts is refused (`rft` sets an init's gate threshold to 0 for its rollouts and
+writes its checkpoints gated as the init was).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -41,10 +39,10 @@ import torch
 from mapdream.model.context import StepContext
 from mapdream.model.decoding import SamplingConfig
 from mapdream.model.mapdream_model import MapDreamModel
-from mapdream.pipeline import new_session, observe, step, step_context, stop_gate_bias
+from mapdream.pipeline import new_session, observe, step, step_context
 from mapdream.sim.episode import Action, Episode, EpisodeGT
 from mapdream.sim.expert import ExpertConfig, ShortestPathExpert
-from mapdream.sim.metrics import SUCCESS_DISTANCE_M, read_records
+from mapdream.sim.metrics import SUCCESS_DISTANCE_M
 from mapdream_trainer.collect_rollouts import ExpertLabeler, NoisyExpert
 from mapdream_trainer.grpo import chunk_reward
 
@@ -64,9 +62,7 @@ class RolloutSettings:
     goal_start_frac: float = 0.25  # starts drawn from the last GOAL_WINDOW steps of the path
     stop_radius_m: float = 0.5  # the labelling expert says STOP within this geodesic distance
     expert_in_group: float = 0.0  # chance per decision that one rollout follows a* (see above)
-    accept_stop_within_m: float = 0.0  # a sampled STOP this close to the goal scores as a*'s
     progress_coef: float = 0.0  # + coef * the chunk's geodesic progress / its most possible
-    wrong_stop_penalty: float = 0.0  # - this for a STOP beyond the success distance
 
 
 @dataclass
@@ -80,14 +76,11 @@ class RolloutBatch:
     action_logp_old: torch.Tensor  # (B, N + 1)
     action_reward: torch.Tensor  # (B,)
     format_reward: torch.Tensor  # (B,)
-    progress_reward: torch.Tensor  # (B,) shaping: 0 unless `progress_coef`, `wrong_stop_penalty`
+    progress_reward: torch.Tensor  # (B,) shaping: 0 unless `progress_coef`
     sample_mask: torch.Tensor  # (B,) bool: the sample exists
     group_size: int
     rollouts_ended: int = 0  # rollouts that ended (STOP or budget) within their K steps
     stops_at_goal: int = 0  # of those, STOPs within 3 m of the goal
-    # (B, V) the stop gate's veto each chunk was sampled under (`pipeline.stop_gate_bias`),
-    # replayed by the update; None: ungated rollouts
-    action_bias: torch.Tensor | None = None
 
     @property
     def rewards(self) -> torch.Tensor:
@@ -117,7 +110,6 @@ class RolloutBatch:
             batches[0].group_size,
             sum(b.rollouts_ended for b in batches),
             sum(b.stops_at_goal for b in batches),
-            cat("action_bias"),
         )
 
 
@@ -137,43 +129,10 @@ def roll_in_length(n_actions: int, goal_start_frac: float, rng: np.random.Genera
     return int(rng.integers(low, last + 1))
 
 
-@dataclass(frozen=True)
-class Trajectory:
-    """An agent's recorded moves in one episode, and the geodesic distance before each."""
-
-    actions: tuple[int, ...]  # up to its STOP (excluded)
-    distances_m: tuple[float, ...]  # len(actions) + 1: before each move, and after the last
-
-    def start_index(self, goal_start_frac: float, rng: np.random.Generator) -> int:
-        """How many of its moves to replay: uniform over its states, or (with probability
-        goal_start_frac) over those within the success distance of the goal, if any."""
-        near = [i for i, d in enumerate(self.distances_m) if d <= SUCCESS_DISTANCE_M]
-        if near and rng.random() < goal_start_frac:
-            return int(near[rng.integers(len(near))])
-        return int(rng.integers(len(self.actions) + 1))
-
-
-def read_trajectories(eval_dir: str | Path) -> dict[int, Trajectory]:
-    """The trajectories of an `eval --out DIR` run, by episode id."""
-    out = {}
-    for r in read_records(Path(eval_dir) / "episodes.jsonl"):
-        ids = [int(Action[a]) for a in r["actions"]]
-        # an episode the step budget ended: its last state has no step left to start from
-        n = ids.index(STOP) if STOP in ids else len(ids) - 1
-        out[int(r["episode_id"])] = Trajectory(tuple(ids[:n]), tuple(r["distances_m"][: n + 1]))
-    return out
-
-
-def _roll_in(
-    sim, obs, gt: EpisodeGT, labeler: ExpertLabeler, cfg, rng, trajectory: Trajectory | None
-) -> list:
+def _roll_in(sim, obs, gt: EpisodeGT, labeler: ExpertLabeler, cfg, rng) -> list:
     """The start state: the noisy expert driven from the start for a random part of the
-    path, or a random prefix of `trajectory` replayed; the observations it made."""
+    path; the observations it made."""
     seen = [obs]
-    if trajectory is not None:
-        for action in trajectory.actions[: trajectory.start_index(cfg.goal_start_frac, rng)]:
-            seen.append(sim.step(action))
-        return seen
     policy = NoisyExpert(labeler.action, rng, cfg.roll_in_beta, cfg.roll_in_detour)
     for _ in range(roll_in_length(len(gt.actions), cfg.goal_start_frac, rng)):
         action = policy(sim.pose, obs)
@@ -194,19 +153,19 @@ def sample_group(
     cfg: RolloutSettings,
     rng: np.random.Generator,
     generator: torch.Generator,
-    trajectory: Trajectory | None = None,
 ) -> RolloutBatch:
-    """One start state of `episode` (on `trajectory` if given), G rollouts of K decisions
-    from it, every chunk scored.
+    """One start state of `episode`, G rollouts of K decisions from it, every chunk scored.
 
     Returns K' groups of G rows (K' <= K: decisions after every rollout ended are dropped).
     """
+    if _gate_acts(model):
+        raise ValueError("RFT rolls out ungated: set the stop gate's threshold to 0 first")
     obs = sim.reset(episode)
     gx, _, gz = episode.goal_position
     stop = ExpertConfig(stop_radius_m=cfg.stop_radius_m)
     expert = ShortestPathExpert.toward(sim.grid, gx, gz, stop, motion=sim.motion)
     labeler = ExpertLabeler(expert, sim.grid, sim.motion)
-    seen = _roll_in(sim, obs, gt, labeler, cfg, rng, trajectory)
+    seen = _roll_in(sim, obs, gt, labeler, cfg, rng)
     g_size, n_act = cfg.group_size, model.config.chunk_actions
     session = new_session(model, episode.instruction_text)
     if len(seen) > 1:
@@ -234,19 +193,12 @@ def sample_group(
         )  # fmt: skip
         ctx = step_context(model, live)
         guided = rng.random() < cfg.expert_in_group
-        bias = _veto(model, results)
         rewards = []
         for j, (g, result) in enumerate(zip(idx, results, strict=True)):
             sim.restore(snaps[g])
+            expert_chunk = labeler.chunk(sim.pose, n_act)
             if guided and j == 0:
-                expert_chunk = labeler.chunk(sim.pose, n_act)
                 result = results[0] = _as_expert(model, ctx, result, expert_chunk, cfg)
-                if bias is not None:  # scored as the policy's own chunk, unvetoed
-                    bias[0] = 0.0
-            else:
-                expert_chunk = labeler.chunk(
-                    sim.pose, n_act, result.actions, cfg.accept_stop_within_m
-                )
             reward = chunk_reward(result.actions, expert_chunk, result.valid)
             distance_before_m = sim.distance_to_goal()
             pending[g] = []
@@ -258,16 +210,13 @@ def sample_group(
             shaping = cfg.progress_coef * float(np.clip(progress, -1.0, 1.0))
             stopped = sim.episode_over and action == STOP
             near = sim.distance_to_goal() <= SUCCESS_DISTANCE_M
-            # a wrong STOP scores no progress, a wrong step below 0: without this, stopping
-            # is the safe choice wherever the policy is unsure
-            shaping -= cfg.wrong_stop_penalty * (stopped and not near)
             rewards.append((reward, shaping))
             if sim.episode_over:
                 alive[g] = False
                 ended += 1
                 at_goal += int(stopped and near)
             snaps[g] = sim.snapshot()
-        groups.append(_group_rows(idx, g_size, ctx, results, rewards, bias))
+        groups.append(_group_rows(idx, g_size, ctx, results, rewards))
     batch = RolloutBatch.concat([_as_batch(rows, g_size) for rows in groups])
     batch.rollouts_ended, batch.stops_at_goal = ended, at_goal
     return batch
@@ -279,13 +228,6 @@ def _gate_acts(model: MapDreamModel) -> bool:
     return model.stop_gate is not None and (
         c.stop_gate_threshold > 0 or c.stop_gate_force is not None
     )
-
-
-def _veto(model: MapDreamModel, results) -> torch.Tensor | None:
-    """The logit bias (B, V) each result's chunk was sampled under; None when ungated."""
-    if not _gate_acts(model):
-        return None
-    return stop_gate_bias(model, torch.tensor([r.goal_reach for r in results]))
 
 
 @torch.no_grad()
@@ -307,9 +249,7 @@ def _as_expert(model: MapDreamModel, ctx: StepContext, result, expert_chunk, cfg
     )
 
 
-def _group_rows(
-    idx: list[int], g_size: int, ctx: StepContext, results, rewards, bias: torch.Tensor | None
-) -> dict:
+def _group_rows(idx: list[int], g_size: int, ctx: StepContext, results, rewards) -> dict:
     """One decision's samples laid out as G rows: rollouts that ended reuse row 0, masked."""
     rows = [idx.index(g) if g in idx else 0 for g in range(g_size)]
     pick = torch.tensor(rows)
@@ -328,7 +268,6 @@ def _group_rows(
         "format_reward": torch.tensor([r.format for r, _ in rewards])[pick],
         "progress_reward": torch.tensor([p for _, p in rewards], dtype=torch.float32)[pick],
         "sample_mask": torch.tensor([g in idx for g in range(g_size)]),
-        "action_bias": None if bias is None else bias[pick],
     }
 
 

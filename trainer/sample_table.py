@@ -26,32 +26,15 @@ from mapdream.model.context import StepContext
 from mapdream.model.frame_encoder import FrameEncoder, resize_frames
 from mapdream.model.mapdream_model import MapDreamModel
 from mapdream.pipeline import history_slots, pack_history, pack_poses
-from mapdream.sim.episode import Action
-from mapdream_trainer.counterfactual import Counterfactuals
-
-
-def bend_onset(
-    now: np.ndarray | torch.Tensor, before: np.ndarray | torch.Tensor, t: np.ndarray | torch.Tensor
-) -> np.ndarray | torch.Tensor:
-    """Where a route bends: past the start (t > 0), the action is a turn and the action
-    before it went forward. Elementwise on numpy arrays or tensors of the same shape; the
-    one definition of a bend that the bend draws (`turn_rows`) and `probe --bends` share."""
-    turning = (now == Action.TURN_LEFT) | (now == Action.TURN_RIGHT)
-    return turning & (before == Action.MOVE_FORWARD) & (t > 0)
 
 
 class SampleTable:
     """Per sample: rollout, state index, pose, expert labels; per rollout: instruction, kind.
 
     Sample i is the i-th of `SampleShards` order, so `rollout_first[r] + t` is its row.
-    With `counterfactual`, rows `n_real + i` are sample i relabelled for another episode of
-    its house (`trainer/counterfactual.py`): the same frames, history and pose, that
-    episode's instruction, labels and GT BEV map; `draw(..., counterfactual=P)` mixes them in.
     """
 
-    def __init__(
-        self, data: str, history_frames: int, progress: bool = True, counterfactual: bool = False
-    ) -> None:
+    def __init__(self, data: str, history_frames: int, progress: bool = True) -> None:
         self.index = SampleShards(data, history_frames)
         self.history_frames = history_frames
         self.rollout_first = torch.from_numpy(self.index.rollout_rows())
@@ -69,98 +52,28 @@ class SampleTable:
         self.t = torch.arange(len(self.rollout)) - self.rollout_first[self.rollout]
         self.poses = [tuple(map(float, p)) for p in np.concatenate(poses)]
         self.labels = torch.from_numpy(np.concatenate(labels).astype(np.int64))
-        self.n_real = len(self.rollout)
         self.progress = progress
         self._bev: torch.Tensor | None = None
-        self._turns: torch.Tensor | None = None
-        self._stops: torch.Tensor | None = None
-        self._cf: list[Counterfactuals] = []
-        if counterfactual:
-            self._add_counterfactuals()
-
-    def _add_counterfactuals(self) -> None:
-        dirs = self.index.directories
-        self._cf = [Counterfactuals(d, SampleShards(d).fingerprint()) for d in dirs]
-        if sum(map(len, self._cf)) != self.n_real:
-            raise ValueError("the counterfactual files do not have a row per sample")
-        self.cf_valid = torch.from_numpy(np.concatenate([c.episode >= 0 for c in self._cf]))
-        self.cf_instructions = [text for c in self._cf for text in c.instructions]
-        cf_labels = np.concatenate([c.labels for c in self._cf]).astype(np.int64)
-        self.labels = torch.cat([self.labels, torch.from_numpy(cf_labels)])
-        self.rollout = torch.cat([self.rollout, self.rollout])
-        self.t = torch.cat([self.t, self.t])
-        self.poses = self.poses + self.poses
-
-    def frame_row(self, idx: torch.Tensor) -> torch.Tensor:
-        """The collected row whose frame samples `idx` show (a counterfactual's own state)."""
-        return torch.where(idx >= self.n_real, idx - self.n_real, idx)
 
     def instruction(self, i: int) -> str:
         """Sample i's instruction."""
-        if i >= self.n_real:
-            return self.cf_instructions[i - self.n_real]
         return self.instructions[int(self.rollout[i])]
 
     def __len__(self) -> int:
         return len(self.rollout)
 
     def draw(
-        self,
-        batch_size: int,
-        seed: int,
-        stage: int,
-        step: int,
-        rank: int,
-        counterfactual: float = 0.0,
-        start: float = 0.0,
-        turn: float = 0.0,
-        stop: float = 0.0,
+        self, batch_size: int, seed: int, stage: int, step: int, rank: int, start: float = 0.0
     ) -> torch.Tensor:
         """Sample indices of one batch, uniform over all collected samples (a seed per step),
-        each replaced by its rollout's first state with probability `start`, or else by a
-        bend of a route (`turn_rows`) with probability `turn`, or else by a state where the
-        expert STOPs (`stop_rows`) with probability `stop`, then by its counterfactual row
-        with probability `counterfactual`."""
+        each replaced by its rollout's first state with probability `start` (where no
+        history says which way the goal lies: only the instruction does)."""
         g = torch.Generator().manual_seed(hash_seed(seed, stage, step, rank))
-        idx = torch.randint(self.n_real, (batch_size,), generator=g)
+        idx = torch.randint(len(self), (batch_size,), generator=g)
         if start > 0:
             first = self.rollout_first[self.rollout[idx]]
             idx = torch.where(torch.rand(batch_size, generator=g) < start, first, idx)
-        if turn > 0:
-            rows = self.turn_rows()
-            if len(rows) == 0:
-                raise ValueError("bend draws: no sample where the expert turns after going forward")
-            pick = rows[torch.randint(len(rows), (batch_size,), generator=g)]
-            flip = (torch.rand(batch_size, generator=g) < turn) & (self.t[idx] > 0)
-            idx = torch.where(flip, pick, idx)
-        if stop > 0:
-            rows = self.stop_rows()
-            if len(rows) == 0:
-                raise ValueError("STOP draws: no sample where the expert's first action is STOP")
-            pick = rows[torch.randint(len(rows), (batch_size,), generator=g)]
-            idx = torch.where(torch.rand(batch_size, generator=g) < stop, pick, idx)
-        if counterfactual > 0:
-            if not self._cf:
-                raise ValueError("counterfactual draws need SampleTable(counterfactual=True)")
-            flip = (torch.rand(batch_size, generator=g) < counterfactual) & self.cf_valid[idx]
-            idx = torch.where(flip, idx + self.n_real, idx)
         return idx
-
-    def turn_rows(self) -> torch.Tensor:
-        """The collected rows where the route bends: past a rollout's start, the expert
-        turns next after it would have gone forward at the state before (where the way so
-        far does not say the way on)."""
-        if self._turns is None:
-            now = self.labels[: self.n_real, 0]
-            before = torch.cat([now.new_zeros(1), now[:-1]])  # the previous row's label
-            self._turns = torch.nonzero(bend_onset(now, before, self.t[: self.n_real])).flatten()
-        return self._turns
-
-    def stop_rows(self) -> torch.Tensor:
-        """The collected rows where the expert's first action is STOP."""
-        if self._stops is None:
-            self._stops = torch.nonzero(self.labels[: self.n_real, 0] == int(Action.STOP))[:, 0]
-        return self._stops
 
     def bev(self) -> torch.Tensor:
         """Every sample's GT BEV map, (N, S, S, 3) uint8, decoded once."""
@@ -177,38 +90,18 @@ class SampleTable:
         out = torch.empty((len(rows), *first.shape), dtype=torch.uint8)
         bar = tqdm(rows, desc="GT maps", disable=not self.progress, file=sys.stderr)
         for k, i in enumerate(bar):
-            if i < self.n_real:
-                out[k] = torch.from_numpy(self.index.bev(int(self.rollout[i]), int(self.t[i])))
-            else:
-                out[k] = torch.from_numpy(self._cf_bev(i - self.n_real))
+            out[k] = torch.from_numpy(self.index.bev(int(self.rollout[i]), int(self.t[i])))
         return out
 
-    def parts(self, counterfactual: bool = False) -> list[Part]:
-        """The rows of each collected directory, what caches of them are keyed by: its real
-        rows, then (`counterfactual`) each directory's counterfactual rows, in row order."""
+    def parts(self) -> list[Part]:
+        """The rows of each collected directory, what caches of them are keyed by."""
         out, row, shard = [], 0, 0
         for d, m in zip(self.index.directories, self.index.manifests, strict=True):
             shards = range(shard, shard + len(m["shards"]))
             n = int(self.index.sample_counts[shards.start : shards.stop].sum())
             out.append(Part(SampleShards(d).fingerprint(), range(row, row + n), shards))
             row, shard = row + n, shards.stop
-        if counterfactual and self._cf:
-            out += [
-                Part(
-                    f"{p.fingerprint} counterfactual/1",
-                    range(p.rows.start + row, p.rows.stop + row),
-                    p.shards,
-                )
-                for p in list(out)
-            ]
         return out
-
-    def _cf_bev(self, row: int) -> np.ndarray:
-        for cf in self._cf:
-            if row < len(cf):
-                return cf.bev(row)
-            row -= len(cf)
-        raise IndexError(row)
 
     @property
     def has_views(self) -> bool:
@@ -343,7 +236,7 @@ class TrunkFeatures:
         encoder's token heads run here (differentiable), its trunk does not."""
         cfg, enc = model.config, model.frame_encoder
         idx_list = idx.tolist()
-        current = enc.current(self.features[table.frame_row(idx)].to(device).float())
+        current = enc.current(self.features[idx].to(device).float())
         rows = [table.history_rows(i) for i in idx_list]
         flat = [r for rs in rows for r in rs]
         past = enc.history(self.features[flat].to(device).float()) if flat else None

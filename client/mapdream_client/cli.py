@@ -22,8 +22,9 @@ DEFAULT_SERVER = "http://127.0.0.1:8000"
 EPILOG = """examples:
   mapdream-client --camera 0 --instruction "go to the kitchen and stop by the fridge"
   mapdream-client --folder frames/ --instruction "..." --save-video run.mp4
-  mapdream-client --video walk.mp4 --zenoh tcp/192.168.1.10:7447 --robot-id robot7 ...
+  mapdream-client --video walk.mp4 --zenoh tcp/server.local:7447 --robot-id robot7 ...
   mapdream-client --sim --split val_unseen --episodes 3     # needs mapdream[sim]
+  (server.local: your server's host name or address)
   mapdream-client --camera rtsp://cam/stream --actuator my_robot.drive:execute ...
 """
 
@@ -114,19 +115,13 @@ def _client(args: argparse.Namespace) -> MapDreamClient:
     return MapDreamClient.over_http(args.server or DEFAULT_SERVER, config)
 
 
-def _source_and_actuator(
-    args: argparse.Namespace, client: MapDreamClient
-) -> tuple[FrameSource, Actuator]:
-    if args.sim:
-        from mapdream_client.sim import SimulatorSource
-
-        if args.actuator not in (None, "sim"):
-            raise ValueError("--sim drives the simulator: its actuator is sim (leave --actuator)")
-        size = client.info().frame_size_px or 128  # frames at the model's size, as eval
-        sim = SimulatorSource(args.split, args.episodes, size, args.episode_steps, args.data_dir)
-        return sim, sim.actuator()
+def _live_source_and_actuator(args: argparse.Namespace) -> tuple[FrameSource, Actuator]:
+    """The camera, video or folder source (opened: a missing or unreadable input fails here,
+    before any server is contacted) and its actuator."""
     if args.actuator == "sim":
         raise ValueError("--actuator sim needs --sim (the simulator is the source)")
+    if not args.instruction:
+        raise ValueError("--instruction is needed with --camera, --video or --folder")
     kind = "camera" if args.camera else "video" if args.video else "folder"
     source = open_source(kind, args.camera or args.video or args.folder)
     if args.actuator in (None, "print"):
@@ -138,28 +133,67 @@ def _source_and_actuator(
         raise
 
 
+def _sim_source_and_actuator(
+    args: argparse.Namespace, client: MapDreamClient
+) -> tuple[FrameSource, Actuator]:
+    from mapdream_client.progress import EpisodeProgress
+    from mapdream_client.sim import SimulatorSource
+
+    size = client.info().frame_size_px or 128  # frames at the model's size, as eval
+    progress = EpisodeProgress(args.episodes, args.episode_steps)
+    sim = SimulatorSource(
+        args.split, args.episodes, size, args.episode_steps, args.data_dir, progress
+    )
+    return sim, sim.actuator()
+
+
+def _check_sim_args(args: argparse.Namespace) -> None:
+    from mapdream_client.sim import check_sim_inputs
+
+    if args.actuator not in (None, "sim"):
+        raise ValueError("--sim drives the simulator: its actuator is sim (leave --actuator)")
+    if args.episode_steps < 1:
+        raise ValueError(f"--episode-steps must be >= 1, got {args.episode_steps}")
+    check_sim_inputs(args.split, args.episodes)
+
+
 def _run(args: argparse.Namespace) -> int:
-    if not args.sim and not args.instruction:
-        raise ValueError("--instruction is needed with --camera, --video or --folder")
-    with _client(args) as client:
-        info = client.info()
-        print(f"server model {info.model_version}, session {client.session_id}", file=sys.stderr)
-        source, actuator = _source_and_actuator(args, client)
-        video = RunVideo(args.save_video, args.video_fps) if args.save_video else None
-        try:
-            summary = run_loop(client, source, actuator, args.instruction, args.max_steps, video)
-        finally:
-            source.close()
-            if video is not None:
-                video.close()
-        print(
-            f"{summary.steps} steps, {summary.actions} actions, {summary.episodes} episode(s)"
-            f"{', ended with STOP' if summary.stopped else ''}; {client.stats}",
-            file=sys.stderr,
-        )
-        for record in getattr(source, "records", []):
-            keys = ("episode_id", "sr", "spl", "ne", "steps")
-            print(json.dumps({k: record[k] for k in keys}))
+    # the inputs first: a missing file or folder is said at once, not after the retries of
+    # an unreachable server
+    live = None
+    if args.sim:
+        _check_sim_args(args)
+    else:
+        live = _live_source_and_actuator(args)
+    try:
+        with _client(args) as client:
+            info = client.info()
+            print(
+                f"server model {info.model_version}, session {client.session_id}",
+                file=sys.stderr,
+            )
+            source, actuator = live or _sim_source_and_actuator(args, client)
+            live = None  # the finally below closes it from here on
+            video = RunVideo(args.save_video, args.video_fps) if args.save_video else None
+            try:
+                summary = run_loop(
+                    client, source, actuator, args.instruction, args.max_steps, video
+                )
+            finally:
+                source.close()
+                if video is not None:
+                    video.close()
+            print(
+                f"{summary.steps} steps, {summary.actions} actions, {summary.episodes} "
+                f"episode(s){', ended with STOP' if summary.stopped else ''}; {client.stats}",
+                file=sys.stderr,
+            )
+            for record in getattr(source, "records", []):
+                keys = ("episode_id", "sr", "spl", "ne", "steps")
+                print(json.dumps({k: record[k] for k in keys}))
+    finally:
+        if live is not None:  # the server was never reached
+            live[0].close()
     return 0
 
 

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from mapdream_client.progress import EpisodeProgress
 from mapdream_client.results import ACTION_NAMES
 from mapdream_client.sources import Capture
 
@@ -38,6 +39,7 @@ class SimulatorSource:
         frame_size_px: rendered frame side (use the server's `ServerInfo.frame_size_px`).
         max_steps: each episode's action budget (as `mapdream-trainer eval`'s, 500).
         data_dir: read `SPLIT.json.gz` from here when it is there; else generate.
+        progress: told of each episode's start, actions and end (the CLI's progress lines).
     """
 
     episodic = True
@@ -49,7 +51,9 @@ class SimulatorSource:
         frame_size_px: int = 128,
         max_steps: int = 500,
         data_dir: str | Path | None = None,
+        progress: EpisodeProgress | None = None,
     ) -> None:
+        check_sim_inputs(split, episodes)
         try:
             from mapdream.sim.env import MiniWorldSimulator
             from mapdream.sim.simulator import SimConfig
@@ -61,6 +65,7 @@ class SimulatorSource:
         self._index = -1
         self._pending: list[tuple[np.ndarray, tuple[float, float, float]]] = []
         self._path: dict[str, list] = {}
+        self.progress = progress
 
     def read(self) -> Capture | None:
         """The frames since the last decision; a finished episode moves on to the next."""
@@ -75,6 +80,8 @@ class SimulatorSource:
             self._path = {"positions": [self.sim.pose.position3()], "actions": []}
             self._path["distances"] = [self.sim.distance_to_goal()]
             self._pending = []
+            if self.progress is not None:
+                self.progress.start(episode.episode_id)
             return Capture([obs.rgb], episode.instruction_text, [self.sim.pose.odometry()])
         pending, self._pending = self._pending, []
         return Capture([f for f, _ in pending], odometry=[p for _, p in pending])
@@ -93,6 +100,8 @@ class SimulatorSource:
             self._path["actions"].append(action)
             self._path["positions"].append(self.sim.pose.position3())
             self._path["distances"].append(self.sim.distance_to_goal())
+            if self.progress is not None:
+                self.progress.advance(1)
 
     def _finish(self) -> None:
         """The finished episode's record (as `mapdream-trainer eval` writes it)."""
@@ -109,6 +118,8 @@ class SimulatorSource:
             episode.geodesic_distance_m,
         )
         self.records.append(record | {"scene_id": episode.scene_id})
+        if self.progress is not None:
+            self.progress.finish(record)
 
     def close(self) -> None:
         """Record an episode cut short by the loop, release the GL context."""
@@ -126,6 +137,22 @@ class SimulatorActuator:
     def execute(self, actions: Sequence[str]) -> None:
         """Apply the actions until the episode ends; their frames go to the next read."""
         self.source._act(actions)
+
+
+def check_sim_inputs(split: str, episodes: int) -> None:
+    """Fail fast, before any server is contacted: the sim extra, the split, the count.
+
+    Raises:
+        ImportError: the core package's simulator extra is not installed.
+        ValueError: an unknown split, or fewer than one episode.
+    """
+    try:
+        from mapdream.sim.splits import get_split
+    except ImportError as err:
+        raise _missing_sim(err) from None
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    get_split(split)  # ValueError: unknown split, with the known ones
 
 
 def _first_episodes(split: str, data_dir: str | Path | None, n: int) -> list[tuple[Any, Any]]:

@@ -9,6 +9,7 @@ its instruction.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -86,6 +87,8 @@ class VideoSource(_CaptureSource):
     def __init__(self, path: str | Path) -> None:
         if not Path(path).is_file():
             raise FileNotFoundError(f"video file {path} does not exist")
+        # FFmpeg's own log ("moov atom not found") would precede our one-line error
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
         super().__init__(cv2.VideoCapture(str(path)), f"video file {path}")
 
 
@@ -96,8 +99,10 @@ class FolderSource:
 
     def __init__(self, folder: str | Path) -> None:
         folder = Path(folder)
-        if not folder.is_dir():
+        if not folder.exists():
             raise FileNotFoundError(f"image folder {folder} does not exist")
+        if not folder.is_dir():
+            raise NotADirectoryError(f"{folder} is not a folder (--folder takes a folder)")
         self.paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not self.paths:
             raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")

@@ -299,17 +299,6 @@ class BEVTokenizer(nn.Module):
         g = self.config.grid
         return self.decoder(codes.reshape(-1, g, g, codes.shape[-1]).permute(0, 3, 1, 2))
 
-    def neighbour_targets(self, tokens: torch.Tensor, temperature: float) -> torch.Tensor:
-        """Token ids (B, n_tokens) -> soft targets over the codes (B, n_tokens, K): each code's
-        softmax of its cosine to every code over `temperature`, so that a near-identical code
-        is nearly right under cross-entropy (the codes are unit vectors; 0.07 leaves about
-        two thirds of the mass on the code itself at the shipped 256 codes)."""
-        self._check_tokens(tokens)
-        if temperature <= 0:
-            raise ValueError(f"temperature must be > 0, got {temperature}")
-        book = self.quantizer.codebook
-        return (book[tokens] @ book.t() / temperature).softmax(-1)
-
     def decode_expected(self, logits: torch.Tensor) -> torch.Tensor:
         """Logits over the codes (B, n_tokens, K) -> output planes of the expected (unit) code
         vector under their softmax (B, 6, S, S), differentiable (`decode_planes`)."""

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import io
+
+import pytest
+
 from mapdream.sim.r2r_format import REFERENCE_DIR_ENV
 from mapdream_bench.model_bench import _bench_tokenizer
 
@@ -29,3 +33,52 @@ def test_compare_latency_times_both_models_in_alternating_rounds(tokenizer):
     assert len(out["rounds_p50_ms"]) == len(out["baseline_rounds_p50_ms"]) == 2
     assert out["ratio"] == round(out["p50_ms_batch1"] / out["baseline_p50_ms_batch1"], 3)
     assert all(ms > 0 for ms in out["rounds_p50_ms"] + out["baseline_rounds_p50_ms"])
+
+
+# --- the duration, said up front (issue 40) ----------------------------------------------------
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_the_estimate_scales_with_steps_and_the_baseline():
+    from mapdream_bench.model_bench import REFERENCE_PHASE_S, estimate_s
+
+    default = estimate_s(30, baseline=False)
+    assert default == pytest.approx(sum(REFERENCE_PHASE_S.values()))
+    assert 3 * 60 <= default <= 6 * 60  # "about 4.5 minutes", as --help says
+    assert estimate_s(5, False) < default < estimate_s(100, False)
+    assert estimate_s(30, True) > default
+    assert estimate_s(30, False, scale=2.0) == pytest.approx(2 * default)
+
+
+def test_progress_says_the_estimate_first_then_each_phase_and_the_time_left():
+    from mapdream_bench.model_bench import REFERENCE_PHASE_S, Progress
+
+    out, clock = io.StringIO(), FakeClock()
+    progress = Progress(30, baseline=False, out=out, clock=clock)
+    progress.start()
+    for name in REFERENCE_PHASE_S:
+        progress.phase(name)
+        clock.now += 2 * REFERENCE_PHASE_S[name]  # a machine half as fast as the reference
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("mapdream-bench model: 8 phases, about 4.5 min on a 2-core CPU")
+    assert lines[1] == "[1/8] batch 1 (0 s elapsed)"  # no time left yet: nothing timed
+    assert lines[2].startswith("[2/8] batch 8 (66 s elapsed, about ")
+    # rescaled from this machine's first phase: twice the reference, 2 x 269 s in all
+    left = 2 * sum(REFERENCE_PHASE_S.values()) - 66
+    assert lines[2].endswith(f"about {left / 60:.1f} min left)")
+    assert len(lines) == 9 and lines[-1].startswith("[8/8] d256 x 4 map module")
+
+
+def test_the_help_says_how_long_the_model_bench_takes(capsys):
+    from mapdream_bench.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["model", "--help"])
+    assert "4.5 minutes" in " ".join(capsys.readouterr().out.split())

@@ -155,7 +155,16 @@ def test_the_cli_drives_the_simulator(live_server, data_dir, evaluated, capsys):
         "--no-bev",
     ]
     assert main(argv) == 0
-    lines = capsys.readouterr().out.strip().splitlines()
+    captured = capsys.readouterr()
+    lines = captured.out.strip().splitlines()
     record = json.loads(lines[-1])
     want = evaluated[0]
     assert record == {k: want[k] for k in ("episode_id", "sr", "spl", "ne", "steps")}
+    # the progress line of the episode, on stderr (issue 40): id, steps, success, distance
+    outcome = "success" if want["sr"] >= 1.0 else "failure"
+    expected = (
+        f"episode 1/1 (id {want['episode_id']}): {want['steps']} steps, {outcome}, "
+        f"{want['ne']:.2f} m to goal, "
+    )
+    (line,) = [e for e in captured.err.splitlines() if e.startswith("episode ")]
+    assert line.startswith(expected) and line.endswith(" s")

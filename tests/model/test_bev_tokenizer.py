@@ -212,23 +212,3 @@ def test_the_distance_weight_of_the_planes_loss_can_be_overridden():
     heavier, _ = model.planes_loss(out, bev, distance_weight=model.config.distance_weight + 10)
     assert parts["distance"] > 0
     assert heavier.item() == pytest.approx(base.item() + 10 * parts["distance"], rel=1e-5)
-
-
-def test_neighbour_targets_spread_a_code_over_its_nearest_codes():
-    model = tiny()
-    book = model.quantizer.codebook
-    n, k = model.n_tokens, book.shape[0]
-    tokens = torch.arange(n).reshape(1, n) % k
-    soft = model.neighbour_targets(tokens, 0.1)[0]  # (n, K)
-    assert soft.shape == (n, k) and torch.allclose(soft.sum(-1), torch.ones(n))
-    assert torch.equal(soft.argmax(-1), tokens[0])  # a unit code is nearest to itself
-    cosine = book[tokens[0]] @ book.t()
-    near, far = cosine.clone().fill_diagonal_(-2).argmax(-1), cosine.argmin(-1)
-    rows = torch.arange(n)
-    assert (soft[rows, near] > soft[rows, far]).all()  # the mass follows the cosine
-    sharp = model.neighbour_targets(tokens, 1e-4)[0]
-    assert torch.allclose(sharp, torch.nn.functional.one_hot(tokens[0], k).float(), atol=1e-4)
-    with pytest.raises(ValueError, match="temperature"):
-        model.neighbour_targets(tokens, 0.0)
-    with pytest.raises(ValueError, match="token ids"):
-        model.neighbour_targets(tokens + k, 0.1)

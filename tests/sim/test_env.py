@@ -15,6 +15,7 @@ from mapdream.sim.house import load_scene
 from mapdream.sim.motion import Pose
 from mapdream.sim.navgrid import NavGrid
 from mapdream.sim.r2r_format import read_episodes, reference_split_paths
+from mapdream.sim.reference_stats import shipped_reference
 from mapdream.sim.scene import heading_to_quaternion
 from mapdream.sim.simulator import SceneUnavailableError, SimConfig
 
@@ -95,14 +96,32 @@ def test_invalid_action_and_step_budget(episode_and_gt):
     short.close()
 
 
-def test_real_r2r_episodes_cannot_run_here():
+def _real_episodes() -> list[Episode]:
+    """An episode in each real R2R-CE val_unseen scene: the real files' first episode when
+    they are here, and one per scene id of the shipped reference (a clone without
+    ../shared), with made-up poses: the scene id alone decides whether it can run."""
+    goal = [{"position": [1.0, 0.0, 1.0], "radius": 3.0}]
+    origin, facing = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]
+    episodes = [
+        Episode(i, i, scene, origin, facing, goal, [origin], "walk to the door",
+                info={"geodesic_distance": 1.0})
+        for i, scene in enumerate(shipped_reference()["scene_ids"])
+    ]  # fmt: skip
     try:
         path, _ = reference_split_paths("val_unseen")
     except FileNotFoundError:
-        pytest.skip("the real R2R-CE reference files are not on this machine")
-    real = read_episodes(path)[0][0]
-    with pytest.raises(SceneUnavailableError, match="not available here"):
-        MiniWorldSimulator(SimConfig(rgb_size_px=32)).reset(real)
+        return episodes
+    return [read_episodes(path)[0][0], *episodes]
+
+
+def test_real_r2r_episodes_cannot_run_here():
+    episodes = _real_episodes()
+    assert len(episodes) >= 11  # the 11 Matterport3D scenes of val_unseen
+    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
+    for real in episodes:
+        with pytest.raises(SceneUnavailableError, match="not available here"):
+            sim.reset(real)
+    sim.close()
 
 
 def test_config_is_validated():

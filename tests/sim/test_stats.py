@@ -6,6 +6,7 @@ import pytest
 
 from mapdream.sim.episode import Episode, EpisodeGT
 from mapdream.sim.r2r_format import ReferenceDataNotFoundError, read_split, reference_split_paths
+from mapdream.sim.reference_stats import compute_reference, shipped_reference
 from mapdream.sim.stats import compare_stats, split_stats
 
 # The table in /work/shared/data/r2r_ce_v1-3/README.md (1 decimal for means and deciles).
@@ -84,12 +85,22 @@ def test_compare_stats() -> None:
     assert compare_stats(far, ref, mean_tol=0.6, mix_tol_points=6.5) == []
 
 
-def test_real_stats_match_readme_table() -> None:
+def _real_or_shipped_stats() -> list[tuple[str, dict]]:
+    """The shipped R2R-CE statistics, and those of the real files when they are here."""
+    both = [("shipped", shipped_reference()["stats"])]
     try:
         ep_path, _ = reference_split_paths("val_unseen")
-    except ReferenceDataNotFoundError as exc:
-        pytest.skip(str(exc))
-    stats = split_stats(*read_split(ep_path.parent, "val_unseen")[:2])
+    except ReferenceDataNotFoundError:
+        return both
+    return [*both, ("real files", split_stats(*read_split(ep_path.parent, "val_unseen")[:2]))]
+
+
+@pytest.mark.parametrize("source", ["shipped", "real files"])
+def test_real_stats_match_readme_table(source) -> None:
+    found = dict(_real_or_shipped_stats())
+    if source not in found:
+        pytest.skip("the real R2R-CE reference files are not on this machine")
+    stats = found[source]
     assert stats["episodes"] == 1839
     for key, (mean, deciles) in README.items():
         assert stats[key]["mean"] == pytest.approx(mean, abs=0.05), key
@@ -99,3 +110,36 @@ def test_real_stats_match_readme_table() -> None:
     for name, percent in README_MIX.items():  # 0.6285 (4 decimals) is the README's 62.9%
         assert 100 * stats["action_mix"][name] == pytest.approx(percent, abs=0.051), name
     assert sum(stats["action_mix"].values()) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_the_shipped_figures_are_those_of_the_real_files() -> None:
+    """`python -m mapdream.sim.reference_stats --check` as a test (where the files are)."""
+    try:
+        reference_split_paths("val_unseen")
+    except ReferenceDataNotFoundError:
+        pytest.skip("the real R2R-CE reference files are not on this machine")
+    assert compute_reference() == shipped_reference()
+
+
+def test_the_recompute_command_writes_the_document_and_fails_plainly(tmp_path, capsys) -> None:
+    import json
+
+    from mapdream.sim import reference_stats
+    from mapdream.sim.r2r_format import InstructionVocab, write_split
+    from mapdream.sim.splits import get_split, iter_split
+
+    out = tmp_path / "r.json"
+    assert reference_stats.main(["--data-dir", str(tmp_path), "--out", str(out)]) == 1
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("reference_stats: error: R2R-CE reference files not found")
+    assert not out.exists()
+    pairs = list(iter_split(get_split("val_unseen", n_scenes=1, episodes_per_scene=2)))
+    episodes, gt = [e for e, _ in pairs], {e.episode_id: g for e, g in pairs}
+    vocab = InstructionVocab.from_texts(e.instruction_text for e in episodes)
+    write_split(tmp_path / "split", "val_unseen", episodes, gt, vocab)
+    assert reference_stats.main(["--data-dir", str(tmp_path / "split"), "--out", str(out)]) == 0
+    document = json.loads(out.read_text())
+    assert document["stats"] == split_stats(episodes, gt)
+    assert document["vocab_words"] == len(vocab.word_list)
+    assert document["scene_ids"] == sorted({e.scene_id for e in episodes})
+    assert set(document) == set(shipped_reference())  # the shipped file's form

@@ -12,6 +12,8 @@ from mapdream.sim.r2r_format import (
     read_split,
     reference_split_paths,
 )
+from mapdream.sim.reference_stats import shipped_reference
+from mapdream.sim.stats import compare_stats
 from mapdream_trainer.cli import main
 
 TINY = ["--split", "val_unseen", "--scenes", "2", "--episodes-per-scene", "2"]
@@ -31,11 +33,21 @@ def test_episodes_are_written_in_r2r_ce_format(written):
     assert vocab.stoi["<pad>"] == 0
 
 
-def test_stats_json_has_both_sides(written, capsys):
-    try:
-        reference_split_paths("val_unseen")
-    except ReferenceDataNotFoundError:
-        pytest.skip("the real R2R-CE reference files are not on this machine")
+@pytest.fixture(params=["real files", "shipped figures"])
+def reference_source(request, tmp_path, monkeypatch) -> str:
+    """The R2R-CE reference: the real files (skipped where absent), or the shipped JSON only
+    (the real folder hidden, as in a fresh clone without ../shared)."""
+    if request.param == "real files":
+        try:
+            reference_split_paths("val_unseen")
+        except ReferenceDataNotFoundError:
+            pytest.skip("the real R2R-CE reference files are not on this machine")
+    else:
+        monkeypatch.setenv(REFERENCE_DIR_ENV, str(tmp_path / "no-reference"))
+    return request.param
+
+
+def test_stats_json_has_both_sides(written, reference_source, capsys):
     code = main(["data", "stats", *TINY, "--data-dir", str(written), "--json"])
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and set(out) == {"synthetic", "reference"}
@@ -44,21 +56,30 @@ def test_stats_json_has_both_sides(written, capsys):
             assert set(side[key]) == {"mean", "deciles"} and len(side[key]["deciles"]) == 9
         assert set(side["action_mix"]) == {"STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"}
     assert out["reference"]["episodes"] == 1839
+    assert out["reference"] == shipped_reference()["stats"]  # the same numbers either way
 
 
-def test_stats_without_the_reference_prints_its_own_figures(written, tmp_path, monkeypatch, capsys):
-    """A clone with no ../shared: the split's figures, one line on adding the reference."""
+def test_stats_without_the_real_files_compare_with_the_shipped_figures(
+    written, tmp_path, monkeypatch, capsys
+):
+    """A clone with no ../shared: the comparison with the shipped R2R-CE figures, and one
+    line on where the real files would go."""
     monkeypatch.setenv(REFERENCE_DIR_ENV, str(tmp_path / "no-reference"))
     args = ["data", "stats", *TINY, "--data-dir", str(written)]
-    assert main([*args, "--json", "--check"]) == 0
+    main([*args, "--json"])
     captured = capsys.readouterr()
     out = json.loads(captured.out)
-    assert out["reference"] is None and out["synthetic"]["episodes"] == 4
+    assert out["reference"] == shipped_reference()["stats"] and out["synthetic"]["episodes"] == 4
     (note,) = [line for line in captured.err.splitlines() if line.startswith("note:")]
-    assert REFERENCE_DIR_ENV in note
+    assert REFERENCE_DIR_ENV in note and "r2r_ce_reference.json" in note
     assert main(args) == 0
     table = capsys.readouterr().out
-    assert "synthetic" in table and "R2R-CE" not in table and "episodes" in table
+    assert "synthetic" in table and "R2R-CE" in table and "1839" in table
+    # --check compares with the shipped figures too: 4 tiny episodes stray from R2R-CE
+    failures = compare_stats(out["synthetic"], out["reference"])
+    assert main([*args, "--check"]) == (1 if failures else 0)
+    mismatches = [e for e in capsys.readouterr().err.splitlines() if e.startswith("mismatch:")]
+    assert len(mismatches) == len(failures)
 
 
 def test_render_writes_the_pictures(written, tmp_path, capsys):

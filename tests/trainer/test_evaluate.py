@@ -18,7 +18,7 @@ from mapdream.sim.metrics import METRIC_UUIDS, read_records
 from mapdream.sim.simulator import SimConfig
 from mapdream_trainer import evaluate as ev
 from mapdream_trainer.cli import main
-from mapdream_trainer.evaluate import EvalConfig, ModelAgent, evaluate, load_model, run_episode
+from mapdream_trainer.evaluate import EvalConfig, ModelAgent, evaluate, run_episode
 from tests.tiny_models import tiny_config
 
 STOP, FORWARD, LEFT, RIGHT = (int(a) for a in Action)
@@ -180,37 +180,12 @@ def test_gt_maps_run_end_to_end(data_dir, checkpoint, tmp_path):
     assert evaluate(cfg, progress=False)["gt_maps"] is True
 
 
-def test_map_guidance_overrides_the_checkpoints(data_dir, checkpoint, tmp_path):
-    plain = evaluate(cfg_for(data_dir, tmp_path / "a", checkpoint=checkpoint), progress=False)
-    cfg = cfg_for(data_dir, tmp_path / "b", checkpoint=checkpoint, map_guidance=2.0)
-    assert load_model(cfg).config.map_guidance == 2.0
-    guided = evaluate(cfg, progress=False)
-    assert (plain["map_guidance"], guided["map_guidance"]) == (0.0, 2.0)
-    with pytest.raises(ValueError, match="--map-guidance needs the model agent and W >= 0"):
-        EvalConfig(map_guidance=-1.0)
-    with pytest.raises(ValueError, match="--map-guidance"):
-        EvalConfig(agent="expert", map_guidance=1.0)
-
-
-def test_dreamed_maps_override_the_checkpoints_and_repeat(data_dir, checkpoint, tmp_path):
-    runs = [
-        evaluate(cfg_for(data_dir, tmp_path / n, checkpoint=checkpoint, episodes=2,
-                         map_samples=3, map_temperature=0.5), progress=False)
-        for n in ("a", "b")
-    ]  # fmt: skip
-    assert (runs[0]["map_samples"], runs[0]["map_temperature"]) == (3, 0.5)
-    episodes = [(tmp_path / n / "episodes.jsonl").read_text() for n in ("a", "b")]
-    assert episodes[0] == episodes[1]  # each episode's dreams are seeded by its id
-    with pytest.raises(ValueError, match="own maps"):
-        EvalConfig(gt_maps=True, map_samples=4)
-    with pytest.raises(ValueError, match="--map-samples must be >= 1"):
-        EvalConfig(map_samples=0)
-
-
 def test_cli_table_and_errors(data_dir, tmp_path, monkeypatch, capsys):
-    argv = ["eval", "--agent", "expert", "--episodes", "1", "--no-progress"]
+    argv = ["eval", "--agent", "expert", "--episodes", "1"]
     assert main([*argv, "--data-dir", str(data_dir), "--out", str(tmp_path / "e")]) == 0
-    assert "sr" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "sr" in printed.out
+    assert "eval expert" not in printed.err  # no progress bar where stderr is no terminal
     monkeypatch.setattr(ev, "DEFAULT_CHECKPOINT", tmp_path / "missing")
     with pytest.raises(SystemExit, match="not there.*mapdream-trainer spt"):
         main(["eval", "--episodes", "1", "--out", str(tmp_path / "m")])

@@ -25,7 +25,6 @@ from mapdream_trainer.cli import main
 from mapdream_trainer.goal_head import GoalHead
 from mapdream_trainer.probe import (
     ProbeConfig,
-    bends_of,
     collect,
     drive,
     format_markdown,
@@ -302,8 +301,6 @@ def test_drive_probes_the_models_own_run_and_serves_what_it_did(pairs, tiny_mode
     assert sum(len(s.frames) for s in states) <= 1 + sum(len(c) or 1 for c in driven)
     served = serve(model, states)  # re-served, each state chooses what the run chose there
     assert [sv.first_action for sv in served] == [(driven[s.t] or [0])[0] for s in states]
-    with pytest.raises(ValueError, match="exclude"):
-        ProbeConfig(drive=True, bends=True)
     with pytest.raises(ValueError, match="--driver needs --drive"):
         ProbeConfig(driver=Path("x"))
 
@@ -321,37 +318,14 @@ def test_a_driver_drives_and_the_probed_checkpoint_is_served_its_states(
     assert all((a.gt_bev == b.gt_bev).all() for a, b in zip(by_driver[0], own[0], strict=True))
 
 
-def test_bends_are_turns_right_after_going_forward_past_the_start():
-    f, left, right, stop = (int(a) for a in (Action.MOVE_FORWARD, Action.TURN_LEFT,
-                                            Action.TURN_RIGHT, Action.STOP))  # fmt: skip
-    actions = (left, f, f, right, right, f, left, left, f, stop)
-    assert bends_of(actions).tolist() == [False, False, False, True, False, False, True, False,
-                                          False, False]  # fmt: skip
-    assert bends_of(()).tolist() == []
-
-
-def test_replay_at_bends_keeps_every_frame_since_the_last_bend(pairs, tiny_model):
-    cfg = tiny_model.config
-    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32), bev_spec=BEVSpec())
-    e, g = next((e, g) for e, g in pairs if bends_of(g.actions).sum() >= 2)
-    states = replay(sim, e, g, 4, cfg.chunk_actions, bends=True)
-    every = replay(sim, e, g, 1, cfg.chunk_actions)
-    sim.close()
-    at = np.flatnonzero(bends_of(g.actions)).tolist()
-    assert [s.t for s in states] == at and all(s.bend for s in states)
-    # the first bend's history holds frame 0 on: no frame is lost between probed states
-    assert [len(s.frames) for s in states] == [at[0] + 1, *np.diff(at).tolist()]
-    for s in states:  # the same state as a replay of every step reaches
-        assert (s.gt_bev == every[s.t].gt_bev).all() and s.expert_chunk == every[s.t].expert_chunk
-        assert (s.frames[-1] == every[s.t].frames[-1]).all() and every[s.t].bend
-
-
 # --- the command -----------------------------------------------------------------------
 
 
 def _run(capsys, *argv: str) -> dict:
-    assert main(["probe", *argv, "--json", "--no-progress"]) == 0
-    return json.loads(capsys.readouterr().out)
+    assert main(["probe", *argv, "--json"]) == 0
+    printed = capsys.readouterr()
+    assert "probe val_unseen" not in printed.err  # no progress bar where stderr is no terminal
+    return json.loads(printed.out)
 
 
 def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path, capsys):
@@ -405,24 +379,6 @@ def test_cli_reports_every_figure_in_range(checkpoint, data_dir, pairs, tmp_path
     assert report["skipped"] == []
     again = _run(capsys, *argv, "--every", "6")  # deterministic
     assert {**again, "wall_s": 0} == {**report, "wall_s": 0}
-
-
-def test_cli_at_bends_reports_the_bends_alone(checkpoint, data_dir, pairs, tmp_path, capsys):
-    argv = ["--checkpoint", str(checkpoint), "--data-dir", str(data_dir), "--episodes", "2"]
-    report = _run(capsys, *argv, "--bends", "--out", str(tmp_path))
-    bends = sum(int(bends_of(g.actions).sum()) for _, g in pairs)
-    assert (report["bends"], report["every"], report["states"]) == (True, None, bends)
-    b = report["bend_turn"]
-    assert b["states"] == bends and 0 < b["expert_turns"] <= bends
-    for key in ("policy_turns_that_way", "map_goal_on_that_side"):
-        assert 0.0 <= b[key] <= 1.0
-    assert report["goal_direction"]["states"] + report["goal_direction"]["skipped"] == bends
-    md = (tmp_path / "probe.md").read_text()
-    assert "(their bends)" in md and "bends of the GT route" in md
-    plain = _run(capsys, *argv, "--every", "6")  # bends among every 6th state, if any
-    assert plain["bends"] is False and plain["bend_turn"]["states"] <= bends
-    with pytest.raises(SystemExit):  # one way to pick the states
-        main(["probe", *argv, "--bends", "--every", "2"])
 
 
 def _straight_ahead_head(path: Path, d_model: int) -> Path:

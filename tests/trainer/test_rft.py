@@ -17,23 +17,15 @@ from safetensors.torch import load_file, save_file
 from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.sim.env import MiniWorldSimulator
 from mapdream.sim.episode import Action
-from mapdream.sim.expert import ShortestPathExpert
-from mapdream.sim.house import load_scene
-from mapdream.sim.metrics import read_records
-from mapdream.sim.motion import MotionConfig, Pose, apply_action
-from mapdream.sim.navgrid import NavGrid
-from mapdream.sim.scene import quaternion_to_heading
 from mapdream.sim.simulator import SimConfig
 from mapdream.sim.splits import get_split
 from mapdream_trainer.cli import main
-from mapdream_trainer.collect_rollouts import ExpertLabeler
 from mapdream_trainer.data import first_episodes
 from mapdream_trainer.evaluate import DEFAULT_CHECKPOINT
 from mapdream_trainer.rft import JointLogprobs, RFTConfig, run_rft, validate
 from mapdream_trainer.rft_rollouts import (
     GOAL_WINDOW,
     RolloutSettings,
-    read_trajectories,
     roll_in_length,
     sample_group,
 )
@@ -134,26 +126,6 @@ def test_the_progress_term_adds_the_chunks_geodesic_progress_and_nothing_else(
 def test_the_progress_term_must_not_be_negative(tmp_path) -> None:
     with pytest.raises(ValueError, match="--progress-coef"):
         RFTConfig(out=str(tmp_path / "o"), progress_coef=-1.0).validate()
-    with pytest.raises(ValueError, match="--wrong-stop-penalty"):
-        RFTConfig(out=str(tmp_path / "o"), wrong_stop_penalty=-1.0).validate()
-
-
-def test_the_wrong_stop_penalty_scores_only_chunks_that_stop_away_from_the_goal(
-    init_checkpoint, episode
-):
-    model = MapDreamModel.load(init_checkpoint)
-    off, on = _groups_by(model, episode, 5, "wrong_stop_penalty", (0.0, 2.0), group_size=8,
-                         rollout_steps=2, goal_start_frac=0.0)  # fmt: skip
-    assert torch.equal(off.action_tokens, on.action_tokens)  # it reads the simulator only
-    diff = on.progress_reward - off.progress_reward
-    # a chunk stops where it holds STOP, or where it is malformed before any action
-    chunks = [model.actions.parse(t).actions for t in on.action_tokens.tolist()]
-    stops = torch.tensor([not a or Action.STOP in a for a in chunks])
-    live = on.sample_mask  # (rows of rollouts that had ended are padding)
-    assert stops[live].any() and (~stops[live]).any()
-    # this start lies 9 m from the goal: every stop is wrong, and only stops are
-    assert torch.equal(diff[live] == -2.0, stops[live])
-    assert set(diff[live].tolist()) == {0.0, -2.0}
 
 
 def _cfg(init, out, **kw) -> RFTConfig:
@@ -186,7 +158,7 @@ def test_the_job_writes_a_verified_checkpoint_metrics_and_plots(init_checkpoint,
     steps = [r for r in rows if r["stage"] == "rft"]
     assert [r["step"] for r in steps] == [1, 2, 3, 4]
     for key in ("reward", "action_reward", "format_valid_rate", "clip_frac", "approx_kl",
-                "policy_entropy", "map_entropy", "stop_vetoed_rate"):  # fmt: skip
+                "policy_entropy", "map_entropy", "progress_reward"):  # fmt: skip
         assert all(np.isfinite(r[key]) for r in steps), key
     assert [p.name for p in sorted((out / "checkpoints").iterdir())] == ["step-00002"]
     assert {p.name for p in (out / "plots").iterdir()} >= {"rft_reward.png", "rft_ratio.png"}
@@ -226,7 +198,6 @@ def test_freezing_a_module_leaves_it_unchanged(init_checkpoint, tmp_path):
         (["--stop-radius-m", "3.5"], "stop-radius-m"),
         (["--goal-start-frac", "1.5"], "goal-start-frac"),
         (["--expert-in-group", "-0.1"], "expert-in-group"),
-        (["--accept-stop-within-m", "3.5"], "accept-stop-within-m"),
     ],
 )
 def test_bad_flags_are_clear_errors(init_checkpoint, tmp_path, flags, message):
@@ -287,77 +258,6 @@ def test_start_states_cover_the_whole_path_and_the_goal_region_on_demand():
     assert roll_in_length(1, 0.5, rng) == 0  # a path that is only STOP
 
 
-def test_the_success_rule_accepts_a_stop_within_its_radius_only(episode):
-    ep, gt = episode
-    grid = NavGrid.from_scene(load_scene(ep.scene_id))
-    gx, _, gz = ep.goal_position
-    labeler = ExpertLabeler(ShortestPathExpert.toward(grid, gx, gz), grid, MotionConfig())
-    dist = labeler.expert.field.at
-    x, _, z = ep.start_position
-    poses = [Pose(float(x), float(z), quaternion_to_heading(ep.start_rotation))]
-    for a in gt.actions[:-1]:
-        poses.append(apply_action(grid, poses[-1], Action(a))[0])
-    far = next(p for p in poses if dist(p.x, p.z) > 4.0)
-    ring = [p for p in poses if 1.0 < dist(p.x, p.z) < 2.5]
-    near = ring[0]
-    stop = [0, 0, 0]
-    moving = labeler.chunk(near, 3).tolist()
-    assert moving[0] != 0  # the expert itself walks on until 0.5 m
-    assert labeler.chunk(near, 3, stop).tolist() == moving  # off by default
-    assert labeler.chunk(near, 3, stop, 3.0).tolist() == stop
-    assert labeler.chunk(near, 3, stop, 0.5).tolist() == moving  # not within 0.5 m
-    assert labeler.chunk(far, 3, stop, 3.0).tolist() == labeler.chunk(far, 3).tolist()
-    # a STOP after a correct first action is judged where that action leads
-    assert labeler.chunk(near, 3, [moving[0], 0, 0], 3.0).tolist() == [moving[0], 0, 0]
-
-
-def _eval_one_house(tmp_path: Path, split: str, agent: str, episodes: int) -> Path:
-    """An `eval` of `agent` on the first episodes of a one-house copy of `split`."""
-    data, out = tmp_path / "data", tmp_path / f"{agent}-{split}"
-    main(["data", "episodes", "--split", split, "--scenes", "1", "--out", str(data)])
-    main(["eval", "--agent", agent, "--split", split, "--episodes", str(episodes),
-          "--data-dir", str(data), "--out", str(out), "--no-progress"])  # fmt: skip
-    return out
-
-
-def test_start_trajectories_are_an_agents_own_path_and_replay_exactly(tmp_path):
-    out = _eval_one_house(tmp_path, "train", "expert", 2)
-    records = {r["episode_id"]: r for r in read_records(out / "episodes.jsonl")}
-    trajectories = read_trajectories(out)
-    assert trajectories.keys() == records.keys()
-    ep, _ = first_episodes(get_split("train", n_scenes=1), None, 1)[0]
-    t, record = trajectories[ep.episode_id], records[ep.episode_id]
-    assert 0 not in t.actions and len(t.distances_m) == len(t.actions) + 1  # up to its STOP
-    rng = np.random.default_rng(0)
-    near = {t.start_index(1.0, rng) for _ in range(50)}
-    assert near and all(t.distances_m[i] <= 3.0 for i in near)
-    anywhere = {t.start_index(0.0, rng) for _ in range(300)}
-    assert min(anywhere) == 0 and max(anywhere) == len(t.actions)
-    # an episode the step budget ended (its last action a turn, not STOP) loses its last
-    # move, so that its last start state has a step left
-    cut = {**record, "stop_called": False, "actions": [*record["actions"][:-1], "TURN_LEFT"]}
-    (tmp_path / "cut").mkdir()
-    (tmp_path / "cut" / "episodes.jsonl").write_text(json.dumps(cut) + "\n")
-    assert read_trajectories(tmp_path / "cut")[ep.episode_id].actions == t.actions
-    sim = MiniWorldSimulator(SimConfig(rgb_size_px=32))
-    try:
-        sim.reset(ep)
-        k = len(t.actions) // 2
-        for a in t.actions[:k]:
-            sim.step(a)
-        x, _, z = record["positions"][k]
-        np.testing.assert_allclose([sim.pose.x, sim.pose.z], [x, z], atol=1e-3)
-    finally:
-        sim.close()
-
-
-def test_start_trajectories_of_another_split_are_refused(init_checkpoint, tmp_path):
-    out = _eval_one_house(tmp_path, "val_unseen", "random", 1)
-    with pytest.raises(SystemExit, match="needs an eval of split 'train'"):
-        main(["rft", "--init", str(init_checkpoint), "--out", str(tmp_path / "x"),
-              "--start-trajectories", str(out)])  # fmt: skip
-
-
 def test_a_guided_map_module_trains_only_frozen(tokenizer, tmp_path):
     config = dataclasses.replace(tiny_config(tokenizer.vocab_size), map_guidance=1.5)
     model = build_model(config, tokenizer, seed=0).eval()
@@ -379,7 +279,7 @@ def test_a_dreaming_model_trains_on_one_map_and_is_saved_dreaming(init_checkpoin
         assert (saved.map_samples, saved.map_temperature) == (4, 0.5)
 
 
-def test_a_gated_init_keeps_its_gate_and_threshold(init_checkpoint, tmp_path):
+def test_a_gated_init_keeps_its_gate_and_rolls_out_ungated(init_checkpoint, episode, tmp_path):
     from mapdream.model.stop_gate import StopGate
 
     model = MapDreamModel.load(init_checkpoint)
@@ -391,61 +291,19 @@ def test_a_gated_init_keeps_its_gate_and_threshold(init_checkpoint, tmp_path):
     assert loaded.config.stop_gate and loaded.config.stop_gate_threshold == 0.7
     for k, v in gate.state_dict().items():  # RFT trains the map and policy, not the gate
         assert torch.equal(loaded.stop_gate.state_dict()[k], v)
+    # the rollouts ran ungated (GRPO's log-probs replay no veto): a gate that acts is refused
+    with pytest.raises(ValueError, match="RFT rolls out ungated"):
+        _one_group(model, episode, RolloutSettings(group_size=2, rollout_steps=1), seed=0)
 
 
-def _gated(init_checkpoint, path: Path, threshold: float) -> MapDreamModel:
-    from mapdream.model.stop_gate import StopGate
-
-    model = MapDreamModel.load(init_checkpoint)
-    model.add_stop_gate(StopGate(model.config, model.config.map_module.d_model).eval(), threshold)
-    model.save(path, "gated", "test")
-    return MapDreamModel.load(path)
-
-
-def test_gated_rollouts_never_sample_a_vetoed_stop_and_replay_the_veto(
-    init_checkpoint, episode, tmp_path
-):
-    # threshold 1: the gate's reach is always below it, so STOP is vetoed at every decision
-    model = _gated(init_checkpoint, tmp_path / "gated", threshold=1.0)
-    cfg = RolloutSettings(group_size=4, rollout_steps=3, policy_temperature=2.0)
-    batch = _one_group(model, episode, cfg, seed=2)
-    stop = model.actions.action_ids[int(Action.STOP)]
-    assert batch.action_bias.shape == (len(batch), model.config.text_vocab_size)
-    assert torch.isinf(batch.action_bias[:, stop]).all()
-    assert not (batch.action_tokens[batch.sample_mask] == stop).any()
-    rft = RFTConfig(init=str(tmp_path / "gated"), policy_temperature=2.0)
-    with torch.no_grad():
-        policy_lp, _ = JointLogprobs(model, rft)(batch)
-        unvetoed, _ = JointLogprobs(model, rft)(dataclasses.replace(batch, action_bias=None))
-    # the update scores each chunk under the distribution it was drawn from (ratio 1), and
-    # that is not the unvetoed one: STOP's share is moved onto the other actions
-    torch.testing.assert_close(policy_lp, batch.action_logp_old, atol=1e-4, rtol=0)
-    assert (unvetoed < policy_lp - 1e-4).any()
-
-
-def test_the_expert_in_a_gated_group_is_scored_unvetoed(init_checkpoint, episode, tmp_path):
-    model = _gated(init_checkpoint, tmp_path / "gated", threshold=1.0)
-    cfg = RolloutSettings(group_size=3, rollout_steps=2, expert_in_group=1.0)
-    batch = _one_group(model, episode, cfg, seed=1)
-    experts = torch.arange(len(batch)) % cfg.group_size == 0
-    assert (batch.action_bias[experts] == 0).all()  # a*'s STOP is not the policy's to veto
-    sampled = ~experts & batch.sample_mask  # (ended rollouts' holes repeat row 0)
-    assert torch.isinf(batch.action_bias[sampled]).any(dim=1).all()
-    rft = RFTConfig(init=str(tmp_path / "gated"), map_temperature=cfg.map_temperature)
-    with torch.no_grad():
-        policy_lp, _ = JointLogprobs(model, rft)(batch)
-    torch.testing.assert_close(policy_lp, batch.action_logp_old, atol=1e-4, rtol=0)
-
-
-def test_gated_rollouts_switch_the_veto_on_and_either_way_ship_the_gate(init_checkpoint, tmp_path):
-    _gated(init_checkpoint, tmp_path / "gated", threshold=1.0)
-    rates = {}
-    for gated in (True, False):
-        out = tmp_path / f"run-{gated}"
-        run_rft(_cfg(tmp_path / "gated", out, steps=2, gated_rollouts=gated), progress=False)
-        assert MapDreamModel.load(out / "checkpoint").config.stop_gate_threshold == 1.0
-        rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-        rates[gated] = {r["stop_vetoed_rate"] for r in rows if r["stage"] == "rft"}
-    assert rates == {True: {1.0}, False: {0.0}}
-    with pytest.raises(SystemExit):  # a bool flag: no value
-        main(["rft", "--gated-rollouts", "yes"])
+def test_the_cli_has_the_products_flags_only(capsys):
+    with pytest.raises(SystemExit):
+        main(["rft", "--help"])
+    flags = [line.split()[0].rstrip(",") for line in capsys.readouterr().out.splitlines()
+             if line.startswith("  -")]  # fmt: skip
+    assert len(flags) <= 30  # issue 40's bound, -h included
+    assert {"--steps", "--expert-in-group", "--progress-coef", "--push", "--smoke"} <= set(flags)
+    assert not set(flags) & {"--updates-per-batch", "--warmup-steps", "--admin-token"}
+    for gone in (["--gated-rollouts"], ["--wrong-stop-penalty", "1"], ["--skip-start-val"]):
+        with pytest.raises(SystemExit, match="2"):
+            main(["rft", *gone])

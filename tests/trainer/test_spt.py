@@ -68,10 +68,7 @@ def write_samples(out: Path, shards: int = 2, rollouts: int = 2, states: int = 6
     return out
 
 
-SHORT = {
-    "tokenizer_steps": 12, "frame_steps": 12, "map_steps": 12, "policy_steps": 12,
-    "checkpoint_every": 6,
-}  # fmt: skip
+SHORT = {"map_steps": 12, "policy_steps": 12, "checkpoint_every": 6}  # --smoke's are 12 too
 
 
 @pytest.fixture(scope="module")
@@ -267,35 +264,6 @@ def test_start_share_draws_first_states_and_leaves_plain_draws_alone(samples, tm
         run_spt(smoke(samples, tmp_path / "bad", map_start_share=1.5))
 
 
-def test_turn_share_draws_states_where_the_expert_turns(samples, tmp_path):
-    table = SampleTable(str(samples), 4, progress=False)
-    rows = table.turn_rows()
-    assert len(rows) > 0 and (table.t[rows] > 0).all()
-    assert torch.isin(table.labels[rows, 0], torch.tensor([2, 3])).all()  # TURN_LEFT, RIGHT
-    assert (table.labels[rows - 1, 0] == 1).all()  # MOVE_FORWARD at the state before
-    plain = table.draw(64, seed=0, stage=2, step=1, rank=0)
-    turned = table.draw(64, seed=0, stage=2, step=1, rank=0, turn=1.0)
-    starts = table.t[plain] == 0
-    assert torch.equal(turned[starts], plain[starts])  # a rollout's first state stays
-    assert torch.isin(turned[~starts], rows).all()
-    with pytest.raises(ValueError, match="map-turn-share"):
-        run_spt(smoke(samples, tmp_path / "bad", map_turn_share=-0.1))
-
-
-def test_stop_share_draws_states_where_the_expert_stops(samples, tmp_path):
-    table = SampleTable(str(samples), 4, progress=False)
-    rows = table.stop_rows()
-    assert len(rows) > 0 and (table.labels[rows, 0] == 0).all()  # STOP
-    assert (table.labels[: table.n_real, 0] == 0).sum() == len(rows)
-    plain = table.draw(64, seed=0, stage=3, step=1, rank=0)
-    assert torch.equal(plain, table.draw(64, seed=0, stage=3, step=1, rank=0, stop=0.0))
-    assert torch.isin(table.draw(64, seed=0, stage=3, step=1, rank=0, stop=1.0), rows).all()
-    some = table.draw(64, seed=0, stage=3, step=1, rank=0, stop=0.5)
-    assert 0 < torch.isin(some, rows).sum() < 64
-    with pytest.raises(ValueError, match="policy-stop-share"):
-        run_spt(smoke(samples, tmp_path / "bad", policy_stop_share=2.0))
-
-
 def test_resume_continues_and_matches_an_uninterrupted_run(samples, full_run, tmp_path):
     out = tmp_path / "run"
     assert run_spt(smoke(samples, out, stop_after_steps=27)) is None  # 12 + 12 frame + 3 map
@@ -388,24 +356,6 @@ def test_init_from_trains_only_a_fresh_policy_on_the_shared_map_module(full_run,
     assert not (tmp_path / "map_cache").exists()
 
 
-def test_init_policy_continues_the_source_runs_policy(full_run, samples, tmp_path):
-    model = run_spt(smoke(samples, tmp_path, init_from=str(full_run), init_policy=True,
-                          seed=1, policy_steps=2))  # fmt: skip
-    source = MapDreamModel.load(full_run / "checkpoint").state_dict()
-    fresh = build_model(model.config, model.tokenizer, seed=1).state_dict()
-    mine = model.state_dict()
-    for name in [k for k in mine if k.startswith("policy.")]:
-        # 2 small steps from the source's policy stay nearer to it than to a fresh one
-        assert (mine[name] - source[name]).norm() <= (mine[name] - fresh[name]).norm(), name
-    with pytest.raises(ValueError, match="give --init-from"):
-        run_spt(smoke(samples, tmp_path / "b", init_policy=True))
-    half = tmp_path / "half"
-    run_spt(smoke(samples, half, until="map"))
-    (half / "checkpoint").rename(half / "moved")  # the state alone says the policy is not done
-    with pytest.raises(ValueError, match="policy stage is not done"):
-        run_spt(smoke(samples, tmp_path / "c", init_from=str(half), init_policy=True))
-
-
 def test_policy_from_starts_the_policy_from_another_runs(full_run, samples, tmp_path):
     half = tmp_path / "half"
     run_spt(smoke(samples, half, until="map", seed=2))
@@ -421,9 +371,6 @@ def test_policy_from_starts_the_policy_from_another_runs(full_run, samples, tmp_
         assert torch.equal(mine[name], mapper[name]), name  # the map module is the other run's
     with pytest.raises(ValueError, match="policy stage is not done"):
         run_spt(smoke(samples, tmp_path / "b", init_from=str(half), policy_from=str(half)))
-    with pytest.raises(ValueError, match="both say"):
-        run_spt(smoke(samples, tmp_path / "c", init_from=str(full_run), init_policy=True,
-                      policy_from=str(full_run)))  # fmt: skip
 
 
 def test_a_map_stage_alone_carries_the_policy_of_policy_from(full_run, samples, tmp_path):
@@ -477,55 +424,12 @@ def test_init_keep_retrains_the_map_stage_and_until_stops_after_it(
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [({"init_keep": "map"}, "--init-keep"), ({"init_keep": "tokenizer,frame,map,policy"},
-     "--init-keep"), ({"until": "rft"}, "--until")],
+     "--init-keep"), ({"init_keep": "frame"}, "--init-keep"), ({"until": "rft"}, "--until"),
+     ({"map_steps": 0}, "--map-steps")],
 )  # fmt: skip
 def test_bad_init_keep_or_until_is_refused(full_run, samples, tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
         run_spt(smoke(samples, tmp_path, init_from=str(full_run), **overrides))
-
-
-def test_init_keep_frame_trains_a_fresh_tokenizer_of_another_codebook(full_run, samples, tmp_path):
-    cfg = smoke(samples, tmp_path, init_from=str(full_run), init_keep="frame", until="map",
-                codebook_size=32)  # fmt: skip
-    model = run_spt(cfg)
-    source = MapDreamModel.load(full_run / "checkpoint")
-    assert model.config.bev.codebook_size == 32 != source.config.bev.codebook_size
-    assert model.map_module.codes.weight.shape[0] == 32
-    for name, value in model.state_dict().items():
-        if name.startswith("frame_encoder.stages."):
-            assert torch.equal(value, source.state_dict()[name]), name
-    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert {r["stage"] for r in records} == {"config", "tokenizer", "map"}
-    with pytest.raises(ValueError, match="another model config"):  # fine-tuning needs one config
-        run_spt(smoke(samples, tmp_path / "b", init_from=str(full_run), init_keep="frame",
-                      init_continue=True, codebook_size=32))  # fmt: skip
-
-
-def test_a_fresh_map_stage_may_read_more_history_frames(full_run, samples, tmp_path):
-    common = {"init_from": str(full_run), "until": "map", "map_steps": 2, "history_frames": 6}
-    model = run_spt(smoke(samples, tmp_path / "a", init_keep="tokenizer,frame", **common))
-    source = MapDreamModel.load(full_run / "checkpoint")
-    saved = MapDreamModel.load(tmp_path / "a" / "checkpoint")
-    assert saved.config.history_frames == model.config.history_frames == 6
-    assert source.config.history_frames == 4  # the tiny model's
-    grow = 2 * source.config.frame.history_grid**2
-    assert saved.config.map_module.max_len == source.config.map_module.max_len + grow
-    for name, value in model.state_dict().items():
-        if name.startswith("frame_encoder.stages."):  # the same trunk
-            assert torch.equal(value, source.state_dict()[name]), name
-    with pytest.raises(ValueError, match="another model config"):
-        run_spt(smoke(samples, tmp_path / "b", **common))  # the map stage kept: 4 frames
-    fresh = {"init_keep": "tokenizer,frame", "history_grid": 3}  # the tiny trunk's grid: 2
-    with pytest.raises(ValueError, match="grid in"):
-        run_spt(smoke(samples, tmp_path / "c", **common, **fresh))
-
-
-def test_a_fresh_map_stage_may_drop_the_poses_of_its_init_run(full_run, samples, tmp_path):
-    common = {"init_from": str(full_run), "until": "map", "map_steps": 2, "no_poses": True}
-    model = run_spt(smoke(samples, tmp_path / "a", init_keep="tokenizer,frame", **common))
-    assert model.config.use_poses is False and model.map_module.pose is None
-    with pytest.raises(ValueError, match="another model config"):
-        run_spt(smoke(samples, tmp_path / "b", **common))  # the map stage kept: poses needed
 
 
 def test_caches_of_the_init_run_are_reused_for_its_samples_only(full_run, samples, tmp_path):
@@ -549,7 +453,7 @@ def test_per_directory_caches_assemble_in_row_order(samples, tmp_path, tokenizer
     model = build_model(model_config(smoke(samples, Path("unused")), 96, 96), tokenizer, seed=0)
     table = SampleTable(f"{samples},{more}", model.config.history_frames, progress=False)
     parts = table.parts()
-    assert [len(p.rows) for p in parts] == [table.n_real - 16, 16]
+    assert [len(p.rows) for p in parts] == [len(table) - 16, 16]
     cpu = torch.device("cpu")
     whole = TrunkFeatures.compute(model.frame_encoder, table, cpu).features
     cached = TrunkFeatures.load_or_compute(model.frame_encoder, table, [str(tmp_path)], cpu)
@@ -600,35 +504,6 @@ def test_several_sample_directories_read_as_one_set(samples, tmp_path):
         SampleShards(f"{samples},{tmp_path / 'missing'}")
 
 
-def test_init_map_text_starts_a_fresh_map_stage_from_a_text_pretrained_reader(
-    full_run, samples, tmp_path
-):
-    source = MapDreamModel.load(full_run / "checkpoint")
-    mm = source.map_module
-    torch.manual_seed(1)
-    reader = {f"text.{k}": torch.randn_like(v) for k, v in mm.text.state_dict().items()}
-    reader |= {f"net.{k}": torch.randn_like(v) for k, v in mm.net.state_dict().items()}
-    save_file(reader, tmp_path / "reader.safetensors")
-    common = {"init_from": str(full_run), "until": "map", "map_steps": 2}
-    cfg = smoke(samples, tmp_path / "a", init_keep="tokenizer,frame", **common,
-                init_map_text=str(tmp_path / "reader.safetensors"))  # fmt: skip
-    model = run_spt(cfg)
-    got = model.state_dict()["map_module.text.weight"]
-    fresh = build_model(model.config, model.tokenizer, seed=0).state_dict()
-    # two small steps from the reader's embedding stay nearer to it than to a fresh one
-    assert (got - reader["text.weight"]).norm() < (got - fresh["map_module.text.weight"]).norm()
-    with pytest.raises(ValueError, match="fresh map stage"):
-        run_spt(smoke(samples, tmp_path / "b", **common, init_map_text=cfg.init_map_text))
-    with pytest.raises(FileNotFoundError, match="no file"):
-        run_spt(smoke(samples, tmp_path / "c", init_keep="tokenizer,frame", **common,
-                      init_map_text=str(tmp_path / "missing.safetensors")))  # fmt: skip
-    reader["text.weight"] = reader["text.weight"][:, :3].contiguous()
-    save_file(reader, tmp_path / "wrong.safetensors")
-    with pytest.raises(ValueError, match="not this map module's text"):
-        run_spt(smoke(samples, tmp_path / "d", init_keep="tokenizer,frame", **common,
-                      init_map_text=str(tmp_path / "wrong.safetensors")))  # fmt: skip
-
-
 def test_dropped_instructions_are_not_read_by_the_map_loss(tiny_model):
     from tests.tiny_models import random_context
 
@@ -650,47 +525,9 @@ def test_dropped_instructions_are_not_read_by_the_map_loss(tiny_model):
     assert torch.allclose(dropped[0], dropped[1]) and torch.allclose(dropped[0], want)
 
 
-def test_soft_code_targets_count_a_near_code_as_nearly_right(tiny_model, tmp_path):
-    from tests.tiny_models import random_context
-
-    model, n = tiny_model, tiny_model.config.bev.n_tokens
-    ctx = random_context(model.config, batch=4, seed=3)
-    targets = torch.randint(model.config.bev.codebook_size, (4, n))
-    bev = torch.zeros(4, 96, 96, 3, dtype=torch.uint8)
-    plain = SPTConfig(scheduled_sampling=0.0, pixel_loss_weight=0.0)
-    with torch.no_grad():
-        hard, hard_parts = map_loss(model, ctx, targets, bev, plain)
-        sharp, _ = map_loss(model, ctx, targets, bev, dataclasses.replace(
-            plain, map_code_temperature=1e-4))  # fmt: skip
-        soft, soft_parts = map_loss(model, ctx, targets, bev, dataclasses.replace(
-            plain, map_code_temperature=0.3))  # fmt: skip
-    assert sharp.item() == pytest.approx(hard.item(), rel=1e-4)  # one-hot in the limit
-    assert soft_parts["map_ce"] == pytest.approx(hard_parts["map_ce"])  # the log compares
-    assert soft_parts["map_soft_ce"] == pytest.approx(soft.item()) and soft.item() != hard.item()
-    with pytest.raises(ValueError, match="map-code-temperature"):
-        run_spt(SPTConfig(data="unused", out=str(tmp_path), map_code_temperature=-1.0))
-
-
 def test_drop_instruction_share_must_be_below_one(samples, tmp_path):
     with pytest.raises(ValueError, match="map-drop-instruction"):
         run_spt(smoke(samples, tmp_path / "bad", map_drop_instruction=1.0))
-
-
-def test_a_guided_policy_stage_starts_from_an_unguided_run(full_run, samples, tmp_path):
-    model = run_spt(smoke(samples, tmp_path / "g", init_from=str(full_run), map_guidance=1.5,
-                          policy_steps=2))  # fmt: skip
-    saved = MapDreamModel.load(tmp_path / "g" / "checkpoint")
-    assert saved.config.map_guidance == model.map_module.guidance == 1.5
-    cache = load_file(tmp_path / "g" / "map_cache" / "rank0of1.safetensors")
-    table = SampleTable(str(samples), model.config.history_frames, progress=False)
-    features = TrunkFeatures.compute(model.frame_encoder, table, torch.device("cpu"))
-    rows = cache["rows"][:16]
-    ctx = features.context(model, table, rows, torch.device("cpu"))
-    with torch.no_grad():  # (that guidance changes maps: tests/model/test_modules.py)
-        guided = model.map_module.generate(ctx, guidance=1.5).tokens
-    assert torch.equal(cache["tokens"][:16], guided)  # the policy read guided maps
-    with pytest.raises(ValueError, match="--map-guidance must be >= 0"):
-        run_spt(smoke(samples, tmp_path / "bad", map_guidance=-1.0))
 
 
 def test_same_weights_ignores_decoding_the_gate_and_fields_from_later_versions(tokenizer):

@@ -1,31 +1,26 @@
-"""`mapdream-trainer stop-gate` on a tiny collection: its labels, its scores, the gated
-checkpoint it writes, resuming and the refusals."""
+"""`mapdream-trainer stop-gate` on a tiny collection: its labels, its scores, the room-gated
+checkpoint it writes, resuming, a gate given as it is, and the refusals."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 
 import numpy as np
 import pytest
 import torch
 
 from mapdream.model.mapdream_model import MapDreamModel, build_model
+from mapdream.model.stop_gate import StopGate
 from mapdream.pipeline import new_session, step
 from mapdream.sim.r2r_format import read_split
+from mapdream.sim.scene import ROOM_TYPES
 from mapdream_trainer.cli import main
 from mapdream_trainer.collect import CollectConfig, collect
 from mapdream_trainer.sample_table import SampleTable
-from mapdream_trainer.stop_gate import (
-    StopGateConfig,
-    goal_distances,
-    held_out,
-    policy_stops,
-    reach_scores,
-    room_labels,
-    run,
-)
+from mapdream_trainer.stop_gate import StopGateConfig, build_gate, run
+from mapdream_trainer.stop_gate_data import goal_distances, held_out, room_labels
+from mapdream_trainer.stop_gate_scores import reach_scores
 from tests.tiny_models import tiny_config
 
 
@@ -54,7 +49,7 @@ def _config(collected, checkpoint, out, **overrides) -> StopGateConfig:
 def test_labels_are_the_geodesic_distance_to_the_goal(collected, tmp_path):
     table = SampleTable(str(collected), 4, progress=False)
     distance = goal_distances(table, [str(tmp_path)], progress=False)
-    assert distance.shape == (table.n_real,)
+    assert distance.shape == (len(table),)
     episodes, _, _ = read_split(collected / "episodes", "train")
     by_id = {e.episode_id: e for e in episodes}
     for r, meta in enumerate(table.metas):
@@ -83,7 +78,8 @@ def test_a_run_writes_a_gated_checkpoint_and_resumes(collected, checkpoint, tmp_
     summary = run(cfg, progress=False)
     model = MapDreamModel.load(tmp_path / "run" / "checkpoint")
     assert model.stop_gate is not None and model.config.stop_gate_threshold == 0.7
-    assert model.version.endswith("+stop-gate") and summary["train_states"] > 0
+    assert model.version.endswith("+room-gate") and summary["train_states"] > 0
+    assert model.config.stop_gate_room_types == len(ROOM_TYPES)
     plain = MapDreamModel.load(checkpoint)
     for name in ("frame_encoder", "map_module", "policy"):  # only the gate is new
         a, b = plain.components()[name].state_dict(), model.components()[name].state_dict()
@@ -94,7 +90,7 @@ def test_a_run_writes_a_gated_checkpoint_and_resumes(collected, checkpoint, tmp_
     (result,) = step(
         model, [new_session(model, "go to the kitchen")], [[np.zeros((96, 96, 3), np.uint8)]]
     )
-    assert 0.0 < result.goal_reach < 1.0
+    assert 0.0 <= result.goal_reach <= 1.0
     with pytest.raises(ValueError, match="--resume"):
         run(cfg, progress=False)
     with pytest.raises(ValueError, match=r"other settings.*steps"):
@@ -106,14 +102,17 @@ def test_a_run_writes_a_gated_checkpoint_and_resumes(collected, checkpoint, tmp_
 
 
 def test_a_gated_checkpoint_gets_the_new_gate_instead_of_its_own(collected, checkpoint, tmp_path):
-    run(_config(collected, checkpoint, tmp_path / "a"), progress=False)
-    first = MapDreamModel.load(tmp_path / "a" / "checkpoint")
-    again = _config(collected, tmp_path / "a" / "checkpoint", tmp_path / "b", target="room")
+    # a one-logit reach gate, as the checkpoints of that negative result carry
+    plain = MapDreamModel.load(checkpoint)
+    plain.add_stop_gate(StopGate(plain.config, plain.config.map_module.d_model).eval(), 0.5)
+    plain.save(tmp_path / "reach", plain.version + "+stop-gate")
+    first = MapDreamModel.load(tmp_path / "reach")
+    assert first.stop_gate.head.out_features == 1
+    again = _config(collected, tmp_path / "reach", tmp_path / "b")
     assert run(again, progress=False)["replaced_gate"]
     model = MapDreamModel.load(tmp_path / "b" / "checkpoint")
     assert model.version == MapDreamModel.load(checkpoint).version + "+room-gate"
     assert model.config.stop_gate_room_types > 0 and model.stop_gate.head.out_features > 1
-    assert first.stop_gate.head.out_features == 1
     for name in ("frame_encoder", "map_module", "policy"):
         a, b = first.components()[name].state_dict(), model.components()[name].state_dict()
         assert all(torch.equal(a[k], b[k]) for k in a)
@@ -121,13 +120,15 @@ def test_a_gated_checkpoint_gets_the_new_gate_instead_of_its_own(collected, chec
 
 def test_held_out_houses_are_scored(collected, checkpoint, tmp_path):
     table = SampleTable(str(collected), 4, progress=False)
-    split = [v for v in range(1, 10) if 0 < held_out(table, v).sum() < table.n_real]
+    split = [v for v in range(1, 10) if 0 < held_out(table, v).sum() < len(table)]
     assert split, "the 2 houses hash alike"  # a stable hash: true for this collection
     cfg = _config(collected, checkpoint, tmp_path / "run", val_houses=split[0], val_states=10**6)
     summary = run(cfg, progress=False)
     assert summary["val"]["states"] == int(held_out(table, split[0]).sum())
-    assert summary["train_states"] + summary["val"]["states"] == table.n_real
+    assert summary["train_states"] + summary["val"]["states"] == len(table)
     assert 0.0 <= summary["val"]["auc"] <= 1.0
+    acc = summary["room_accuracy"]
+    assert all(0.0 <= acc[k] <= 1.0 for k in ("here", "goal", "match", "match_share"))
 
 
 def test_bad_runs_are_refused(collected, checkpoint, tmp_path, tokenizer):
@@ -146,46 +147,24 @@ def test_eval_sets_the_gate_of_a_gated_checkpoint(collected, checkpoint, tmp_pat
     from mapdream_trainer.evaluate import EvalConfig, load_model
 
     run(_config(collected, checkpoint, tmp_path / "run"), progress=False)
-    cfg = EvalConfig(checkpoint=tmp_path / "run" / "checkpoint", stop_gate_force=0.95)
-    model = load_model(cfg)
-    assert (model.config.stop_gate_threshold, model.config.stop_gate_force) == (0.5, 0.95)
+    model = load_model(EvalConfig(checkpoint=tmp_path / "run" / "checkpoint"))
+    assert (model.config.stop_gate_threshold, model.config.stop_gate_force) == (0.5, None)
     cfg = EvalConfig(checkpoint=tmp_path / "run" / "checkpoint", stop_gate_threshold=0.0)
     assert load_model(cfg).config.stop_gate_threshold == 0.0
     with pytest.raises(ValueError, match="no stop gate"):
         load_model(EvalConfig(checkpoint=checkpoint, stop_gate_threshold=0.3))
-    with pytest.raises(ValueError, match="need the model agent"):
+    with pytest.raises(ValueError, match="needs the model agent"):
         EvalConfig(agent="expert", stop_gate_threshold=0.3)
-    with pytest.raises(ValueError, match="--stop-gate-force in"):
-        EvalConfig(stop_gate_force=1.5)
-
-
-def test_the_stops_of_a_learned_policy_are_drawn_for_their_share(collected, checkpoint, tmp_path):
-    table = SampleTable(str(collected), 4, progress=False)
-    assert len(policy_stops(table)) == 0  # a noisy expert drove these DAgger rollouts
-    with pytest.raises(ValueError, match="--stop-share: no learned policy's STOP"):
-        run(_config(collected, checkpoint, tmp_path / "a", stop_share=0.5), progress=False)
-    driven = tmp_path / "driven"  # the same rollouts, as if a model had driven the DAgger ones
-    shutil.copytree(collected, driven)
-    manifest = json.loads((driven / "manifest.json").read_text())
-    manifest["config"]["dagger_policy"] = "model"
-    (driven / "manifest.json").write_text(json.dumps(manifest))
-    table = SampleTable(str(driven), 4, progress=False)
-    rows = policy_stops(table)
-    ends = [r for r, m in enumerate(table.metas) if m["kind"] == "dagger" and m["ended"] == "stop"]
-    assert len(rows) == len(ends) > 0
-    for row, r in zip(rows.tolist(), ends, strict=True):  # each its rollout's last state
-        assert int(table.rollout[row]) == r and int(table.t[row]) == table.metas[r]["n_states"] - 1
-    summary = run(_config(driven, checkpoint, tmp_path / "b", stop_share=0.5), progress=False)
-    assert summary["train_policy_stops"] == len(rows)
+    with pytest.raises(ValueError, match=r"--stop-gate-threshold must be in \[0, 1\]"):
+        EvalConfig(stop_gate_threshold=1.5)
 
 
 def test_room_labels_are_the_rooms_of_the_state_and_of_the_goal(collected, tmp_path):
     from mapdream.sim.house import load_scene
-    from mapdream.sim.scene import ROOM_TYPES
 
     table = SampleTable(str(collected), 4, progress=False)
     labels = room_labels(table, [str(tmp_path)], progress=False)
-    assert labels.shape == (table.n_real, 2) and labels.dtype == torch.long
+    assert labels.shape == (len(table), 2) and labels.dtype == torch.long
     episodes, _, _ = read_split(collected / "episodes", "train")
     by_id = {e.episode_id: e for e in episodes}
     for r, meta in enumerate(table.metas):
@@ -203,59 +182,13 @@ def test_room_labels_are_the_rooms_of_the_state_and_of_the_goal(collected, tmp_p
     torch.testing.assert_close(room_labels(table, [str(tmp_path)], progress=False), labels)
 
 
-def test_a_room_run_writes_a_room_gate_and_scores_its_room_types(collected, checkpoint, tmp_path):
-    from mapdream.sim.scene import ROOM_TYPES
-
-    table = SampleTable(str(collected), 4, progress=False)
-    split = [v for v in range(1, 10) if 0 < held_out(table, v).sum() < table.n_real]
-    cfg = _config(collected, checkpoint, tmp_path / "run", target="room", val_houses=split[0])
-    summary = run(cfg, progress=False)
-    model = MapDreamModel.load(tmp_path / "run" / "checkpoint")
-    assert model.config.stop_gate_room_types == len(ROOM_TYPES)
-    assert model.version.endswith("+room-gate")
-    acc = summary["room_accuracy"]
-    assert all(0.0 <= acc[k] <= 1.0 for k in ("here", "goal", "match", "match_share"))
-    (result,) = step(
-        model, [new_session(model, "go to the kitchen")], [[np.zeros((96, 96, 3), np.uint8)]]
-    )
-    assert 0.0 <= result.goal_reach <= 1.0
-    with pytest.raises(ValueError, match="--target must be one of reach, room"):
-        _config(collected, checkpoint, tmp_path / "x", target="rooms")
-
-
-def test_a_room_near_run_starts_from_a_room_gate_and_scores_both(collected, checkpoint, tmp_path):
-    table = SampleTable(str(collected), 4, progress=False)
-    split = [v for v in range(1, 10) if 0 < held_out(table, v).sum() < table.n_real]
-    run(_config(collected, checkpoint, tmp_path / "room", target="room"), progress=False)
-    room = MapDreamModel.load(tmp_path / "room" / "checkpoint")
-    start = str(tmp_path / "room" / "checkpoint")
-    cfg = _config(collected, checkpoint, tmp_path / "near", target="room-near", steps=1,
-                  init_gate=start, val_houses=split[0], lr=1e-9)  # fmt: skip
-    summary = run(cfg, progress=False)
-    model = MapDreamModel.load(tmp_path / "near" / "checkpoint")
-    assert model.version.endswith("+room-near-gate") and model.config.stop_gate_near
-    for k, v in room.stop_gate.state_dict().items():  # started from it; an LR of 1e-9 kept it
-        torch.testing.assert_close(model.stop_gate.state_dict()[k], v, atol=1e-6, rtol=0)
-    assert set(summary["init_gate"]) >= {"room_accuracy"}
-    assert summary["init_gate"]["room_accuracy"] == pytest.approx(summary["room_accuracy"])
-    if "val_near_in_room" in summary:  # both near and far states in the goal's room type
-        assert 0.0 <= summary["val_near_in_room"]["auc"] <= 1.0
-
-
-def test_a_room_near_gate_is_refused_a_start_it_cannot_take(collected, checkpoint, tmp_path):
-    run(_config(collected, checkpoint, tmp_path / "reach"), progress=False)
-    reach = str(tmp_path / "reach" / "checkpoint")
-    with pytest.raises(ValueError, match="shaped unlike --target"):
-        run(_config(collected, checkpoint, tmp_path / "a", target="room-near", init_gate=reach))
-    with pytest.raises(ValueError, match="has no stop gate"):
-        run(_config(collected, checkpoint, tmp_path / "b", target="room-near",
-                    init_gate=str(checkpoint)))  # fmt: skip
-    run(_config(collected, checkpoint, tmp_path / "near", target="room-near"), progress=False)
-    with pytest.raises(ValueError, match="has other heads"):  # a room gate has no near head
-        run(_config(collected, checkpoint, tmp_path / "e", target="room",
-                    init_gate=str(tmp_path / "near" / "checkpoint")))  # fmt: skip
-    with pytest.raises(ValueError, match="--init-gate starts the reader itself"):
-        _config(collected, checkpoint, tmp_path / "c", init_gate=reach, reader=reach)
+def test_only_the_room_gate_is_trained(collected, checkpoint, tmp_path):
+    for gone in ("rooms", "reach", "room-near"):  # the other gates were negative results
+        with pytest.raises(ValueError, match="--target must be one of room, got"):
+            _config(collected, checkpoint, tmp_path / "x", target=gone)
+    for flag in (["--stop-share", "0.5"], ["--init-gate", "x"]):
+        with pytest.raises(SystemExit, match="2"):
+            main(["stop-gate", *flag])
 
 
 def test_a_gate_from_another_checkpoint_is_given_as_it_is(
@@ -281,3 +214,14 @@ def test_a_gate_from_another_checkpoint_is_given_as_it_is(
         run(dataclasses.replace(cfg, checkpoint=str(tmp_path / "other"), out=str(tmp_path / "c")))
     with pytest.raises(ValueError, match="has no stop gate"):
         run(dataclasses.replace(cfg, gate_from=str(checkpoint), out=str(tmp_path / "d")))
+    # a room-near gate (a negative result no longer trained) still loads, transplants, serves
+    near = build_gate(donor, donor, 0, len(ROOM_TYPES), near=True)
+    donor.add_stop_gate(near.eval(), 0.5)
+    donor.save(tmp_path / "near", "donor+room-near-gate")
+    run(dataclasses.replace(cfg, gate_from=str(tmp_path / "near"), out=str(tmp_path / "e")))
+    gated = MapDreamModel.load(tmp_path / "e" / "checkpoint")
+    assert gated.version == "twin+room-near-gate" and gated.config.stop_gate_near
+    (result,) = step(
+        gated, [new_session(gated, "go to the kitchen")], [[np.zeros((96, 96, 3), np.uint8)]]
+    )
+    assert 0.0 <= result.goal_reach <= 1.0

@@ -1,0 +1,104 @@
+"""Stage 2's checkpoints: writing, keeping, pushing and validating them, with the run's state.
+
+Every `checkpoint_every` steps and at the end, rank 0 writes the model as a verified
+checkpoint (`MapDreamModel.save`: a temporary directory, hashes in the manifest, a rename;
+then loaded back) under OUT/checkpoints/step-NNNNN (the newest `keep_checkpoints` kept) or,
+the last one, OUT/checkpoint. Each is saved as the init is served (its dreamed maps, its
+stop gate's threshold), which RFT's rollouts change, and named after the init's version.
+It is announced to the --push servers, the training state (model and optimizer) is saved
+beside it for --resume, and every `val_every` steps the evaluator scores it on the
+validation subset.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+
+from mapdream.model.config import ModelConfig
+from mapdream.model.mapdream_model import MapDreamModel
+from mapdream_trainer import train_utils as tu
+from mapdream_trainer.push import Pusher
+
+if TYPE_CHECKING:
+    from mapdream_trainer.rft import RFTConfig
+
+
+@dataclass(frozen=True)
+class InitServing:
+    """What every checkpoint keeps of the init: how it is served, and its name."""
+
+    config: ModelConfig
+    version: str
+
+
+def serve_as(model: MapDreamModel, config: ModelConfig) -> None:
+    """Set what RFT changes for its rollouts (the dreamed maps, the gate's threshold) to
+    `config`'s."""
+    model.set_map_dreams(config.map_samples, config.map_temperature)
+    if model.stop_gate is not None:
+        model.set_stop_gate_threshold(config.stop_gate_threshold, config.stop_gate_force)
+
+
+def write_checkpoint(
+    model: MapDreamModel, cfg: RFTConfig, step: int, final: bool, init: InitServing
+) -> Path:
+    """Save the model as it is served: acting on as many dreamed maps, and gated at the same
+    threshold, as the init's config says. Its version names the init's, so that an RFT
+    model's eval summaries still say what it was made from (its gate, say)."""
+    version = f"{init.version}+rft-seed{cfg.seed}-step{step:05d}"
+    root = Path(cfg.out)
+    path = root / "checkpoint" if final else root / "checkpoints" / f"step-{step:05d}"
+    trained = model.config
+    serve_as(model, init.config)
+    try:
+        model.save(path, version, " ".join(sys.argv))
+    finally:
+        serve_as(model, trained)
+    MapDreamModel.load(path)  # verify what was written
+    kept = sorted((root / "checkpoints").glob("step-*"))
+    for old in kept[: max(0, len(kept) - cfg.keep_checkpoints)]:
+        shutil.rmtree(old, ignore_errors=True)
+    return path
+
+
+def validate(model: MapDreamModel, checkpoint: Path, cfg: RFTConfig, step: int) -> dict:
+    """SR / SPL of the checkpoint on the validation subset (the evaluator, greedy)."""
+    from mapdream_trainer.evaluate import EvalConfig, evaluate
+
+    out = Path(cfg.out) / "val" / f"step-{step:05d}"
+    ecfg = EvalConfig(  # fresh: a resumed RFT rewrites this step's checkpoint
+        split=cfg.val_split, checkpoint=checkpoint, episodes=cfg.val_episodes, out=out, fresh=True
+    )
+    s = evaluate(ecfg, progress=False)
+    keys = ("sr", "spl", "osr", "ne", "ndtw", "steps", "format_valid_rate")
+    return {"stage": "val", "step": step, **{k: s[k] for k in keys if k in s}}
+
+
+def save_checkpoint(
+    model: MapDreamModel,
+    opt: torch.optim.Optimizer,
+    cfg: RFTConfig,
+    d: tu.Dist,
+    step: int,
+    pusher: Pusher,
+    metrics: tu.MetricsLog,
+    init: InitServing,
+    final: bool,
+) -> None:
+    """Rank 0: the checkpoint (pushed), the training state, and maybe a validation."""
+    if d.is_main:
+        path = write_checkpoint(model, cfg, step, final, init)
+        pusher.push(path, model.version)
+        opt_tensors, opt_meta = tu.optimizer_tensors(opt)
+        scalars = {"step": step, "init": str(cfg.init), "world": d.world, "optimizer": opt_meta}
+        files = {"model.safetensors": model.state_dict(), "optimizer.safetensors": opt_tensors}
+        tu.save_state(Path(cfg.out) / "state", files, scalars)
+        if cfg.val_every and (step % cfg.val_every == 0 or final):
+            metrics.write(validate(model, path, cfg, step))
+    tu.barrier()
