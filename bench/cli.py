@@ -1,8 +1,9 @@
 """`mapdream-bench`: benchmark scripts that print their figures (JSON with --json).
 
 sim: simulator steps/s and BEV maps/s on one core; model: the step's latency, throughput,
-FLOPs and token budgets; serve: step latency and throughput of the server over HTTP and
-Zenoh with 1..N simulated robots, against the in-process floor (docs/bench.md).
+FLOPs and token budgets; profile: where the step's time goes, by kind of operator; serve:
+step latency and throughput of the server over HTTP and Zenoh with 1..N simulated robots,
+against the in-process floor (docs/bench.md).
 """
 
 from __future__ import annotations
@@ -53,12 +54,41 @@ def main(argv: list[str] | None = None) -> int:
         help="another checkpoint: also time its batch-1 step, in alternating rounds of the"
         " same run, and report the ratio (vs_baseline)",
     )
+    prof = sub.add_parser(
+        "profile",
+        help="where the step's time goes: operators per step by kind, per batch size",
+        description="Per batch size: the step's p50 and stages, then a few steps under "
+        "torch.profiler with their ATen operators grouped by kind (calls per step, share of "
+        "the operators' own time) and the dispatch floor (operators x the cost of a trivial "
+        "one). About 1 minute at the defaults on a 2-core CPU.",
+    )
+    prof.add_argument("--json", action="store_true", help="print one JSON object")
+    prof.add_argument(
+        "--checkpoint", type=Path, help="checkpoint directory (default: untrained model)"
+    )
+    prof.add_argument(
+        "--batches", default="1,8,16", help="batch sizes, comma-separated (default 1,8,16)"
+    )
+    prof.add_argument("--steps", type=int, default=12, help="timed steps per batch (default 12)")
+    prof.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     from mapdream_bench.serve_cli import add_serve_parser, run_serve
 
     add_serve_parser(sub)
     args = parser.parse_args(argv)
     if args.command == "serve":
         return run_serve(args, parser)
+    if args.command == "profile":
+        try:
+            batches = [int(b) for b in args.batches.split(",") if b.strip()]
+        except ValueError:
+            parser.error(f"--batches: expected sizes like 1,8,16, got {args.batches!r}")
+        if not batches or min(batches) < 1 or args.steps < 3 or args.threads < 1:
+            parser.error("--batches must be >= 1, --steps >= 3 and --threads >= 1")
+        from mapdream_bench.profile_bench import run_profile_bench
+
+        result = run_profile_bench(args.checkpoint, batches, args.steps, args.threads)
+        print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+        return 0
     if args.command == "model":
         if args.steps < 5 or args.threads < 1:
             parser.error("--steps must be >= 5 and --threads >= 1")
