@@ -44,7 +44,7 @@ from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream_trainer import train_utils as tu
 from mapdream_trainer.sample_table import SampleTable
 from mapdream_trainer.spt_config import (
-    FIXED,
+    NOT_FLAGS,
     SMOKE,
     STAGES,
     SPTConfig,
@@ -153,9 +153,9 @@ def _run(cfg: SPTConfig, d: tu.Dist) -> MapDreamModel | None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The `spt` flags: one per SPTConfig field but the FIXED ones, plus --smoke, --no-map
+    """The `spt` flags: one per SPTConfig field but the NOT_FLAGS ones, plus --smoke, --no-map
     and --gt-maps."""
-    tu.add_config_arguments(p, SPTConfig, skip=FIXED)
+    tu.add_config_arguments(p, SPTConfig, skip=NOT_FLAGS)
     p.add_argument("--smoke", action="store_true", help=f"tiny model and steps: {SMOKE}")
     p.add_argument("--no-map", action="store_true", help="train a policy without the map "
                    "(the staged table's no-map twin)")  # fmt: skip

@@ -22,7 +22,7 @@ VARIANTS = ("map", "no-map", "gt-maps")
 @dataclass(frozen=True)
 class SPTConfig:
     """Settings of one SPT job. Most fields are a --flag (`mapdream-trainer spt --help`); the
-    ones in FIXED are the recipe's constants, set in code (the --smoke preset, tests)."""
+    ones in NOT_FLAGS are the recipe's constants, set in code (the --smoke preset, tests)."""
 
     data: str = _f(
         "data/samples", "directory of collected samples (manifest.json + shards); several: a,b"
@@ -108,7 +108,7 @@ class SPTConfig:
 
 
 # set in code, not on the command line: the recipe's constants (docs/training.md)
-FIXED = (
+NOT_FLAGS = (
     "variant", "map_cache_batch_size", "tokenizer_steps", "frame_steps", "tokenizer_lr",
     "frame_lr", "map_lr", "scheduled_sampling", "pixel_loss_weight", "warmup_steps",
     "min_lr_frac", "weight_decay", "grad_clip", "text_tokenizer", "text_vocab_size",
