@@ -24,6 +24,16 @@ def _pin_one_core() -> int:
     return cpu
 
 
+def _model_arguments(p: argparse.ArgumentParser, steps: int, what: str) -> None:
+    """The options of the benches that time the model's step (model, profile)."""
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--checkpoint", type=Path, help="checkpoint directory (default: untrained model)"
+    )
+    p.add_argument("--steps", type=int, default=steps, help=f"{what} (default {steps})")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `mapdream-bench`."""
     parser = argparse.ArgumentParser(prog="mapdream-bench", description=__doc__)
@@ -42,12 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         "adds about 3 min): it prints its estimate at the start, then one line per phase "
         "with the time elapsed and left, on stderr (stdout keeps the figures).",
     )
-    mdl.add_argument("--json", action="store_true", help="print one JSON object")
-    mdl.add_argument(
-        "--checkpoint", type=Path, help="checkpoint directory (default: untrained model)"
-    )
-    mdl.add_argument("--steps", type=int, default=30, help="timed steps at batch 1 (default 30)")
-    mdl.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    _model_arguments(mdl, steps=30, what="timed steps at batch 1")
     mdl.add_argument(
         "--baseline",
         type=Path,
@@ -62,15 +67,10 @@ def main(argv: list[str] | None = None) -> int:
         "the operators' own time) and the dispatch floor (operators x the cost of a trivial "
         "one). About 1 minute at the defaults on a 2-core CPU.",
     )
-    prof.add_argument("--json", action="store_true", help="print one JSON object")
-    prof.add_argument(
-        "--checkpoint", type=Path, help="checkpoint directory (default: untrained model)"
-    )
+    _model_arguments(prof, steps=12, what="timed steps per batch")
     prof.add_argument(
         "--batches", default="1,8,16", help="batch sizes, comma-separated (default 1,8,16)"
     )
-    prof.add_argument("--steps", type=int, default=12, help="timed steps per batch (default 12)")
-    prof.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     from mapdream_bench.serve_cli import add_serve_parser, run_serve
 
     add_serve_parser(sub)

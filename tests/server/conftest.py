@@ -231,3 +231,17 @@ def a_failed_step_leaves_the_session_usable(send: Send, failing: FailingStep) ->
             assert send(proto_step(sid, images[2], nxt)) == (200, ""), then
     assert failing.failures == answered_500
     return answered_500
+
+
+def fuzz_settings(examples: int):
+    """Hypothesis settings of the fuzz tests: `examples` cases, derandomized (the same cases
+    each run, so a CI failure reproduces), no deadline, no health checks, no database."""
+    from hypothesis import HealthCheck, settings
+
+    return settings(
+        max_examples=examples,
+        deadline=None,
+        derandomize=True,
+        suppress_health_check=list(HealthCheck),
+        database=None,
+    )

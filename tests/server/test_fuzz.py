@@ -15,7 +15,7 @@ from collections.abc import Iterator
 import pytest
 import schemathesis
 from fastapi.testclient import TestClient
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
 from schemathesis.checks import (
@@ -29,7 +29,7 @@ from mapdream.model.mapdream_model import build_model
 from mapdream_server.http_app import create_app
 from mapdream_server.registry import ModelRegistry
 from mapdream_server.service import StepService
-from tests.server.conftest import TOKEN, decisive, make_settings
+from tests.server.conftest import TOKEN, decisive, fuzz_settings, make_settings
 from tests.tiny_models import tiny_config
 
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "25"))  # per operation and mode
@@ -74,13 +74,7 @@ def _fuzz(api, admin_token: str = "") -> int:
             continue
         for mode in GenerationMode:
 
-            @settings(
-                max_examples=EXAMPLES,
-                deadline=None,
-                derandomize=True,  # the same cases each run: a CI failure reproduces
-                suppress_health_check=list(HealthCheck),
-                database=None,
-            )
+            @fuzz_settings(EXAMPLES)
             @given(case=operation.as_strategy(generation_mode=mode))
             def run(case) -> None:
                 nonlocal sent

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import zenoh
 from fastapi.testclient import TestClient
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from mapdream_client import mapdream_pb2 as pb
@@ -30,7 +30,14 @@ from mapdream_server.http_app import create_app
 from mapdream_server.registry import ModelRegistry
 from mapdream_server.service import StepService
 from mapdream_server.zenoh_bridge import ZenohBridge
-from tests.server.conftest import INSTRUCTION, frames, free_port, make_settings, proto_step
+from tests.server.conftest import (
+    INSTRUCTION,
+    frames,
+    free_port,
+    fuzz_settings,
+    make_settings,
+    proto_step,
+)
 from tests.server.test_zenoh import peer_config, query_step, wait_until
 
 EXAMPLES = int(os.environ.get("FUZZ_STEP_EXAMPLES", "25"))  # per transport
@@ -114,13 +121,7 @@ def _fuzz(send: Send, service: StepService, label: str) -> dict[int, int]:
     ids = itertools.count()
     statuses: dict[int, int] = {}
 
-    @settings(
-        max_examples=EXAMPLES,
-        deadline=None,
-        derandomize=True,  # the same cases each run: a CI failure reproduces
-        suppress_health_check=list(HealthCheck),
-        database=None,
-    )
+    @fuzz_settings(EXAMPLES)
     @given(moves=episode())
     def run(moves) -> None:
         sid = f"{label}-{next(ids)}"
