@@ -27,7 +27,9 @@ class ChunkReward:
     """The reward of one action chunk, and its parts."""
 
     action: float  # sum_i prod_{j<=i} 1[a_j == a*_j], in 0..N
-    format: float  # 1 for a well-formed chunk (N actions, then the end token), else 0
+    # 1 for a well-formed answer, else 0: the compact model's N actions then its end token,
+    # a text policy's answer that parses (`valid`, whichever the backbone)
+    format: float
 
     @property
     def total(self) -> float:
@@ -38,7 +40,9 @@ def chunk_reward(actions: Sequence[int], expert: Sequence[int], valid: bool) -> 
     """The paper's reward of a chunk against the expert's chunk a* (both habitat ids).
 
     A malformed chunk is scored on the actions that could be read from it (their prefix);
-    positions it lacks count as wrong.
+    positions it lacks count as wrong. a* is what one answer of the model holds
+    (`RFTModel.encode_actions`): 3 actions for the compact model, up to 9 primitive
+    actions in 3 text segments for the janus one, so the action reward is in 0..len(a*).
     """
     action = 0
     for a, e in zip(actions, expert, strict=False):

@@ -14,6 +14,11 @@ targets and saved with the training state; a validation subset is evaluated ever
 --val-every steps (`rft_checkpoints`). --resume continues from the state (the rollouts of
 step s are seeded by (seed, rank, s), so a resumed run repeats the same episodes). Under
 torchrun each rank samples its own groups; DDP averages the gradients.
+
+Either backbone trains (the checkpoint's config.json says which; `registry.load_model`):
+the compact model, or the janus one (a Janus-Pro map module and an NVILA-style policy
+answering in text; docs/backbones.md, "RFT on the janus backbone"), through the same
+rollouts, update and checkpoints (`mapdream.model.interfaces.RFTModel`).
 """
 
 from __future__ import annotations
@@ -32,8 +37,8 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from mapdream.backbones.registry import COMPACT, backbone_of
-from mapdream.model.mapdream_model import MapDreamModel
+from mapdream.backbones.registry import load_model
+from mapdream.model.interfaces import RFTModel
 from mapdream_trainer import train_utils as tu
 from mapdream_trainer.evaluate import DEFAULT_CHECKPOINT
 from mapdream_trainer.push import Pusher, PushTarget, read_admin_token
@@ -60,7 +65,8 @@ class RFTConfig:
     init: str = _f(
         str(DEFAULT_CHECKPOINT),
         "the checkpoint to start from: an SPT model (runs/spt/checkpoint, from "
-        "scripts/spt_recipe.sh or scripts/restore_spt.sh); the default is the shipped SPT+RFT one",
+        "scripts/spt_recipe.sh or scripts/restore_spt.sh), compact or janus (init-backbone, "
+        "convert-official); the default is the shipped SPT+RFT one",
     )
     out: str = _f("runs/rft", "output: state/, checkpoints/, checkpoint/, metrics.jsonl, plots/")
     seed: int = _f(0, "seed of the episodes, roll-ins and sampling")
@@ -169,7 +175,7 @@ def load_episodes(cfg: RFTConfig) -> list:
     return [(e, gt[e.episode_id]) for e in episodes]
 
 
-def run_rft(cfg: RFTConfig, progress: bool = True) -> MapDreamModel:
+def run_rft(cfg: RFTConfig, progress: bool = True) -> RFTModel:
     """The whole job; returns the fine-tuned model."""
     cfg.validate()
     d = tu.setup_distributed(cfg.device)
@@ -179,7 +185,7 @@ def run_rft(cfg: RFTConfig, progress: bool = True) -> MapDreamModel:
         tu.teardown_distributed()
 
 
-def _trainable(model: MapDreamModel, cfg: RFTConfig) -> InitServing:
+def _trainable(model: RFTModel, cfg: RFTConfig) -> InitServing:
     """Check that RFT can train `model`, set it up for the rollouts and mark what trains;
     what the checkpoints keep of the init."""
     if cfg.freeze_policy and not model.config.use_map:
@@ -194,13 +200,14 @@ def _trainable(model: MapDreamModel, cfg: RFTConfig) -> InitServing:
     # several maps or a stop gate's veto: rollouts act on one map a step, ungated. The
     # checkpoints are written to act as the init did (its gate unchanged)
     init = InitServing(model.config, model.version)
-    model.set_map_dreams(1)
+    if model.config.map_samples != 1:  # (a janus model always acts on one map)
+        model.set_map_dreams(1)
     if model.stop_gate is not None:
         model.set_stop_gate_threshold(0.0)
     return init
 
 
-def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
+def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> RFTModel:
     from mapdream.sim.env import MiniWorldSimulator
     from mapdream.sim.simulator import SimConfig
 
@@ -210,20 +217,17 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> MapDreamModel:
     state = tu.load_state(out / "state") if cfg.resume else None
     if not cfg.resume and ((out / "state").exists() or (out / "checkpoint").exists()):
         raise FileExistsError(f"{out} holds a run: pass --resume to continue it, or a new --out")
-    backbone = backbone_of(cfg.init)
-    if backbone != COMPACT:  # its rollouts' expert chunks and rewards are the compact vocab's
-        raise ValueError(
-            f"--init {cfg.init} is a {backbone} checkpoint; rft trains compact ones only so far "
-            "(docs/backbones.md, what is not done)"
-        )
-    model = MapDreamModel.load(cfg.init).to(d.device).eval()
+    model = load_model(cfg.init).to(d.device).eval()
     init = _trainable(model, cfg)
     ref = JointLogprobs(copy.deepcopy(model).requires_grad_(False), cfg) if cfg.kl_coef else None
     model.requires_grad_(False)
+    trained = model.rft_modules()  # what encodes frames and the BEV codec stay frozen
     if not cfg.freeze_policy:
-        model.policy.requires_grad_(True)
+        for module in trained["policy"]:
+            module.requires_grad_(True)
     if not cfg.freeze_map and model.config.use_map:
-        model.map_module.requires_grad_(True)
+        for module in trained["map_module"]:
+            module.requires_grad_(True)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     loss_fn: nn.Module = JointLogprobs(model, cfg)

@@ -25,7 +25,15 @@ a rewarded STOP, while wrong STOPs elsewhere are punished; the expert's chunk pu
 
 Rollouts are ungated: GRPO's teacher-forced log-probs replay no stop-gate veto, so a model
 whose gate acts is refused (`rft` sets an init's gate threshold to 0 for its rollouts and
-writes its checkpoints gated as the init was).
+writes its checkpoints gated as the init was). The janus backbone has no gate.
+
+Every backbone takes the same path (`mapdream.model.interfaces.RFTModel`): the expert's
+next `chunk_actions` actions become the longest prefix one answer of the model's own
+policy holds (`encode_actions`: 3 action tokens and the end token for the compact model;
+the authors' text, at most 3 segments, for the janus one), which is what the sampled chunk
+is scored against; the contexts are the model's own (`select`, `cat`); and the answers,
+which differ in length for a text policy, are right-padded with a mask of the tokens that
+count (`answer_length`).
 """
 
 from __future__ import annotations
@@ -36,10 +44,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from mapdream.model.context import StepContext
 from mapdream.model.decoding import SamplingConfig
-from mapdream.model.mapdream_model import MapDreamModel
-from mapdream.pipeline import new_session, observe, step, step_context
+from mapdream.model.interfaces import EncodedChunk, RFTModel
+from mapdream.pipeline import StepResult, new_session, observe, step, step_context
 from mapdream.sim.episode import Action, Episode, EpisodeGT
 from mapdream.sim.expert import ExpertConfig, ShortestPathExpert
 from mapdream.sim.metrics import SUCCESS_DISTANCE_M
@@ -69,11 +76,12 @@ class RolloutSettings:
 class RolloutBatch:
     """Samples of one or more groups, `group_size` consecutive rows per group."""
 
-    ctx: StepContext
+    ctx: object  # the model's own context (`StepContext`, `JanusContext`): select and cat
     map_tokens: torch.Tensor | None  # (B, n) long; None for the no-map policy
     map_logp_old: torch.Tensor | None  # (B, n)
-    action_tokens: torch.Tensor  # (B, N + 1) long
-    action_logp_old: torch.Tensor  # (B, N + 1)
+    action_tokens: torch.Tensor  # (B, T) long: N + 1 for the compact model; padded with 0
+    action_logp_old: torch.Tensor  # (B, T), 0 where padded
+    action_mask: torch.Tensor  # (B, T) bool: the answer's tokens (`answer_length`)
     action_reward: torch.Tensor  # (B,)
     format_reward: torch.Tensor  # (B,)
     progress_reward: torch.Tensor  # (B,) shaping: 0 unless `progress_coef`
@@ -97,12 +105,14 @@ class RolloutBatch:
 
         def cat(name: str) -> torch.Tensor | None:
             parts = [getattr(b, name) for b in batches]
-            return None if parts[0] is None else torch.cat(parts)
+            if parts[0] is None:
+                return None
+            return _right_pad(parts) if parts[0].ndim == 2 else torch.cat(parts)
 
-        ctx = StepContext.cat([b.ctx for b in batches])  # every field, history poses too
+        ctx = type(batches[0].ctx).cat([b.ctx for b in batches])  # every field
         tensors = (
-            "map_tokens", "map_logp_old", "action_tokens", "action_logp_old", "action_reward",
-            "format_reward", "progress_reward", "sample_mask",
+            "map_tokens", "map_logp_old", "action_tokens", "action_logp_old", "action_mask",
+            "action_reward", "format_reward", "progress_reward", "sample_mask",
         )  # fmt: skip
         return RolloutBatch(
             ctx,
@@ -111,6 +121,18 @@ class RolloutBatch:
             sum(b.rollouts_ended for b in batches),
             sum(b.stops_at_goal for b in batches),
         )
+
+
+def _right_pad(parts: list[torch.Tensor]) -> torch.Tensor:
+    """(B_i, T_i) tensors as one (sum B_i, max T_i), zeros (False) on the right: answers of
+    a text policy differ in length between decisions."""
+    width = max(p.shape[1] for p in parts)
+    out = parts[0].new_zeros(sum(p.shape[0] for p in parts), width)
+    row = 0
+    for p in parts:
+        out[row : row + p.shape[0], : p.shape[1]] = p
+        row += p.shape[0]
+    return out
 
 
 GOAL_WINDOW = 6  # steps before the path's STOP state: two chunks
@@ -146,7 +168,7 @@ def _roll_in(sim, obs, gt: EpisodeGT, labeler: ExpertLabeler, cfg, rng) -> list:
 
 
 def sample_group(
-    model: MapDreamModel,
+    model: RFTModel,
     sim,
     episode: Episode,
     gt: EpisodeGT,
@@ -196,10 +218,11 @@ def sample_group(
         rewards = []
         for j, (g, result) in enumerate(zip(idx, results, strict=True)):
             sim.restore(snaps[g])
-            expert_chunk = labeler.chunk(sim.pose, n_act)
+            # a*: what one answer of this model holds of the expert's next n_act actions
+            expert = model.encode_actions(labeler.chunk(sim.pose, n_act))
             if guided and j == 0:
-                result = results[0] = _as_expert(model, ctx, result, expert_chunk, cfg)
-            reward = chunk_reward(result.actions, expert_chunk, result.valid)
+                result = results[0] = _as_expert(model, ctx, result, expert, cfg)
+            reward = chunk_reward(result.actions, expert.actions, result.valid)
             distance_before_m = sim.distance_to_goal()
             pending[g] = []
             for action in list(result.actions) or [STOP]:
@@ -216,14 +239,16 @@ def sample_group(
                 ended += 1
                 at_goal += int(stopped and near)
             snaps[g] = sim.snapshot()
-        groups.append(_group_rows(idx, g_size, ctx, results, rewards))
+        lengths = [model.answer_length(r.action_tokens) for r in results]
+        groups.append(_group_rows(idx, g_size, ctx, results, rewards, lengths))
     batch = RolloutBatch.concat([_as_batch(rows, g_size) for rows in groups])
     batch.rollouts_ended, batch.stops_at_goal = ended, at_goal
     return batch
 
 
-def _gate_acts(model: MapDreamModel) -> bool:
-    """Whether the model's stop gate acts in its rollouts (a gate with a threshold or force)."""
+def _gate_acts(model: RFTModel) -> bool:
+    """Whether the model's stop gate acts in its rollouts (a gate with a threshold or force;
+    a model without a gate, such as the janus backbone, has `stop_gate` None)."""
     c = model.config
     return model.stop_gate is not None and (
         c.stop_gate_threshold > 0 or c.stop_gate_force is not None
@@ -231,10 +256,12 @@ def _gate_acts(model: MapDreamModel) -> bool:
 
 
 @torch.no_grad()
-def _as_expert(model: MapDreamModel, ctx: StepContext, result, expert_chunk, cfg: RolloutSettings):
+def _as_expert(
+    model: RFTModel, ctx, result: StepResult, expert: EncodedChunk, cfg: RolloutSettings
+) -> StepResult:
     """`result` (row 0 of `ctx`) with the expert's chunk as its actions and their log-probs
     under the policy on the same context and map (what the update's ratio starts from)."""
-    tokens = model.actions.encode([int(a) for a in expert_chunk])
+    tokens = list(expert.tokens)
     row = ctx.select(torch.tensor([0]))
     codes = None
     if model.config.use_map:
@@ -242,28 +269,40 @@ def _as_expert(model: MapDreamModel, ctx: StepContext, result, expert_chunk, cfg
     logp = model.policy.logprobs(row, codes, torch.tensor([tokens]), cfg.policy_temperature)
     return dataclasses.replace(
         result,
-        actions=tuple(int(a) for a in expert_chunk),
+        actions=expert.actions,
         valid=True,
         action_tokens=tokens,
         action_logprobs=logp[0].cpu().numpy(),
     )
 
 
-def _group_rows(idx: list[int], g_size: int, ctx: StepContext, results, rewards) -> dict:
-    """One decision's samples laid out as G rows: rollouts that ended reuse row 0, masked."""
+def _group_rows(
+    idx: list[int], g_size: int, ctx, results: list[StepResult], rewards, lengths: list[int]
+) -> dict:
+    """One decision's samples laid out as G rows: rollouts that ended reuse row 0, masked.
+    Answers are right-padded to the longest (the expert's may differ from the sampled)."""
     rows = [idx.index(g) if g in idx else 0 for g in range(g_size)]
     pick = torch.tensor(rows)
 
     def stack(values) -> torch.Tensor:
         return torch.as_tensor(np.stack(values))[pick]
 
+    width = max(len(r.action_tokens) for r in results)
+    tokens = torch.zeros(len(results), width, dtype=torch.long)
+    logp = torch.zeros(len(results), width)
+    for i, r in enumerate(results):
+        tokens[i, : len(r.action_tokens)] = torch.as_tensor(r.action_tokens)
+        logp[i, : len(r.action_tokens)] = torch.as_tensor(r.action_logprobs)
+    mask = torch.arange(width)[None] < torch.tensor(lengths)[:, None]
+
     has_map = results[0].bev_tokens is not None
     return {
         "ctx": ctx.select(pick),  # a copy of the rows (index tensor), every field
         "map_tokens": stack([r.bev_tokens for r in results]).long() if has_map else None,
         "map_logp_old": stack([r.map_logprobs for r in results]).float() if has_map else None,
-        "action_tokens": stack([r.action_tokens for r in results]).long(),
-        "action_logp_old": stack([r.action_logprobs for r in results]).float(),
+        "action_tokens": tokens[pick],
+        "action_logp_old": logp[pick],
+        "action_mask": mask[pick],
         "action_reward": torch.tensor([r.action for r, _ in rewards])[pick],
         "format_reward": torch.tensor([r.format for r, _ in rewards])[pick],
         "progress_reward": torch.tensor([p for _, p in rewards], dtype=torch.float32)[pick],

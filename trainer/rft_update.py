@@ -5,6 +5,9 @@ map module's BEV tokens, then the policy's action tokens on those maps): what DD
 and what the optional reference model (`kl_coef`) computes too. `update` takes the
 `updates_per_batch` clipped steps of `grpo.grpo_objective` on it; `batch_stats` sums what
 the metrics report (rewards and their parts, entropies, ended rollouts) for an all-reduce.
+Only the modules' contracts are called (`map_module.logprobs`, `bev_tokenizer.embed_codes`,
+`policy.logprobs`), so every backbone trains through the same code; the action tokens that
+count are the batch's `action_mask` (a text policy's answers differ in length).
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from mapdream.model.mapdream_model import MapDreamModel
+from mapdream.model.interfaces import RFTModel
 from mapdream_trainer.grpo import grpo_objective
 from mapdream_trainer.rft_rollouts import RolloutBatch
 
@@ -26,7 +29,7 @@ if TYPE_CHECKING:
 class JointLogprobs(nn.Module):
     """Teacher-forced log-probs of a rollout batch under both modules (what DDP wraps)."""
 
-    def __init__(self, model: MapDreamModel, cfg: RFTConfig) -> None:
+    def __init__(self, model: RFTModel, cfg: RFTConfig) -> None:
         super().__init__()
         self.model, self.cfg = model, cfg
 
@@ -44,18 +47,24 @@ class JointLogprobs(nn.Module):
         return policy_lp, map_lp
 
 
+def _moved(value, device: torch.device):
+    """A tensor, or a list of them (a janus context's per-row fields), on `device`; anything
+    else (None, words) as it is."""
+    if isinstance(value, torch.Tensor):
+        return value.to(device)
+    if isinstance(value, list) and value and isinstance(value[0], torch.Tensor):
+        return [v.to(device) for v in value]
+    return value
+
+
 def to_device(batch: RolloutBatch, device: torch.device) -> RolloutBatch:
-    """The batch with its tensors (its contexts' too) on `device`."""
+    """The batch with its tensors (its contexts' too, whichever dataclass) on `device`."""
     if device.type == "cpu":
         return batch
-    moved = {
-        f.name: getattr(batch, f.name).to(device)
-        if isinstance(getattr(batch, f.name), torch.Tensor)
-        else getattr(batch, f.name)
-        for f in dataclasses.fields(batch)
-    }
+    moved = {f.name: _moved(getattr(batch, f.name), device) for f in dataclasses.fields(batch)}
     ctx = batch.ctx
-    moved["ctx"] = type(ctx)(*(getattr(ctx, f.name).to(device) for f in dataclasses.fields(ctx)))
+    fields = {f.name: _moved(getattr(ctx, f.name), device) for f in dataclasses.fields(ctx)}
+    moved["ctx"] = dataclasses.replace(ctx, **fields)
     return RolloutBatch(**moved)
 
 
@@ -79,7 +88,7 @@ def update(
         loss, stats = grpo_objective(
             policy_lp,
             batch.action_logp_old,
-            torch.ones_like(batch.action_logp_old),
+            batch.action_mask,
             map_lp,
             batch.map_logp_old if has_map else None,
             torch.ones_like(batch.map_logp_old) if has_map else None,
@@ -107,8 +116,9 @@ COUNTS = ("samples", "rollouts_ended", "stops_at_goal")  # reported as sums, the
 
 def batch_stats(batch: RolloutBatch) -> torch.Tensor:
     """The sums named by `BATCH_STATS`, to all-reduce: (len(BATCH_STATS),) float64."""
-    v = batch.sample_mask.float()
-    pol_h = -(batch.action_logp_old.mean(1) * v).sum()
+    v, m = batch.sample_mask.float(), batch.action_mask.float()
+    per_token = (batch.action_logp_old * m).sum(1) / m.sum(1).clamp(min=1)  # the answer's
+    pol_h = -(per_token * v).sum()
     map_h = 0.0 if batch.map_logp_old is None else -(batch.map_logp_old.mean(1) * v).sum()
     return torch.tensor(
         [

@@ -172,6 +172,15 @@ def config_from_args(args: argparse.Namespace) -> SPTConfig:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """Entry point of `mapdream-trainer spt`."""
+    """Entry point of `mapdream-trainer spt`; a janus checkpoint as --init-from trains the
+    janus backbone (`spt_janus`), read from its config.json, not from a flag."""
+    from mapdream_trainer import spt_janus
+
+    try:
+        janus = spt_janus.janus_checkpoint(args.init_from) if args.init_from else None
+    except ValueError as err:  # an unknown backbone (CheckpointError)
+        raise SystemExit(f"error: {err}") from None
+    if janus is not None:
+        return spt_janus.run_cli(args, janus)
     run_spt(config_from_args(args))
     return 0

@@ -88,7 +88,12 @@ class SPTConfig:
     init_from: str = _f(
         "", "a run directory whose tokenizer, frame and map stages are done: train only the"
         " policy from its state (how the no-map and GT-map variants share one frame encoder"
-        " and map module); without a state, its checkpoint/ (scripts/restore_spt.sh)",
+        " and map module); without a state, its checkpoint/ (scripts/restore_spt.sh). A janus"
+        " checkpoint (init-backbone, convert-official, or a janus SPT run's --out) instead"
+        " trains that backbone's map module and policy in one loop: L_Map for --map-steps at"
+        " --map-lr, L_Action for --policy-steps at --policy-lr, --batch-size samples a step;"
+        " it reads --data --out --seed --log-every --device --threads --smoke and refuses the"
+        " other flags (docs/backbones.md, Training the janus backbone)",
     )  # fmt: skip
     init_keep: str = _f(
         "tokenizer,frame,map", "with --init-from: the stages taken from it (their weights, as"
@@ -110,7 +115,7 @@ class SPTConfig:
 # set in code, not on the command line: the recipe's constants (docs/training.md)
 NOT_FLAGS = (
     "variant", "map_cache_batch_size", "tokenizer_steps", "frame_steps", "tokenizer_lr",
-    "frame_lr", "map_lr", "scheduled_sampling", "pixel_loss_weight", "warmup_steps",
+    "frame_lr", "scheduled_sampling", "pixel_loss_weight", "warmup_steps",
     "min_lr_frac", "weight_decay", "grad_clip", "text_tokenizer", "text_vocab_size",
     "tiny_model",
 )  # fmt: skip

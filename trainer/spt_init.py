@@ -104,8 +104,8 @@ def _source_weights(
     backbone = backbone_of(checkpoint)
     if backbone != COMPACT:  # spt's stages train the compact model's components
         raise ValueError(
-            f"{flag} {run} is a {backbone} checkpoint; spt trains compact ones only so far "
-            "(docs/backbones.md, what is not done)"
+            f"{flag} {run} is a {backbone} checkpoint: the compact stages cannot start from "
+            "it (a janus checkpoint trains with `spt --init-from` alone, docs/backbones.md)"
         )
     model = MapDreamModel.load(checkpoint)
     return model.state_dict(), json.loads(model.config.to_json()), list(STAGES)

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 from torch import nn
 
 FORMAT_VERSION = 1
@@ -261,6 +261,10 @@ def _verify_file(d: Path, name: object, entry: object) -> None:
 def load_component(directory: Path, name: str, module: nn.Module) -> None:
     """Load `<name>.safetensors` into `module`, strictly (shapes and keys must match).
 
+    Tensors are read and copied one at a time, so loading needs the module's memory and one
+    tensor more, not twice the module's (a paper-size model is 16 GB in float32). The module
+    is a fresh one: on an error it is left half-loaded, for the caller to drop.
+
     Raises:
         CheckpointError: the file is missing, a link, not valid safetensors (a header that
             lies about its size, JSON that does not parse, offsets outside the file), has a
@@ -270,23 +274,47 @@ def load_component(directory: Path, name: str, module: nn.Module) -> None:
     if path.is_symlink() or not path.is_file():
         raise CheckpointError(f"checkpoint {directory} has no {path.name} (a regular file)")
     _check_header_length(path)
+    own = module.state_dict()  # detached tensors sharing the module's storage
     try:
-        tensors = load_file(path)
+        with safe_open(str(path), framework="pt") as f:
+            keys = list(f.keys())
+            problems = _key_problems(own, keys)
+            for key in keys if not problems else ():
+                tensor = f.get_tensor(key)
+                if tuple(tensor.shape) != tuple(own[key].shape):
+                    problems.append(
+                        f"size mismatch for {key}: the file has {list(tensor.shape)}, "
+                        f"the model {list(own[key].shape)}"
+                    )
+                    continue
+                _check_finite(directory, path.name, {key: tensor})
+                with torch.no_grad():
+                    own[key].copy_(tensor)
     except (SafetensorError, OSError, ValueError) as err:
         raise CheckpointError(
             f"checkpoint {directory}: {path.name} is not a valid safetensors file: {err}"
         ) from None
-    _check_finite(directory, path.name, tensors)
-    try:
-        module.load_state_dict(tensors, strict=True)
-    except RuntimeError as err:
-        details = [line.strip() for line in str(err).splitlines()[1:] if line.strip()]
-        more = f" (and {len(details) - 2} more)" if len(details) > 2 else ""
+    if problems:
+        more = f" (and {len(problems) - 2} more)" if len(problems) > 2 else ""
         raise CheckpointError(
             f"checkpoint {directory}: {path.name} does not fit config.json: "
-            + "; ".join(details[:2])
+            + "; ".join(problems[:2])
             + more
-        ) from None
+        )
+
+
+def _key_problems(own: dict[str, torch.Tensor], keys: list[str]) -> list[str]:
+    """What a strict load would refuse: the module's keys the file lacks, and the file's
+    keys the module lacks."""
+    found = set(keys)
+    missing = [k for k in own if k not in found]
+    unexpected = [k for k in keys if k not in own]
+    out = []
+    if missing:
+        out.append("missing key(s) " + ", ".join(missing[:5]))
+    if unexpected:
+        out.append("unexpected key(s) " + ", ".join(unexpected[:5]))
+    return out
 
 
 def _check_header_length(path: Path) -> int:

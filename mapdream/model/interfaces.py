@@ -11,9 +11,10 @@ differentiable teacher-forced log-probs of given tokens.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import torch
+from torch import nn
 
 from mapdream.model.context import StepContext
 from mapdream.model.decoding import Generated, SamplingConfig
@@ -115,4 +116,42 @@ class StepModel(Protocol):
     ) -> object:
         """The batch's context from each session's instruction (`instr_ids`, `instr_mask`,
         `instruction`), its current entry, its previous entries and (optionally) poses."""
+        ...
+
+
+class EncodedChunk(NamedTuple):
+    """A chunk of actions written as one well-formed answer of a model's policy."""
+
+    actions: tuple[int, ...]  # habitat ids: what the answer holds (it parses back to these)
+    tokens: list[int]  # the answer's tokens, its end token included
+
+
+@runtime_checkable
+class RFTModel(StepModel, Protocol):
+    """What RFT (`mapdream-trainer rft`) needs of a model beyond the step, whichever its
+    backbone: the expert's chunk as an answer of its own policy, how much of an output is
+    the answer, the modules GRPO trains, and its own checkpoint writer."""
+
+    def encode_actions(self, actions: Sequence[int]) -> EncodedChunk:
+        """The longest prefix of `actions` (habitat ids: the expert's next `chunk_actions`,
+        STOP-padded after a STOP) that one well-formed answer holds, and that answer's
+        tokens, which `actions.parse` reads back to it with `valid=True`.
+
+        Raises:
+            ValueError: not even the first action fits in an answer.
+        """
+        ...
+
+    def answer_length(self, tokens: Sequence[int]) -> int:
+        """How many of one decision's output tokens are its answer, its end token included
+        (the rest is padding, log-prob 0): the tokens GRPO's ratio and statistics count."""
+        ...
+
+    def rft_modules(self) -> dict[str, list[nn.Module]]:
+        """The modules RFT trains, under "map_module" and "policy"; what encodes frames (its
+        output is cached in the session and replayed) and the BEV codec stay frozen."""
+        ...
+
+    def save(self, directory, version: str | None = None, command: str | None = None) -> object:
+        """Write a verified checkpoint directory (atomically); `registry.load_model` reads it."""
         ...

@@ -32,6 +32,7 @@ from mapdream.model.checkpoint import (
 from mapdream.model.config import ModelConfig
 from mapdream.model.context import StepContext, pack_history, pack_poses
 from mapdream.model.frame_encoder import FrameEncoder, resize_frames
+from mapdream.model.interfaces import EncodedChunk
 from mapdream.model.map_module import MapModule, check_dreams
 from mapdream.model.policy import ActionVocab, Policy
 from mapdream.model.poses import Pose
@@ -160,6 +161,22 @@ class MapDreamModel(nn.Module):
             torch.stack(list(currents)),
             history_pose,
         )
+
+    # -- what RFT needs beyond the step (mapdream.model.interfaces.RFTModel) ----------------
+    def encode_actions(self, actions: Sequence[int]) -> EncodedChunk:
+        """The first `chunk_actions` actions (the expert's chunk is STOP-padded) as N action
+        tokens and the end token; a ValueError for fewer."""
+        chunk = tuple(int(a) for a in actions[: self.config.chunk_actions])
+        return EncodedChunk(chunk, self.actions.encode(chunk))
+
+    def answer_length(self, tokens: Sequence[int]) -> int:
+        """Every output token counts: the policy always emits N actions and the end token."""
+        return len(tokens)
+
+    def rft_modules(self) -> dict[str, list[nn.Module]]:
+        """RFT trains the map module and the policy; the frame encoder, the BEV tokenizer
+        and a stop gate stay frozen."""
+        return {"map_module": [self.map_module], "policy": [self.policy]}
 
     def components(self) -> dict[str, nn.Module]:
         """The trainable parts by name (the checkpoint's file names)."""

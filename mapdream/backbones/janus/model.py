@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -49,6 +50,7 @@ from mapdream.model.checkpoint import (
 )
 from mapdream.model.context import history_slots
 from mapdream.model.decoding import Generated, SamplingConfig
+from mapdream.model.interfaces import EncodedChunk
 
 BACKBONE = "janus"
 COMPONENTS = ("map_module", "policy")
@@ -263,6 +265,46 @@ class JanusBackboneModel(nn.Module):
     def set_stop_gate_threshold(self, threshold: float, force: float | None = None) -> None:
         """As `MapDreamModel`'s: this backbone has no stop gate, so always a ValueError."""
         raise ValueError("this checkpoint has no stop gate (the janus backbone has none)")
+
+    # -- what RFT needs beyond the step (mapdream.model.interfaces.RFTModel) ----------------
+    def encode_actions(self, actions: Sequence[int]) -> EncodedChunk:
+        """The longest prefix of `actions` (at most `chunk_actions`, cut after a STOP) that
+        one answer in the authors' text format holds (3 segments of up to 3 steps) within
+        the policy's `max_new_tokens`, and that answer's tokens, `<|im_end|>` included."""
+        from mapdream.backbones.nvila.text_actions import STOP, format_text_actions
+
+        ids = [int(a) for a in actions[: self.config.chunk_actions]]
+        if STOP in ids:  # "stop" ends an answer: the expert's STOP padding is no action
+            ids = ids[: ids.index(STOP) + 1]
+        cap = self.config.policy.max_new_tokens
+        for n in range(len(ids), 0, -1):
+            try:
+                tokens = self.policy_tokenizer.encode_answer(format_text_actions(ids[:n]))
+            except ValueError:  # more than 3 segments (or not habitat ids)
+                continue
+            if len(tokens) <= cap:  # longer, the policy could never sample it
+                return EncodedChunk(tuple(ids[:n]), tokens)
+        raise ValueError(f"no answer of at most {cap} tokens holds the actions {ids[:1]}")
+
+    def answer_length(self, tokens: Sequence[int]) -> int:
+        """Up to the first stop token (`<|im_end|>`, `<|endoftext|>`), which counts; a row
+        cut at `max_new_tokens` counts whole."""
+        stops = set(self.policy_tokenizer.stop_ids)
+        return next((i + 1 for i, t in enumerate(tokens) if int(t) in stops), len(tokens))
+
+    def rft_modules(self) -> dict[str, list[nn.Module]]:
+        """What reads the context and writes tokens: Janus's language model with its
+        generation embedding, aligner and head; the policy's language model. Frozen: the VQ
+        model (the BEV codec and the frames' ids), the understanding tower Janus never
+        reads here, and the policy's SigLIP tower and projector, whose frame features the
+        session caches at the rollout and the update replays (trained, they would get a
+        gradient through the BEV image only)."""
+        janus = self.map_module.janus.model
+        map_parts = ("language_model", "generation_embeddings", "generation_aligner")
+        return {
+            "map_module": [getattr(janus, n) for n in (*map_parts, "generation_head")],
+            "policy": [self.policy.net.llm],
+        }
 
     # -- checkpoints ------------------------------------------------------------------------
     def components(self) -> dict[str, nn.Module]:
