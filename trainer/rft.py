@@ -18,7 +18,9 @@ torchrun each rank samples its own groups; DDP averages the gradients.
 Either backbone trains (the checkpoint's config.json says which; `registry.load_model`):
 the compact model, or the janus one (a Janus-Pro map module and an NVILA-style policy
 answering in text; docs/backbones.md, "RFT on the janus backbone"), through the same
-rollouts, update and checkpoints (`mapdream.model.interfaces.RFTModel`).
+rollouts, update and checkpoints (`mapdream.model.interfaces.RFTModel`). --precision bf16
+(the janus backbone's only) runs the rollouts' steps and the update's forward passes under
+bf16 autocast on float32 weights and optimizer state.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from mapdream.backbones.registry import load_model
+from mapdream.backbones.registry import JANUS, backbone_of, load_model
 from mapdream.model.interfaces import RFTModel
 from mapdream_trainer import train_utils as tu
 from mapdream_trainer.evaluate import DEFAULT_CHECKPOINT
@@ -114,6 +116,12 @@ class RFTConfig:
     )
     log_every: int = _f(1, "write a metrics record every N steps")
     device: str = _f("auto", "cpu, cuda or auto")
+    precision: str = _f(
+        "fp32", "fp32, or bf16: the rollouts' steps and the update's teacher-forced log-probs"
+        " under torch.autocast(--device's type, bfloat16); the weights, gradients and AdamW"
+        " state float32, GRPO's log-probs float32 (of the autocast logits), the checkpoints"
+        " float32; a janus --init only (docs/backbones.md, GPU recipe)",
+    )  # fmt: skip
     threads: int = _f(0, "torch intra-op threads per rank (0: torch's default, $OMP_NUM_THREADS)")
     resume: bool = _f(False, "continue from --out/state (else --out must hold no run)")
 
@@ -144,6 +152,7 @@ class RFTConfig:
             raise ValueError("--expert-in-group must be in [0, 1]")
         if self.lr <= 0 or self.clip_eps <= 0 or self.kl_coef < 0 or self.val_every < 0:
             raise ValueError("need --lr > 0, --clip-eps > 0, --kl-coef >= 0, --val-every >= 0")
+        tu.check_precision(self.precision)
         if self.freeze_map and self.freeze_policy:
             raise ValueError("--freeze-map and --freeze-policy together leave nothing to train")
 
@@ -217,7 +226,13 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> RFTModel:
     state = tu.load_state(out / "state") if cfg.resume else None
     if not cfg.resume and ((out / "state").exists() or (out / "checkpoint").exists()):
         raise FileExistsError(f"{out} holds a run: pass --resume to continue it, or a new --out")
-    model = load_model(cfg.init).to(d.device).eval()
+    if cfg.precision != "fp32" and backbone_of(cfg.init) != JANUS:
+        # the compact modules' sampled log-probs come out bfloat16 under autocast
+        raise ValueError(
+            f"--precision {cfg.precision} runs the janus backbone only: {cfg.init} is a compact "
+            "checkpoint, whose RFT runs in fp32"
+        )
+    model = load_model(cfg.init, limits=tu.checkpoint_limits()).to(d.device).eval()
     init = _trainable(model, cfg)
     ref = JointLogprobs(copy.deepcopy(model).requires_grad_(False), cfg) if cfg.kl_coef else None
     model.requires_grad_(False)
@@ -263,11 +278,14 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> RFTModel:
         for step in range(start, cfg.steps):
             t0 = time.perf_counter()
             rng = np.random.default_rng([cfg.seed, d.rank, step])
-            gen = torch.Generator().manual_seed(int(rng.integers(1 << 62)))
+            # on the model's device: sampling draws where the logits are (CUDA needs its own)
+            gen = torch.Generator(d.device).manual_seed(int(rng.integers(1 << 62)))
             groups = []
             for _ in range(cfg.groups_per_step):
                 episode, gt = episodes[int(rng.integers(len(episodes)))]
-                groups.append(sample_group(model, sim, episode, gt, cfg.rollout(), rng, gen))
+                with tu.autocast(cfg.precision, d.device):
+                    group = sample_group(model, sim, episode, gt, cfg.rollout(), rng, gen)
+                groups.append(group)
             batch = to_device(RolloutBatch.concat(groups), d.device)
             t1 = time.perf_counter()
             lr = tu.cosine_lr(step, cfg.steps, cfg.lr, cfg.warmup_steps, min_frac=1.0)
@@ -283,7 +301,7 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> RFTModel:
                 rec = {
                     "stage": "rft", "step": done, "lr": lr, **step_record(sums),
                     "rollout_s": t_roll / cfg.log_every, "update_s": t_upd / cfg.log_every,
-                    **stats,
+                    **stats, **tu.peak_memory(d.device),
                 }  # fmt: skip
                 metrics.write(rec)
                 bar.set_postfix(reward=f"{rec['reward']:.3f}", kl=f"{stats['approx_kl']:.4f}")

@@ -63,7 +63,7 @@ def write_checkpoint(
         model.save(path, version, " ".join(sys.argv))
     finally:
         serve_as(model, trained)
-    load_model(path)  # verify what was written (either backbone)
+    load_model(path, limits=tu.checkpoint_limits())  # verify what was written (either one)
     kept = sorted((root / "checkpoints").glob("step-*"))
     for old in kept[: max(0, len(kept) - cfg.keep_checkpoints)]:
         shutil.rmtree(old, ignore_errors=True)

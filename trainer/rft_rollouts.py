@@ -261,18 +261,20 @@ def _as_expert(
 ) -> StepResult:
     """`result` (row 0 of `ctx`) with the expert's chunk as its actions and their log-probs
     under the policy on the same context and map (what the update's ratio starts from)."""
-    tokens = list(expert.tokens)
+    tokens, device = list(expert.tokens), next(model.parameters()).device
     row = ctx.select(torch.tensor([0]))
     codes = None
     if model.config.use_map:
-        codes = model.bev_tokenizer.embed_codes(torch.as_tensor(result.bev_tokens)[None])
-    logp = model.policy.logprobs(row, codes, torch.tensor([tokens]), cfg.policy_temperature)
+        bev_tokens = torch.as_tensor(result.bev_tokens, device=device)[None]
+        codes = model.bev_tokenizer.embed_codes(bev_tokens)
+    answer = torch.tensor([tokens], device=device)
+    logp = model.policy.logprobs(row, codes, answer, cfg.policy_temperature)
     return dataclasses.replace(
         result,
         actions=expert.actions,
         valid=True,
         action_tokens=tokens,
-        action_logprobs=logp[0].cpu().numpy(),
+        action_logprobs=logp[0].float().cpu().numpy(),
     )
 
 

@@ -3,7 +3,9 @@
 `JointLogprobs` replays a `RolloutBatch` with teacher forcing through both modules (the
 map module's BEV tokens, then the policy's action tokens on those maps): what DDP wraps,
 and what the optional reference model (`kl_coef`) computes too. `update` takes the
-`updates_per_batch` clipped steps of `grpo.grpo_objective` on it; `batch_stats` sums what
+`updates_per_batch` clipped steps of `grpo.grpo_objective` on it (under bf16 autocast
+with --precision bf16; the log-probs themselves are float32, and `first_ratio_dev_max`
+reports how far the first replay is from the sampled log-probs); `batch_stats` sums what
 the metrics report (rewards and their parts, entropies, ended rollouts) for an all-reduce.
 Only the modules' contracts are called (`map_module.logprobs`, `bev_tokenizer.embed_codes`,
 `policy.logprobs`), so every backbone trains through the same code; the action tokens that
@@ -19,6 +21,7 @@ import torch
 from torch import nn
 
 from mapdream.model.interfaces import RFTModel
+from mapdream_trainer import train_utils as tu
 from mapdream_trainer.grpo import grpo_objective
 from mapdream_trainer.rft_rollouts import RolloutBatch
 
@@ -77,14 +80,19 @@ def update(
     cfg: RFTConfig,
 ) -> dict[str, float]:
     """`updates_per_batch` clipped GRPO steps on one batch; the last update's statistics."""
+    device = params[0].device if params else torch.device("cpu")
     ref_lp = (None, None)
     if ref is not None:
-        with torch.no_grad():
+        with torch.no_grad(), tu.autocast(cfg.precision, device):
             ref_lp = ref(batch)
     stats: dict[str, float] = {}
-    for _ in range(cfg.updates_per_batch):
-        policy_lp, map_lp = loss_fn(batch)
+    first_dev = 0.0
+    for k in range(cfg.updates_per_batch):
+        with tu.autocast(cfg.precision, device):  # log-probs come out float32 (the modules')
+            policy_lp, map_lp = loss_fn(batch)
         has_map = map_lp is not None
+        if k == 0:  # before any step on this batch: float error only (bf16: ~1e-3 on tiny)
+            first_dev = ratio_deviation(policy_lp, map_lp, batch)
         loss, stats = grpo_objective(
             policy_lp,
             batch.action_logp_old,
@@ -104,7 +112,22 @@ def update(
         loss.backward()
         stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
         opt.step()
-    return stats
+    return stats | {"first_ratio_dev_max": first_dev}
+
+
+@torch.no_grad()
+def ratio_deviation(
+    policy_lp: torch.Tensor, map_lp: torch.Tensor | None, batch: RolloutBatch
+) -> float:
+    """max |rho - 1| over the batch's samples, rho = exp(sum of both modules' new - old
+    log-probs over their counted tokens): at a batch's first update, how far the replayed
+    log-probs are from the sampled ones (the KV-cached and the full pass round differently)."""
+    mask = batch.action_mask.float()
+    log_ratio = ((policy_lp - batch.action_logp_old) * mask).sum(1)
+    if map_lp is not None:
+        log_ratio = log_ratio + (map_lp - batch.map_logp_old).sum(1)
+    dev = (log_ratio.float().exp() - 1).abs()[batch.sample_mask.bool()]
+    return float(dev.max()) if dev.numel() else 0.0
 
 
 BATCH_STATS = (

@@ -182,5 +182,10 @@ def run_cli(args: argparse.Namespace) -> int:
         raise SystemExit(f"error: {err}") from None
     if janus is not None:
         return spt_janus.run_cli(args, janus)
-    run_spt(config_from_args(args))
+    try:
+        cfg = config_from_args(args)
+        check_config(cfg)  # a user's mistake is one `error:` line, before anything is read
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
+    run_spt(cfg)
     return 0

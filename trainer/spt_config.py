@@ -82,6 +82,12 @@ class SPTConfig:
     text_vocab_size: int = _f(2048, "BPE vocabulary size when the tokenizer is trained here")
     tiny_model: bool = _f(False, "a tiny model (d32 x 2 layers, 4 history frames, 64 codes)")
     device: str = _f("auto", "cpu, cuda or auto")
+    precision: str = _f(
+        "fp32", "fp32, or bf16: the forward passes that compute the losses under"
+        " torch.autocast(--device's type, bfloat16), the weights, gradients and AdamW state"
+        " float32, the checkpoint float32 (the janus backbone's SPT only; docs/backbones.md,"
+        " GPU recipe)",
+    )  # fmt: skip
     threads: int = _f(0, "torch intra-op threads per rank (0: leave torch's default)")
     stop_after_steps: int = _f(0, "save and stop after N steps in this run (0: run to the end)")
     resume: bool = _f(False, "continue from --out/state (else --out must hold no state)")
@@ -92,8 +98,8 @@ class SPTConfig:
         " checkpoint (init-backbone, convert-official, or a janus SPT run's --out) instead"
         " trains that backbone's map module and policy in one loop: L_Map for --map-steps at"
         " --map-lr, L_Action for --policy-steps at --policy-lr, --batch-size samples a step;"
-        " it reads --data --out --seed --log-every --device --threads --smoke and refuses the"
-        " other flags (docs/backbones.md, Training the janus backbone)",
+        " it reads --data --out --seed --log-every --device --threads --precision --smoke and"
+        " refuses the other flags (docs/backbones.md, Training the janus backbone)",
     )  # fmt: skip
     init_keep: str = _f(
         "tokenizer,frame,map", "with --init-from: the stages taken from it (their weights, as"
@@ -166,6 +172,12 @@ def check_config(cfg: SPTConfig) -> None:
         raise ValueError(f"--until must be one of {STAGES}, got {cfg.until!r}")
     if cfg.init_from:
         init_stages(cfg)
+    tu.check_precision(cfg.precision)
+    if cfg.precision != "fp32":  # its VQ tokenizer's EMA update breaks under autocast
+        raise ValueError(
+            f"--precision {cfg.precision} trains the janus backbone only (--init-from a janus "
+            "checkpoint): the compact model's SPT runs in fp32"
+        )
     for stage in STAGES:
         if getattr(cfg, f"{stage}_steps") < 1:
             raise ValueError(f"--{stage}-steps must be >= 1")

@@ -18,6 +18,11 @@ compact SPT (`SampleTable`, batches uniform over every sample, one seed per step
   cosine decay (`train_utils.cosine_lr`); the loop runs the longer of the two, and a
   module's loss leaves the sum once its steps are done. Janus's VQ model is frozen (its ids
   are the labels); the global gradient norm is clipped.
+- --precision bf16: the losses' forward passes under `torch.autocast(bfloat16)` on
+  --device's type (the backward pass follows the forward's casts); the weights, their
+  gradients and AdamW's state stay float32, and so does the checkpoint. The VQ ids are
+  computed outside it (and the VQ codec turns autocast off anyway), the answer check runs
+  in float32, as the step is served.
 Written to --out: metrics.jsonl, plots/, and checkpoint/ (`JanusBackboneModel.save`,
 loaded back to verify). The compact stages' options are refused by name; so are --resume,
 --stop-after-steps and --checkpoint-every (no resumable state is written) and torchrun.
@@ -27,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 import time
 from pathlib import Path
@@ -39,7 +43,7 @@ from tqdm import tqdm
 
 from mapdream.backbones.janus.modeling import centre_crops
 from mapdream.backbones.registry import JANUS, backbone_of
-from mapdream.model.checkpoint import CheckpointError, CheckpointLimits
+from mapdream.model.checkpoint import CheckpointError
 from mapdream.model.context import history_slots
 from mapdream.model.decoding import GREEDY
 from mapdream_trainer import train_utils as tu
@@ -50,7 +54,7 @@ from mapdream_trainer.spt_config import STAGES, SPTConfig
 # the SPTConfig fields this loop reads; every other spt flag is the compact stages' own
 READS = (
     "data", "out", "seed", "batch_size", "map_steps", "policy_steps", "map_lr", "policy_lr",
-    "log_every", "device", "threads", "init_from",
+    "log_every", "device", "threads", "init_from", "precision",
 )  # fmt: skip
 COMPACT_ONLY = ("no_map", "gt_maps")  # spt's own flags beside the config's
 SMOKE = dict(
@@ -72,19 +76,6 @@ def janus_checkpoint(init_from: str) -> Path | None:
         if (where / "manifest.json").is_file() and backbone_of(where) == JANUS:
             return where
     return None
-
-
-def limits() -> CheckpointLimits:
-    """The loader's limits: the defaults, or the server's env vars where set (a `paper`
-    checkpoint needs them raised, as for the server)."""
-    base, values = CheckpointLimits(), []
-    for name, default in (("PARAMETERS", base.max_parameters), ("BYTES", base.max_bytes)):
-        var = f"MAPDREAM_MAX_CHECKPOINT_{name}"
-        try:
-            values.append(int(os.environ.get(var, default)))
-        except ValueError:
-            raise ValueError(f"{var} must be an integer, got {os.environ[var]!r}") from None
-    return CheckpointLimits(*values)
 
 
 def check_args(args: argparse.Namespace) -> None:
@@ -203,13 +194,14 @@ def run_janus_spt(cfg: SPTConfig, init: Path):
     for name in ("map_steps", "policy_steps", "batch_size", "log_every"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+    tu.check_precision(cfg.precision)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     for held in ("checkpoint", "metrics.jsonl"):
         if (out / held).exists():
             raise FileExistsError(f"{out} holds a run ({held}): pass a new --out")
-    model = JanusBackboneModel.load(init, limits=limits()).to(d.device)
+    model = JanusBackboneModel.load(init, limits=tu.checkpoint_limits()).to(d.device)
     table = SampleTable(cfg.data, 1, d.is_main)
     data = JanusSamples(table, model)
     metrics = tu.MetricsLog(out / "metrics.jsonl")
@@ -233,7 +225,8 @@ def run_janus_spt(cfg: SPTConfig, init: Path):
             g["lr"] *= live
         parts = tuple(g["name"] for g in opt.param_groups if step < g["steps"])
         batch = data.batch(table.draw(cfg.batch_size, cfg.seed, STAGE, step, d.rank))
-        losses = spt_losses(model, batch, parts)
+        with tu.autocast(cfg.precision, d.device):  # the losses come out float32
+            losses = spt_losses(model, batch, parts)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -248,6 +241,7 @@ def run_janus_spt(cfg: SPTConfig, init: Path):
             rec |= {"grad_norm": acc["grad_norm"] / n_acc}
             rec |= {f"lr_{g['name']}": g["lr"] for g in opt.param_groups}
             rec["samples_per_s"] = n_acc * cfg.batch_size / (time.perf_counter() - t0)
+            rec |= tu.peak_memory(d.device)
             metrics.write(rec)
             bar.set_postfix(loss=f"{rec['loss']:.3f}", samples_s=f"{rec['samples_per_s']:.1f}")
             acc, n_acc, t0 = {}, 0, time.perf_counter()
@@ -260,7 +254,8 @@ def run_janus_spt(cfg: SPTConfig, init: Path):
     model = model.cpu()
     version = f"spt-janus-{model.config.size}-seed{cfg.seed}"
     model.save(out / "checkpoint", version, " ".join(sys.argv))
-    JanusBackboneModel.load(out / "checkpoint", limits=limits())  # verify what was written
+    # verify what was written
+    JanusBackboneModel.load(out / "checkpoint", limits=tu.checkpoint_limits())
     rows = [r for r in metrics.read() if r.get("stage") == "janus"]
     tu.plot_curves(rows, ("map_loss", "action_loss"), out / "plots" / "janus_loss.png",
                    "janus SPT losses")  # fmt: skip

@@ -8,6 +8,7 @@ leaves the previous state intact.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -261,3 +262,50 @@ def plot_curves(rows: list[dict], keys: tuple[str, ...], path: Path, title: str)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+PRECISIONS = ("fp32", "bf16")
+
+
+def check_precision(precision: str) -> None:
+    """Refuse a --precision that is not one of `PRECISIONS` (ValueError naming them)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+
+
+def autocast(precision: str, device: torch.device | str) -> contextlib.AbstractContextManager:
+    """Mixed precision for a forward pass: bf16 is `torch.autocast(device's type, bfloat16)`
+    (the weights, their gradients and the optimizer's state stay float32: autocast casts
+    each op's inputs, never the parameters); fp32 is no change at all."""
+    check_precision(precision)
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+
+
+def checkpoint_limits():
+    """The checkpoint loader's `CheckpointLimits`: the defaults, or the server's env vars
+    where set (`MAPDREAM_MAX_CHECKPOINT_PARAMETERS`, `..._BYTES`: a `paper` janus checkpoint,
+    4.04 B parameters and 16 GB in float32, needs both raised, as for the server).
+
+    Raises:
+        ValueError: a variable that is not an integer.
+    """
+    from mapdream.model.checkpoint import CheckpointLimits
+
+    base, values = CheckpointLimits(), []
+    for name, default in (("PARAMETERS", base.max_parameters), ("BYTES", base.max_bytes)):
+        var = f"MAPDREAM_MAX_CHECKPOINT_{name}"
+        try:
+            values.append(int(os.environ.get(var, default)))
+        except ValueError:
+            raise ValueError(f"{var} must be an integer, got {os.environ[var]!r}") from None
+    return CheckpointLimits(*values)
+
+
+def peak_memory(device: torch.device) -> dict[str, float]:
+    """{"cuda_peak_gib": the most memory torch has held on a CUDA `device` so far}, for a
+    metrics record (how a GPU run's batch size is chosen); {} on any other device."""
+    if device.type != "cuda":
+        return {}
+    return {"cuda_peak_gib": torch.cuda.max_memory_allocated(device) / 2**30}

@@ -182,3 +182,72 @@ def test_rft_runs_on_the_tiny_janus_checkpoint_and_resumes(init_dir, tmp_path):
                 "map_entropy", "approx_kl", "ratio_mean", "loss", "grad_norm"):  # fmt: skip
         assert all(np.isfinite(r[key]) for r in steps), key
     assert all(r["samples"] == 4 and r["action_reward"] > 0 for r in steps)  # a* in each group
+
+
+def test_bf16_autocast_leaves_weights_float32_and_the_vq_codec_in_float32(model):
+    from mapdream_trainer.train_utils import autocast
+
+    layer = torch.nn.Linear(4, 4)
+    with autocast("bf16", "cpu"):
+        assert layer(torch.ones(2, 4)).dtype == torch.bfloat16
+    assert layer.weight.dtype == torch.float32
+    with autocast("fp32", "cpu"):
+        assert layer(torch.ones(2, 4)).dtype == torch.float32
+    with pytest.raises(ValueError, match="one of fp32, bf16"):
+        autocast("fp16", "cpu")
+    # the frozen codec's ids and decoded maps are the float32 step's under a bf16 trainer
+    images = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (3, 96, 96, 3), np.uint8))
+    ids = model.map_module.tokenize(images)
+    with autocast("bf16", "cpu"):
+        assert torch.equal(model.map_module.tokenize(images), ids)
+        decoded = model.map_module.detokenize(ids)
+    assert torch.equal(decoded, model.map_module.detokenize(ids))
+
+
+def test_a_bf16_rft_step_on_the_tiny_janus_checkpoint_keeps_float32_weights(init_dir, tmp_path):
+    out = tmp_path / "bf16"
+    flags = [
+        "rft", "--init", str(init_dir), "--out", str(out), "--group-size", "2",
+        "--rollout-steps", "1", "--expert-in-group", "1", "--scenes", "1", "--lr", "1e-3",
+        "--val-every", "0", "--checkpoint-every", "1", "--steps", "1", "--precision", "bf16",
+    ]  # fmt: skip
+    assert main(flags) == 0
+    trained = load_model(out / "checkpoint")
+    assert isinstance(trained, JanusBackboneModel)
+    assert {p.dtype for p in trained.parameters()} == {torch.float32}
+    (now_trained, _), (was_trained, _) = map(
+        _trained_and_frozen, (trained, JanusBackboneModel.load(init_dir))
+    )
+    before = dict(was_trained["policy LM"].named_parameters())
+    assert any(
+        not torch.equal(p, before[k]) for k, p in now_trained["policy LM"].named_parameters()
+    )
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert next(r for r in rows if r["stage"] == "config")["rft"]["precision"] == "bf16"
+    (step,) = [r for r in rows if r["stage"] == "rft"]
+    for key in ("reward", "approx_kl", "ratio_mean", "loss", "grad_norm", "map_entropy"):
+        assert np.isfinite(step[key]), key
+    # the replay under autocast is the sampled log-probs' to bf16 rounding: rho starts near 1
+    assert step["first_ratio_dev_max"] < 1e-2, step["first_ratio_dev_max"]
+
+
+def test_a_bad_or_compact_bf16_rft_is_a_one_line_error(init_dir, tmp_path):
+    base = ["rft", "--out", str(tmp_path / "out"), "--steps", "1", "--val-every", "0"]
+    with pytest.raises(SystemExit) as err:
+        main([*base, "--init", str(init_dir), "--precision", "fp16"])
+    assert str(err.value) == "error: --precision must be one of fp32, bf16, got 'fp16'"
+    with pytest.raises(SystemExit) as err:  # the shipped compact checkpoint
+        main([*base, "--precision", "bf16"])
+    message = str(err.value)
+    assert "janus backbone only" in message and "compact" in message and "\n" not in message
+    assert not (tmp_path / "out").exists()
+
+
+def test_peak_memory_is_reported_for_a_cuda_device_only(monkeypatch):
+    from mapdream_trainer.train_utils import peak_memory
+
+    assert peak_memory(torch.device("cpu")) == {} and peak_memory(torch.device("meta")) == {}
+    seen = []
+    monkeypatch.setattr(torch.cuda, "max_memory_allocated", lambda d: seen.append(d) or 3 * 2**30)
+    assert peak_memory(torch.device("cuda", 1)) == {"cuda_peak_gib": 3.0}
+    assert seen == [torch.device("cuda", 1)]

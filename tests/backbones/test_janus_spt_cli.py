@@ -147,3 +147,40 @@ def test_bad_runs_are_one_line_errors(run, tiny, samples, tmp_path):
     (odd / "config.json").write_text(json.dumps({**config, "backbone": "llava"}))
     with pytest.raises(SystemExit, match="unknown backbone 'llava'"):
         _spt(odd, samples, tmp_path / "c")
+
+
+def test_a_bf16_smoke_run_trains_in_autocast_and_writes_a_float32_checkpoint(
+    tiny, samples, tmp_path
+):
+    out = tmp_path / "bf16"
+    steps = ["--map-steps", "2", "--policy-steps", "2", "--batch-size", "2"]
+    argv = ["spt", "--init-from", str(tiny), "--data", str(samples), "--out", str(out)]
+    assert main([*argv, "--smoke", *steps, "--precision", "bf16"]) == 0
+    (config,) = _records(out, "config")
+    assert config["spt"]["precision"] == "bf16"
+    rows = _records(out, "janus")
+    assert [r["step"] for r in rows] == [1, 2]
+    for key in ("loss", "map_loss", "action_loss", "grad_norm"):
+        assert all(math.isfinite(r[key]) for r in rows), key
+    # fp32 master weights: what trained under autocast is written, and loads, in float32
+    trained, init = load_model(out / "checkpoint"), JanusBackboneModel.load(tiny)
+    assert {p.dtype for p in trained.parameters()} == {torch.float32}
+    before, after = init.state_dict(), trained.state_dict()
+    assert not torch.equal(
+        before["policy.net.llm.model.layers.0.mlp.up_proj.weight"],
+        after["policy.net.llm.model.layers.0.mlp.up_proj.weight"],
+    )
+
+
+def test_a_bad_precision_is_a_one_line_error_for_either_backbone(tiny, samples, tmp_path):
+    with pytest.raises(SystemExit) as err:
+        _spt(tiny, samples, tmp_path / "a", "--precision", "fp16")
+    assert str(err.value) == "error: --precision must be one of fp32, bf16, got 'fp16'"
+    assert not (tmp_path / "a").exists()
+    # the compact SPT (no janus --init-from) refuses bf16 by name, before reading anything
+    argv = ["spt", "--data", str(samples), "--out", str(tmp_path / "b"), "--precision", "bf16"]
+    with pytest.raises(SystemExit) as err:
+        main(argv)
+    message = str(err.value)
+    assert "janus backbone only" in message and "compact" in message and "\n" not in message
+    assert not (tmp_path / "b").exists()

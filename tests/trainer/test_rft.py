@@ -301,7 +301,7 @@ def test_the_cli_has_the_products_flags_only(capsys):
         main(["rft", "--help"])
     flags = [line.split()[0].rstrip(",") for line in capsys.readouterr().out.splitlines()
              if line.startswith("  -")]  # fmt: skip
-    assert len(flags) <= 30  # issue 40's bound, -h included
+    assert len(flags) <= 31  # issue 40's bound (30, -h included) and issue 41's --precision
     assert {"--steps", "--expert-in-group", "--progress-coef", "--push", "--smoke"} <= set(flags)
     assert not set(flags) & {"--updates-per-batch", "--warmup-steps", "--admin-token"}
     for gone in (["--gated-rollouts"], ["--wrong-stop-penalty", "1"], ["--skip-start-val"]):

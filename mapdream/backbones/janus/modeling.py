@@ -19,6 +19,7 @@ row and a row's outputs do not depend on the rows it is batched with.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import cv2
@@ -98,6 +99,15 @@ def _to_pixels(images: torch.Tensor) -> torch.Tensor:
     return images.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
 
 
+def _full_precision(device: torch.device) -> contextlib.AbstractContextManager:
+    """Autocast off: the frozen VQ codec quantizes (an argmin over code distances) and
+    decodes in float32 under a bf16 trainer too, so that frames' and maps' ids and the
+    decoded BEV are the ones the float32 step computes."""
+    if torch.amp.is_autocast_available(device.type):
+        return torch.autocast(device.type, enabled=False)
+    return contextlib.nullcontext()
+
+
 def _weights_version(module: nn.Module) -> int:
     """Grows with every in-place change of a weight (an optimizer step, a load)."""
     return sum(t._version for t in module.parameters())
@@ -130,9 +140,10 @@ class JanusMapModule(nn.Module):
         s = self.config.frame_px
         if images.dtype != torch.uint8 or images.shape[1:] != (s, s, 3):
             raise ValueError(f"expected uint8 (N, {s}, {s}, 3), got {images.dtype} {images.shape}")
-        vq = self.janus.model.vqmodel
-        hidden = vq.quant_conv(vq.encoder(_to_pixels(images.to(self._device()))))
-        _, _, ids = vq.quantize(hidden)
+        vq, device = self.janus.model.vqmodel, self._device()
+        with _full_precision(device):
+            hidden = vq.quant_conv(vq.encoder(_to_pixels(images.to(device))))
+            _, _, ids = vq.quantize(hidden)
         return ids.view(len(images), -1)
 
     @torch.no_grad()
@@ -142,7 +153,8 @@ class JanusMapModule(nn.Module):
             raise ValueError(f"expected ids (B, {self.n_tokens}), got {tuple(ids.shape)}")
         if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.config.codebook_size):
             raise ValueError(f"ids must be in [0, {self.config.codebook_size})")
-        pixels = self.janus.decode_image_tokens(ids.to(self._device()))  # (B, S, S, 3)
+        with _full_precision(self._device()):
+            pixels = self.janus.decode_image_tokens(ids.to(self._device()))  # (B, S, S, 3)
         return ((pixels.float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8)
 
     # -- the prompt --------------------------------------------------------------------------
