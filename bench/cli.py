@@ -14,6 +14,8 @@ import os
 import sys
 from pathlib import Path
 
+from mapdream.runtime import CHOICES, DEFAULT_RUNTIME, RUNTIMES  # light: no torch, no ORT
+
 
 def _pin_one_core() -> int:
     """Run on one core: the CPU affinity, and one thread for Mesa's llvmpipe and BLAS."""
@@ -34,6 +36,16 @@ def _model_arguments(p: argparse.ArgumentParser, steps: int, what: str) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
 
 
+def _runtime_list(text: str) -> tuple[str, ...]:
+    names = tuple(part.strip() for part in text.split(",") if part.strip())
+    if names in ((), ("none",)):
+        return ()
+    bad = [n for n in names if n not in RUNTIMES]
+    if bad:
+        raise argparse.ArgumentTypeError(f"{bad}: expected some of {', '.join(RUNTIMES)}")
+    return names
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `mapdream-bench`."""
     parser = argparse.ArgumentParser(prog="mapdream-bench", description=__doc__)
@@ -46,11 +58,13 @@ def main(argv: list[str] | None = None) -> int:
     sim.add_argument("--bev", type=int, default=96, help="BEV size in px (default 96)")
     mdl = sub.add_parser(
         "model",
-        help="step latency, throughput, FLOPs and token budgets (about 4.5 min)",
-        description="The step's latency, throughput, FLOPs and token budgets. Takes about "
-        "4.5 minutes on a 2-core CPU at the defaults (--steps 30 --threads 2; --baseline "
-        "adds about 3 min): it prints its estimate at the start, then one line per phase "
-        "with the time elapsed and left, on stderr (stdout keeps the figures).",
+        help="step latency, throughput, FLOPs, token budgets and runtimes (about 6 min)",
+        description="The step's latency, throughput, FLOPs and token budgets, and the whole "
+        "step on each runtime side by side (the `runtimes` block). Takes about 4.5 minutes "
+        "on a 2-core CPU at the defaults (--steps 30 --threads 2), plus about 1.3 min for "
+        "the runtimes block (--runtimes none: without it; --baseline adds about 3 min): it "
+        "prints its estimate at the start, then one line per phase with the time elapsed "
+        "and left, on stderr (stdout keeps the figures).",
     )
     _model_arguments(mdl, steps=30, what="timed steps at batch 1")
     mdl.add_argument(
@@ -58,6 +72,22 @@ def main(argv: list[str] | None = None) -> int:
         type=Path,
         help="another checkpoint: also time its batch-1 step, in alternating rounds of the"
         " same run, and report the ratio (vs_baseline)",
+    )
+    mdl.add_argument(
+        "--runtime",
+        choices=CHOICES,
+        default=DEFAULT_RUNTIME,
+        help="where the main figures' steps decode their tokens: eager torch or ONNX Runtime "
+        "(ort, at --threads intra-op threads; the runtime extra); auto: ort where it applies "
+        f"(the compact model on the CPU), else torch (default {DEFAULT_RUNTIME})",
+    )
+    mdl.add_argument(
+        "--runtimes",
+        type=_runtime_list,
+        default=RUNTIMES,
+        help="runtimes compared side by side in the JSON's `runtimes` block, whole step at "
+        "batch 1, 8 and 16, interleaved step by step (about 1.3 min more); 'none': no block "
+        f"(default {','.join(RUNTIMES)}; one missing its extra is skipped and said)",
     )
     prof = sub.add_parser(
         "profile",
@@ -94,7 +124,14 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("--steps must be >= 5 and --threads >= 1")
         from mapdream_bench.model_bench import run_model_bench
 
-        result = run_model_bench(args.checkpoint, args.steps, args.threads, args.baseline)
+        try:
+            result = run_model_bench(
+                args.checkpoint, args.steps, args.threads, args.baseline,
+                runtime=args.runtime, runtimes=args.runtimes,
+            )  # fmt: skip
+        except (ValueError, ImportError) as err:  # ort on a Janus model, or without its extra
+            print(f"mapdream-bench model: error: {err}", file=sys.stderr)
+            return 2
     else:
         if args.steps < 1 or args.runs < 1:
             parser.error("--steps and --runs must be positive")

@@ -27,6 +27,16 @@ from mapdream.model.config import ModelConfig, TransformerConfig, with_bev_size
 from mapdream.model.mapdream_model import MapDreamModel, build_model
 from mapdream.model.text_tokenizer import TextTokenizer, reference_instructions
 from mapdream.pipeline import new_session, step
+from mapdream.runtime import (
+    DEFAULT_RUNTIME,
+    RUNTIMES,
+    check_runtime,
+    resolve_runtime,
+    runtime_name,
+    runtime_of,
+    select_runtime,
+)
+from mapdream_bench.runtime_compare import compare_runtimes
 
 INSTRUCTION = (
     "Exit the bedroom and turn left. Walk down the hallway past the blue sofa and go through "
@@ -110,15 +120,35 @@ def time_steps(
 
 
 def step_flops(model: MapDreamModel) -> int:
-    """FLOPs of one batch-1 step with a full history (matmuls, convolutions, attention)."""
+    """FLOPs of one batch-1 step with a full history (matmuls, convolutions, attention),
+    counted on eager torch (ONNX Runtime's work is invisible to torch's counter; the
+    graphs compute the same products)."""
     rng = np.random.default_rng(1)
     s = new_session(model, INSTRUCTION)
-    for _ in range(model.config.history_frames):
-        step(model, [s], [_frames(rng, 1)])
-    counter = FlopCounterMode(display=False)
-    with counter:
-        step(model, [s], [_frames(rng, 1)])
+    name, before = runtime_name(model), runtime_of(model)
+    select_runtime(model, "torch")
+    try:
+        for _ in range(model.config.history_frames):
+            step(model, [s], [_frames(rng, 1)])
+        counter = FlopCounterMode(display=False)
+        with counter:
+            step(model, [s], [_frames(rng, 1)])
+    finally:
+        select_runtime(model, name, before)
     return int(counter.get_total_flops())
+
+
+def use_runtime(model, name: str, threads: int) -> None:
+    """Decode `model`'s steps on runtime `name` (auto: `resolve_runtime`); ONNX Runtime at
+    `threads` intra-op threads, as many as torch has (`--threads 1`: one thread each)."""
+    runtime, name = None, resolve_runtime(model, name)
+    if name == "ort":
+        check_runtime(name)
+        from mapdream.runtime.modules import OrtRuntime
+        from mapdream.runtime.ort_decoder import OrtConfig
+
+        runtime = OrtRuntime(OrtConfig(threads=threads))
+    select_runtime(model, name, runtime)
 
 
 def matmul_gflops(n: int = 512, repeats: int = 40) -> float:
@@ -190,11 +220,20 @@ REFERENCE_PHASE_S = {
 }
 REFERENCE_STEPS = 30
 BASELINE_ROUNDS = 3
+# the runtimes block at the defaults (torch and ort, batch 1, 8 and 16, interleaved), here
+RUNTIMES_PHASE_S = 80.0
+RUNTIMES_PHASE = "runtimes side by side"
 
 
-def estimate_s(steps: int, baseline: bool, scale: float = 1.0) -> float:
+def runtime_rounds(steps: int) -> dict[int, int]:
+    """Timed steps of each runtime per batch size in the runtimes block."""
+    return {1: steps, 8: max(steps // 3, 5), 16: max(steps // 5, 4)}
+
+
+def estimate_s(steps: int, baseline: bool, scale: float = 1.0, runtimes: bool = False) -> float:
     """The bench's expected duration: the reference phases, the step-bound ones scaled by
-    `steps` (batch 1, batch 8 and the baseline rounds), all by `scale` (this machine)."""
+    `steps` (batch 1, batch 8, the baseline rounds and the runtimes block), all by `scale`
+    (this machine)."""
     ref = REFERENCE_PHASE_S
     per_step = ref["batch 1"] / (REFERENCE_STEPS + 9)  # 9 warm-up steps
     total = sum(ref.values()) - ref["batch 1"] - ref["batch 8"]
@@ -202,6 +241,8 @@ def estimate_s(steps: int, baseline: bool, scale: float = 1.0) -> float:
     total += ref["batch 8"] * (max(steps // 3, 5) + 9) / (max(REFERENCE_STEPS // 3, 5) + 9)
     if baseline:
         total += 2 * BASELINE_ROUNDS * per_step * (steps + 9)
+    if runtimes:
+        total += RUNTIMES_PHASE_S * (steps + 9) / (REFERENCE_STEPS + 9)
     return total * scale
 
 
@@ -213,10 +254,19 @@ class Progress:
     """One stderr line per phase: its number, name, the elapsed time and, after the first
     phase, the estimated time left (from this machine's own batch-1 steps)."""
 
-    def __init__(self, steps: int, baseline: bool, out=None, clock=time.perf_counter) -> None:
+    def __init__(
+        self,
+        steps: int,
+        baseline: bool,
+        out=None,
+        clock=time.perf_counter,
+        runtimes: bool = False,
+    ) -> None:
         self.steps, self.baseline, self.clock = steps, baseline, clock
+        self.runtimes = runtimes
         self.out = out if out is not None else sys.stderr
         self.names = [*REFERENCE_PHASE_S, *(["baseline rounds"] if baseline else [])]
+        self.names += [RUNTIMES_PHASE] if runtimes else []
         self.t0 = clock()
         self.scale: float | None = None
         self.done = 0
@@ -225,10 +275,10 @@ class Progress:
         print(text, file=self.out, flush=True)
 
     def start(self) -> None:
+        estimate = estimate_s(self.steps, self.baseline, runtimes=self.runtimes)
         self.say(
-            f"mapdream-bench model: {len(self.names)} phases, about "
-            f"{_minutes(estimate_s(self.steps, self.baseline))} on a 2-core CPU at "
-            "--threads 2; one line per phase follows (stderr)"
+            f"mapdream-bench model: {len(self.names)} phases, about {_minutes(estimate)} on a "
+            "2-core CPU at --threads 2; one line per phase follows (stderr)"
         )
 
     def phase(self, name: str) -> None:
@@ -239,7 +289,7 @@ class Progress:
             self.scale = elapsed / ref_b1
         left = ""
         if self.scale is not None:
-            total = estimate_s(self.steps, self.baseline, self.scale)
+            total = estimate_s(self.steps, self.baseline, self.scale, self.runtimes)
             left = f", about {_minutes(max(total - elapsed, 0.0))} left"
         self.done += 1
         self.say(f"[{self.done}/{len(self.names)}] {name} ({_minutes(elapsed)} elapsed{left})")
@@ -279,16 +329,28 @@ def run_model_bench(
     threads: int = 2,
     baseline: Path | None = None,
     progress: Progress | None = None,
+    runtime: str = DEFAULT_RUNTIME,
+    runtimes: tuple[str, ...] = RUNTIMES,
 ) -> dict:
     """All figures of `mapdream-bench model`, as one dict (`baseline`: also the step
-    latency of that checkpoint, measured side by side). `progress` reports each phase
-    (default: lines on stderr)."""
-    progress = progress or Progress(steps, baseline is not None)
+    latency of that checkpoint, measured side by side). `runtime`: where the steps of the
+    main figures decode; `runtimes`: those compared side by side in the `runtimes` block
+    (none: no block). `progress` reports each phase (default: lines on stderr).
+
+    Raises:
+        ValueError: runtime "ort" for a model it does not cover (a Janus backbone).
+        RuntimeUnavailableError: runtime "ort" without the `runtime` extra.
+    """
+    check_runtime(runtime)
+    progress = progress or Progress(steps, baseline is not None, runtimes=bool(runtimes))
     progress.start()
     torch.set_num_threads(threads)
     model = load_or_build(checkpoint)
     if not is_compact(model):  # FLOPs, budgets and alternatives are the compact model's
+        if runtime != "torch":
+            select_runtime(model, runtime)  # refused with the reason: eager torch only
         return backbone_figures(model, steps, threads, progress)
+    use_runtime(model, runtime, threads)
     progress.phase("batch 1")
     b1 = time_steps(model, 1, steps)
     progress.phase("batch 8")
@@ -310,6 +372,7 @@ def run_model_bench(
         bigger_config = with_bev_size(model.config, size)
         progress.phase(f"{bigger_config.bev.n_tokens}-token budget")
         bigger = load_or_build(None, bigger_config)
+        use_runtime(bigger, runtime, threads)
         t = time_steps(bigger, 1, 5 if size == 384 else 10, warmup=2)
         budgets[str(bigger.config.bev.n_tokens)] = {
             "bev_px": size,
@@ -323,6 +386,7 @@ def run_model_bench(
     without_cache = no_cache_map_ms(model)
     progress.phase("d256 x 4 map module")
     wide_model = load_or_build(None, wide)
+    use_runtime(wide_model, runtime, threads)
     alternatives = {
         "map_ms_default_kv_cache": b1["stages_p50_ms"]["map_ms"],
         "map_ms_without_kv_cache": without_cache,
@@ -331,12 +395,21 @@ def run_model_bench(
     compared = {}
     if baseline is not None:
         progress.phase("baseline rounds")
-        compared = {"vs_baseline": compare_latency(model, MapDreamModel.load(baseline), steps)}
+        other = MapDreamModel.load(baseline)
+        use_runtime(other, runtime, threads)
+        compared = {"vs_baseline": compare_latency(model, other, steps)}
+    if runtimes:
+        progress.phase(RUNTIMES_PHASE)
+        block, setup = compare_runtimes(
+            model, runtimes, threads, runtime_rounds(steps), flops, peak
+        )
+        compared |= {"runtimes": block, "runtimes_setup": setup}
     progress.say(f"done in {_minutes(progress.clock() - progress.t0)}")
     return {
         **compared,
         "model_version": model.version,
         "threads": threads,
+        "runtime": runtime_name(model),  # "auto" resolved
         "bev_tokens": model.config.bev.n_tokens,
         "p50_ms_batch1": b1["p50_ms"],
         "p95_ms_batch1": b1["p95_ms"],

@@ -32,6 +32,7 @@ from mapdream.pipeline import new_session, step, step_context
 from mapdream.runtime.compiled import CompiledDecoder
 from mapdream.runtime.modules import OrtRuntime, map_generate
 from mapdream.runtime.ort_decoder import OrtConfig
+from mapdream_bench.timing import interleaved, with_threads
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "mapdream" / "checkpoints" / "default"
 INSTRUCTIONS = [
@@ -56,42 +57,6 @@ def step_contexts(model: MapDreamModel, batch: int, steps: int = 9, seed: int = 
     with torch.inference_mode():
         kv = mm.instruction_kv(ctx.instr_ids, ctx.instr_mask)
     return ctx, PrefixKV(kv.k.clone(), kv.v.clone(), kv.key_mask.clone())
-
-
-def interleaved(
-    paths: dict[str, Callable[[], object]],
-    repeats: int,
-    budget_s: float = 20.0,
-    settle_s: float = 0.0,
-) -> dict[str, float]:
-    """Median ms of each path, the paths run in turn each round (after one warm-up); a path
-    that has taken `budget_s` stops after 3 samples (a pathological one must not take the
-    whole run). `settle_s`: a pause after each path, so that thread pools still spinning
-    after a multi-threaded path do not slow the next one."""
-    times: dict[str, list[float]] = {name: [] for name in paths}
-    for fn in paths.values():
-        fn()
-    for _ in range(repeats):
-        for name, fn in paths.items():
-            if len(times[name]) >= 3 and sum(times[name]) > budget_s * 1e3:
-                continue
-            t0 = time.perf_counter()
-            fn()
-            times[name].append((time.perf_counter() - t0) * 1e3)
-            time.sleep(settle_s)
-    return {name: statistics.median(ts) for name, ts in times.items()}
-
-
-def with_threads(n: int, fn: Callable[[], object]) -> Callable[[], object]:
-    def run() -> object:
-        before = torch.get_num_threads()
-        torch.set_num_threads(n)
-        try:
-            return fn()
-        finally:
-            torch.set_num_threads(before)
-
-    return run
 
 
 def decode_paths(
@@ -200,7 +165,7 @@ def compiled_step_paths(model: MapDreamModel, ctxs: dict, kv_by_batch: dict) -> 
 
         def decode(ctx=ctx, kv=kv_by_batch[b]) -> torch.Tensor:
             with torch.inference_mode():
-                prefix, mask = mm._prefix(ctx, with_instruction=False)
+                prefix, mask = mm.prefix(ctx, with_instruction=False)
                 return decoder.generate(prefix, mask, mm.bos, mm.n_tokens, start=kv).tokens
 
         t0 = time.perf_counter()

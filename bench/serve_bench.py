@@ -34,6 +34,7 @@ import torch
 
 from mapdream.model.config import BEV_STRIDE, with_bev_size
 from mapdream.model.mapdream_model import MapDreamModel, build_model
+from mapdream.runtime import check_runtime, select_runtime
 from mapdream_bench.model_bench import time_steps
 from mapdream_bench.proc_stats import Usage, UsageMeter
 from mapdream_bench.robots import FleetResult, RobotEpisode, render_episodes, run_fleet
@@ -72,6 +73,8 @@ class ServeBenchConfig:
         timeout_s: longest wait for one answer.
         start_timeout_s: longest wait for a started server to be ready.
         floor_rounds: bare-transport round trips per figure (transport_floor.py); 0: none.
+        runtime: where the model decodes its tokens, in-process and in the started servers
+            (`auto`, `torch` or `ort`: mapdream.runtime, the server's `--runtime`).
     """
 
     tokens: tuple[int, ...] = TOKEN_BUDGETS
@@ -92,8 +95,10 @@ class ServeBenchConfig:
     timeout_s: float = 30.0
     start_timeout_s: float = 180.0
     floor_rounds: int = 40
+    runtime: str = "torch"
 
     def __post_init__(self) -> None:
+        check_runtime(self.runtime)  # unknown: ValueError; ort without its extra: ImportError
         bad = [t for t in self.transports if t not in TRANSPORTS]
         if bad or not self.transports:
             raise ValueError(f"transports {bad or '(none)'}: expected some of {TRANSPORTS}")
@@ -435,6 +440,7 @@ def _run_budgets(
             )
         if "in-process" in cfg.transports:
             model = MapDreamModel.load(budget.checkpoint)
+            select_runtime(model, cfg.runtime)  # as the server does (its default OrtConfig)
             for robots in cfg.robots:
                 done += 1
                 run.records.append(in_process_record(model, budget, robots, episodes, cfg))
@@ -451,7 +457,7 @@ def _run_budgets(
             budget.checkpoint,
             tmp / f"server-{budget.tokens}.log",
             cfg.threads,
-            list(cfg.server_args),
+            ["--runtime", cfg.runtime, *cfg.server_args],
             cfg.start_timeout_s,
         ) as server:
             done = _serve_all(cfg, budget, episodes, run, served, server, done, total, progress)

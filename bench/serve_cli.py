@@ -134,6 +134,14 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         help="robots ask for the BEV map each step (default: actions only)",
     )
     robot.add_argument(
+        "--runtime",
+        choices=("auto", "torch", "ort"),
+        default="torch",
+        help="where the model decodes its tokens, in-process and in the started servers "
+        "(their --runtime): eager torch, ONNX Runtime (ort; the runtime extra), or auto: ort "
+        "where it applies, else torch (default torch)",
+    )
+    robot.add_argument(
         "--server-arg",
         action="append",
         default=[],
@@ -213,8 +221,9 @@ def run_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             timeout_s=args.timeout,
             start_timeout_s=args.start_timeout,
             floor_rounds=args.floor_rounds,
+            runtime=args.runtime,
         )
-    except ValueError as err:
+    except (ValueError, ImportError) as err:  # ImportError: ort without the runtime extra
         parser.error(str(err))
     return _run(cfg, args.out_dir, args.json)
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from pydantic import SecretStr, ValidationError
 
+from mapdream.runtime import RuntimeUnavailableError, check_runtime
 from mapdream_server.settings import ENV_PREFIX, Endpoints, ServerSettings
 
 log = logging.getLogger("mapdream_server")
@@ -33,7 +34,13 @@ STARTUP_FAILURE = 3  # exit status: the app did not start (uvicorn's own code)
 # The kinds of value an option takes, as its metavar. By type: BOOL, PATH, ENDPOINTS, TOKEN;
 # numbers by the unit their name ends in, else N (a count or size); text fields by name.
 BY_UNIT = {"_s": "SECONDS", "_ms": "MS", "_bytes": "BYTES", "_px": "PIXELS"}
-TEXT_KINDS = {"host": "HOST", "device": "DEVICE", "log_level": "LEVEL", "server_id": "ID"}
+TEXT_KINDS = {
+    "host": "HOST",
+    "device": "DEVICE",
+    "log_level": "LEVEL",
+    "server_id": "ID",
+    "runtime": "NAME",
+}
 VALUE_KINDS = frozenset(
     {"BOOL", "PATH", "ENDPOINTS", "TOKEN", "N", "X", "PORT", "TEXT"}
     | set(BY_UNIT.values())
@@ -194,6 +201,10 @@ def main(argv: list[str] | None = None) -> int:
                 require_ros2()  # a missing extra is one line, before any port is taken
             except Ros2ViewError as err:
                 raise ListenError(str(err)) from err
+        try:
+            check_runtime(settings.runtime)  # a missing extra is one line, before any port
+        except RuntimeUnavailableError as err:
+            raise ListenError(str(err)) from err
         http_socket = bind_http(settings)
         try:
             session = open_zenoh(settings) if settings.zenoh_enabled else None

@@ -115,7 +115,9 @@ def create_app(
         settings, registry = service.settings, service.registry
     settings = settings or get_settings()
     load_at_start = registry is None
-    registry = registry or ModelRegistry(settings.device, limits=settings.checkpoint_limits())
+    registry = registry or ModelRegistry(
+        settings.device, limits=settings.checkpoint_limits(), runtime=settings.runtime
+    )
     service = service or StepService(settings, registry)
 
     @asynccontextmanager

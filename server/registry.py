@@ -35,6 +35,7 @@ from mapdream.backbones.registry import load_model
 from mapdream.model.checkpoint import CheckpointError, CheckpointLimits
 from mapdream.model.interfaces import StepModel
 from mapdream.pipeline import StepResult
+from mapdream.runtime import check_runtime, resolve_runtime, select_runtime
 from mapdream_server import errors
 from mapdream_server.errors import StepError
 
@@ -95,6 +96,10 @@ class ModelRegistry:
         device: torch device the models are loaded to.
         step_fn: the pipeline step used for the warm-up (tests wrap it).
         limits: the largest checkpoint it loads (default: `CheckpointLimits()`).
+        runtime: where each loaded model's steps decode (`mapdream.runtime.select_runtime`):
+            "torch", "ort" or "auto" (ort where it applies, decided per model); the models on
+            ort share one `OrtRuntime`, whose weights check gives a swapped-in checkpoint
+            graphs of its own weights (found again by their hash after a rollback).
     """
 
     def __init__(
@@ -102,10 +107,14 @@ class ModelRegistry:
         device: str = "cpu",
         step_fn: StepFn = pipeline.step,
         limits: CheckpointLimits | None = None,
+        runtime: str = "torch",
     ) -> None:
+        check_runtime(runtime)
         self.device = device
         self._step_fn = step_fn
         self.limits = limits or CheckpointLimits()
+        self.runtime = runtime
+        self._ort = None  # the OrtRuntime of "ort", made on the first load
         self._lock = threading.Lock()  # guards live/previous/generation
         self._load_lock = threading.Lock()  # one load at a time
         self._live: LoadedModel | None = None
@@ -179,7 +188,11 @@ class ModelRegistry:
                 f"the announcement expected {expected_version!r}",
             )
         try:
-            warm_up(model, self._step_fn)
+            self._select_runtime(model)
+        except ValueError as err:  # e.g. a Janus-backbone checkpoint under runtime 'ort'
+            raise StepError(422, errors.BAD_CHECKPOINT, f"refused: {err}") from None
+        try:
+            warm_up(model, self._step_fn)  # with "ort": builds the decoders of its weights
         except CheckpointError as err:
             raise StepError(422, errors.BAD_CHECKPOINT, f"refused: {err}") from None
         except Exception as err:  # any failure of a foreign checkpoint is a refusal
@@ -188,6 +201,15 @@ class ModelRegistry:
                 422, errors.BAD_CHECKPOINT, f"refused: the warm-up step failed: {err}"
             ) from None
         return model
+
+    def _select_runtime(self, model: StepModel) -> None:
+        name = resolve_runtime(model, self.runtime)
+        if name == "ort" and self._ort is None:
+            from mapdream.runtime.modules import OrtRuntime
+
+            self._ort = OrtRuntime()
+        select_runtime(model, name, runtime=self._ort)
+        log.info("model %s decodes on runtime %s (asked: %s)", model.version, name, self.runtime)
 
     def rollback(self) -> LoadedModel:
         """Make the previous model live again; the rolled-back one is dropped.

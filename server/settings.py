@@ -12,9 +12,9 @@ import json
 import os
 import socket
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 import mapdream
@@ -67,6 +67,13 @@ class ServerSettings(BaseSettings):
     )
     torch_threads: int = Field(
         0, ge=0, description="intra-op threads for torch; 0 keeps torch's default"
+    )
+    runtime: Literal["auto", "torch", "ort"] = Field(
+        "torch",
+        description="where the map and action tokens are decoded: torch (eager) or ort (ONNX "
+        "Runtime, 1 thread, graphs built from each loaded checkpoint's weights; CPU and the "
+        "compact model only; needs pip install 'mapdream[runtime]'); auto: ort wherever it "
+        "applies, torch elsewhere (docs/runtime.md)",
     )
     host: str = Field("127.0.0.1", description="address to listen on (0.0.0.0: every interface)")
     port: int = Field(8000, ge=0, le=65535, description="TCP port of the HTTP server")
@@ -212,6 +219,14 @@ class ServerSettings(BaseSettings):
         if kind not in ("cpu", "cuda", "mps"):
             raise ValueError(f"device {value!r}: expected cpu, cuda, cuda:<index> or mps")
         return value
+
+    @model_validator(mode="after")
+    def _runtime_on_its_device(self) -> ServerSettings:
+        if self.runtime == "ort" and self.device != "cpu":
+            raise ValueError(
+                f"runtime 'ort' decodes on the CPU; device {self.device!r} needs runtime 'torch'"
+            )
+        return self
 
     def admin_enabled(self) -> bool:
         """Whether the admin routes exist (a non-empty token is configured)."""

@@ -100,7 +100,7 @@ def test_a_logit_bias_forbids_a_token_and_renormalizes(tiny_model):
     step(tiny_model, [s], [_frames(1, 0)])
     ctx = step_context(tiny_model, [s])
     policy = tiny_model.policy
-    prefix, mask = policy._prefix(
+    prefix, mask = policy.prefix(
         ctx, tiny_model.bev_tokenizer.embed_codes(torch.zeros(1, 36).long())
     )
     args = (policy.net, prefix, mask, policy.bos, policy.text, policy._head, 1)

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 import mapdream
+from mapdream.runtime import CHOICES, DEFAULT_RUNTIME, check_runtime, runtime_name, select_runtime
 from mapdream.sim.episode import Episode, EpisodeGT
 from mapdream.sim.metrics import summarize, write_records
 from mapdream.sim.splits import SPLITS, get_split
@@ -63,6 +64,7 @@ class EvalConfig:
     stop_gate_threshold: float | None = None  # None: the checkpoint's (gated models only)
     fresh: bool = False  # discard a cut-off run's finished episodes in `out` (else: resume)
     rerun_save: Path | None = None  # write one rerun recording per episode here (eval_rerun)
+    runtime: str = DEFAULT_RUNTIME  # model agent: where its tokens decode (auto, torch, ort)
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -81,6 +83,10 @@ class EvalConfig:
             raise ValueError("--gt-maps needs the model agent")
         if self.oracle_gate and self.agent != "model":
             raise ValueError("--oracle-gate needs the model agent")
+        if self.runtime not in CHOICES:
+            raise ValueError(f"unknown runtime {self.runtime!r}; expected one of {list(CHOICES)}")
+        if self.runtime != DEFAULT_RUNTIME and self.agent != "model":
+            raise ValueError("--runtime decodes the model's tokens: it needs the model agent")
         gate = self.stop_gate_threshold
         if gate is not None and self.agent != "model":
             raise ValueError("--stop-gate-threshold needs the model agent")
@@ -104,7 +110,9 @@ def load_model(cfg: EvalConfig):
     """The checkpoint's model, checked against the run (raises ValueError / FileNotFoundError)."""
     from mapdream.backbones.registry import load_model as load_checkpoint
 
+    check_runtime(cfg.runtime)  # a missing `runtime` extra is said before any loading
     model = load_checkpoint(cfg.checkpoint_path())  # whichever backbone it holds
+    select_runtime(model, cfg.runtime)  # every step of this process decodes there
     if cfg.gt_maps and not model.config.use_map:
         raise ValueError("--gt-maps needs a model with a map (this checkpoint is no-map)")
     if cfg.stop_gate_threshold is not None:
@@ -141,7 +149,9 @@ def identity(cfg: EvalConfig) -> dict:
     """What decides an evaluation's records (not where they go nor how fast they come): a
     cut-off run resumes only into the same identity."""
     fixed = asdict(cfg)
-    for key in ("out", "workers", "batch", "pictures", "data_dir", "fresh", "rerun_save"):
+    # the runtime is left out as the batch is: the same greedy decisions (tests/runtime)
+    not_deciding = ("workers", "batch", "pictures", "data_dir", "fresh", "rerun_save", "runtime")
+    for key in ("out", *not_deciding):
         del fixed[key]
     checkpoint = cfg.checkpoint_path() if cfg.agent == "model" else None
     fixed["checkpoint"] = None if checkpoint is None else str(checkpoint)
@@ -217,6 +227,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         else model.config.stop_gate_threshold,
         "stop_gate_force": None if model is None else model.config.stop_gate_force,
         "seed": cfg.seed,
+        "runtime": None if model is None else runtime_name(model),  # "auto" resolved
         "skip_episodes": cfg.skip_episodes,
         "resumed_episodes": len(resumed),
         "decisions": sum(r.decisions for r in results),
@@ -282,6 +293,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "reach probability is below T (0: never) instead of the checkpoint's threshold",
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=d.seed, help="seed (random agent, sampling)")
+    p.add_argument(
+        "--runtime", choices=CHOICES, default=d.runtime,
+        help="model agent: decode the map and action tokens on eager torch or on ONNX "
+        "Runtime (ort: the compact model on the CPU, pip install 'mapdream[runtime]'; the "
+        "same greedy decisions); auto: ort where it applies, else torch (docs/runtime.md) "
+        "(default torch)",
+    )  # fmt: skip
     p.add_argument(
         "--fresh", action="store_true",
         help="run every episode again: without it, an evaluation cut off before its end "

@@ -48,9 +48,12 @@ class MapModule(nn.Module):
                 f"map_module.max_len {tc.max_len} < the {needed} tokens its layout needs"
             )
 
-    def _prefix(
+    def prefix(
         self, ctx: StepContext, with_instruction: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The embeddings (B, T, C) before BOS and their key mask (B, T): [instruction |
+        history frames (+ poses) | current frame]; without the instruction when its keys
+        and values come from a prompt cache (`instruction_kv`)."""
         parts = [with_poses(ctx.history, ctx, self.pose), ctx.current]
         current_mask = ctx.instr_mask.new_ones(ctx.current.shape[:2])
         masks = [ctx.history_mask, current_mask]
@@ -90,7 +93,7 @@ class MapModule(nn.Module):
         guidance = self.guidance if guidance is None else guidance
         if guidance < 0:
             raise ValueError(f"guidance must be >= 0, got {guidance}")
-        prefix, mask = self._prefix(ctx, with_instruction=instruction_kv is None)
+        prefix, mask = self.prefix(ctx, with_instruction=instruction_kv is None)
         if guidance:
             if instruction_kv is None:
                 bare = mask.clone()
@@ -123,7 +126,7 @@ class MapModule(nn.Module):
     ) -> torch.Tensor:
         """Teacher-forced log-distribution over the codes at each of tokens' positions,
         (B, n, codebook_size), differentiable (its argmax is the teacher-forced guess)."""
-        prefix, mask = self._prefix(ctx)
+        prefix, mask = self.prefix(ctx)
         return teacher_forced_log_softmax(
             self.net, prefix, mask, self.bos, self.codes, self._head, tokens, temperature
         )
@@ -138,7 +141,7 @@ class MapModule(nn.Module):
     def hidden(self, ctx: StepContext, inputs: torch.Tensor) -> torch.Tensor:
         """Final hidden states (B, n, d_model) of the map positions given `inputs` (B, n)
         before them; position 0 has read only (I, O_t, o_t) (auxiliary heads read it)."""
-        prefix, mask = self._prefix(ctx)
+        prefix, mask = self.prefix(ctx)
         return teacher_forced_hidden(self.net, prefix, mask, self.bos, self.codes, inputs)
 
     def logits(self, ctx: StepContext, inputs: torch.Tensor) -> torch.Tensor:

@@ -91,13 +91,17 @@ class Policy(nn.Module):
         if needed > tc.max_len:
             raise ValueError(f"policy.max_len {tc.max_len} < the {needed} tokens its layout needs")
 
-    def _prefix(
+    def prefix(
         self,
         ctx: StepContext,
         map_codes: torch.Tensor | None,
         with_instruction: bool = True,
         with_map: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The embeddings (B, T, C) before BOS and their key mask (B, T): [instruction |
+        history frames (+ poses) | current frame | map codes (B, n, code_dim) projected];
+        `with_instruction` False: the instruction comes from a prompt cache; `with_map`
+        False: the map is left out (`generate(group=)` appends each map after it)."""
         history = with_poses(self.frame_proj(ctx.history), ctx, self.pose)
         parts = [history, self.frame_proj(ctx.current)]
         masks = [ctx.history_mask, ctx.instr_mask.new_ones(ctx.current.shape[:2])]
@@ -141,13 +145,13 @@ class Policy(nn.Module):
         if group > 1:
             if not self.use_map:
                 raise ValueError("group: this policy reads no map to act on several of")
-            prefix, mask = self._prefix(ctx, None, instruction_kv is None, with_map=False)
+            prefix, mask = self.prefix(ctx, None, instruction_kv is None, with_map=False)
             return generate(
                 self.net, prefix, mask, self.bos, self.text, self._head, self.n_out, sampling,
                 generator, instruction_kv, group=group, expand=group,
                 tail=self._map_part(map_codes), logit_bias=logit_bias,
             )  # fmt: skip
-        prefix, mask = self._prefix(ctx, map_codes, with_instruction=instruction_kv is None)
+        prefix, mask = self.prefix(ctx, map_codes, with_instruction=instruction_kv is None)
         return generate(
             self.net,
             prefix,
@@ -170,7 +174,7 @@ class Policy(nn.Module):
     ) -> torch.Tensor:
         """The final hidden state at BOS (B, C): what the first action is read from, having
         seen the whole prefix (`instruction_kv`: as `generate`'s), differentiable."""
-        prefix, mask = self._prefix(ctx, map_codes, with_instruction=instruction_kv is None)
+        prefix, mask = self.prefix(ctx, map_codes, with_instruction=instruction_kv is None)
         b = prefix.shape[0]
         x = torch.cat([prefix, self.bos.expand(b, 1, -1)], dim=1)
         mask = torch.cat([mask, mask.new_ones(b, 1)], dim=1)
@@ -194,7 +198,7 @@ class Policy(nn.Module):
     ) -> torch.Tensor:
         """Teacher-forced log pi(tokens), (B, N + 1), differentiable; `logit_bias` (B, V) as
         in `generate` (the stop gate's veto)."""
-        prefix, mask = self._prefix(ctx, map_codes)
+        prefix, mask = self.prefix(ctx, map_codes)
         return teacher_forced_logprobs(
             self.net, prefix, mask, self.bos, self.text, self._head, tokens, temperature,
             logit_bias,

@@ -27,7 +27,7 @@ from torch import nn
 from mapdream.model.transformer import Transformer
 
 # bump when the graphs' layout or math changes: cached files of an older layout are not reused
-GRAPH_VERSION = "1"
+GRAPH_VERSION = "2"  # 2: the prefix graph's last layer computes the last position only
 # masked scores: exp() gives 0, and a fully masked row stays finite (no inf - inf)
 _NEG = torch.finfo(torch.float32).min
 
@@ -96,14 +96,20 @@ class DecoderGraph(nn.Module):
             h = block.ln1(x)
             qkv = block.attn.qkv(h).view(b, t, 3, self.n_heads, dh).permute(2, 0, 3, 1, 4)
             q, k, v = qkv[0] * dh**-0.5, qkv[1], qkv[2]  # (B, H, T, Dh)
+            tq = t
+            if layer == self.n_layers - 1 and x_mask is not None:
+                # only the last position's output is read (the logits); the others are
+                # wanted as keys and values alone, so the last layer stops early for them
+                q, x, tq = q[:, :, -1:], x[:, -1:], 1
+                self_visible = self_visible[:, :, -1:]
             past = (q @ cache_k[layer].transpose(-1, -2)).masked_fill(~cache_visible, _NEG)
-            own = q @ k.transpose(-1, -2)  # (B, H, T, T)
+            own = q @ k.transpose(-1, -2)  # (B, H, Tq, T)
             if x_mask is not None:
                 own = own.masked_fill(~self_visible, _NEG)
             p = torch.softmax(torch.cat([past, own], dim=-1), dim=-1)
             t_max = past.shape[-1]
             y = p[..., :t_max] @ cache_v[layer] + p[..., t_max:] @ v
-            x = x + block.attn.proj(y.transpose(1, 2).reshape(b, t, c))
+            x = x + block.attn.proj(y.transpose(1, 2).reshape(b, tq, c))
             x = x + block.mlp(block.ln2(x))
             new_k.append(k)
             new_v.append(v)

@@ -5,7 +5,8 @@ in place (an RFT update, `load_state_dict`) or a new module (a hot swap) gets gr
 exported from its new weights, looked up first by the weights' hash (in memory, then in the
 cache folder). `map_generate` and `policy_generate` mirror `MapModule.generate` and
 `Policy.generate` for the variants the runtime covers (one map per context, no guidance,
-no group of maps); any other call raises ValueError, for the caller to use the eager loop.
+no group of maps); any other call raises ValueError. `pipeline.step` calls them for a model
+given an `OrtRuntime` by `mapdream.runtime.select_runtime`, and the eager loop otherwise.
 """
 
 from __future__ import annotations
@@ -38,6 +39,14 @@ class OrtRuntime:
         )
         self.exports = 0  # how many graph pairs were exported (a test watches rebuilds)
 
+    def __deepcopy__(self, memo: dict) -> OrtRuntime:
+        """A runtime of its own for a copied model (`copy.deepcopy(model)`, RFT's reference
+        model): the same settings and the graphs built so far (immutable bytes, shared);
+        its decoders are built for the copy's modules when it first decodes."""
+        copy = OrtRuntime(self.config, self.cache_dir)
+        copy._graphs = self._graphs
+        return copy
+
     def decoder(self, net: Transformer, table: nn.Embedding) -> OrtDecoder:
         """The decoder of `net` with its tied `table`, current with their weights."""
         version = sum(t._version for m in (net, table) for t in (*m.parameters(), *m.buffers()))
@@ -67,7 +76,7 @@ def map_generate(
     ONNX Runtime (one map per context)."""
     if module.guidance:
         raise ValueError("map guidance is not covered by the ONNX Runtime decoder")
-    prefix, mask = module._prefix(ctx, with_instruction=instruction_kv is None)
+    prefix, mask = module.prefix(ctx, with_instruction=instruction_kv is None)
     decoder = runtime.decoder(module.net, module.codes)
     return decoder.generate(
         prefix, mask, module.bos, module.n_tokens, sampling, generator, instruction_kv, gumbel
@@ -87,7 +96,7 @@ def policy_generate(
 ) -> Generated:
     """`module.generate(ctx, map_codes, sampling, generator, instruction_kv,
     logit_bias=logit_bias)` on ONNX Runtime (one map per context, no group)."""
-    prefix, mask = module._prefix(ctx, map_codes, with_instruction=instruction_kv is None)
+    prefix, mask = module.prefix(ctx, map_codes, with_instruction=instruction_kv is None)
     decoder = runtime.decoder(module.net, module.text)
     return decoder.generate(
         prefix, mask, module.bos, module.n_out, sampling, generator, instruction_kv,

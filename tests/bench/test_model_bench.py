@@ -82,3 +82,56 @@ def test_the_help_says_how_long_the_model_bench_takes(capsys):
     with pytest.raises(SystemExit):
         main(["model", "--help"])
     assert "4.5 minutes" in " ".join(capsys.readouterr().out.split())
+
+
+# --- the runtimes block (issue 42) -------------------------------------------------------------
+
+
+def test_the_runtimes_block_times_both_runtimes_side_by_side(tiny_model):
+    from mapdream.runtime import runtime_of
+    from mapdream_bench.runtime_compare import compare_runtimes
+
+    block, setup = compare_runtimes(
+        tiny_model, ("torch", "ort"), threads=1, rounds={1: 2, 2: 2},
+        flops_per_step=10**6, matmul_gflops=10.0,
+    )  # fmt: skip
+    assert set(block) == {"torch", "ort"} and setup["skipped"] == {}
+    assert setup["timed_steps"] == {"1": 2, "2": 2} and setup["threads"] == 1
+    for figures in block.values():
+        for b in (1, 2):
+            ms = figures[f"p50_ms_batch{b}"]
+            assert ms > 0 and figures[f"steps_per_s_batch{b}"] == pytest.approx(b * 1e3 / ms, 1e-3)
+            assert figures[f"share_of_matmul_peak_batch{b}"] > 0
+            assert set(figures[f"stages_p50_ms_batch{b}"]) >= {"map_ms", "policy_ms", "total_ms"}
+        assert figures["same_outputs_as_torch"]  # greedy: the same tokens on either runtime
+    ratio = block["ort"]["vs_torch"]["p50_ms_batch1"]
+    assert ratio == round(block["ort"]["p50_ms_batch1"] / block["torch"]["p50_ms_batch1"], 3)
+    assert runtime_of(tiny_model) is None  # the model's own runtime is back
+
+
+def test_a_runtime_without_its_extra_is_skipped_and_said(monkeypatch):
+    import sys
+
+    from mapdream_bench.runtime_compare import available
+
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)
+    for name in ("mapdream.runtime.modules", "mapdream.runtime.ort_decoder"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    ok, skipped = available(("torch", "ort"))
+    assert ok == ["torch"] and "mapdream[runtime]" in skipped["ort"]
+
+
+def test_the_runtime_options_of_the_model_bench(capsys):
+    from mapdream_bench.cli import _runtime_list, main
+    from mapdream_bench.model_bench import RUNTIMES_PHASE, Progress
+
+    assert _runtime_list("none") == () and _runtime_list("ort, torch") == ("ort", "torch")
+    with pytest.raises(SystemExit) as exit_:
+        main(["model", "--runtimes", "torch,onnx"])
+    assert exit_.value.code == 2 and "onnx" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["model", "--runtime", "onnx"])
+    out = io.StringIO()
+    Progress(30, baseline=False, out=out, runtimes=True).start()
+    assert out.getvalue().startswith("mapdream-bench model: 9 phases")
+    assert Progress(30, False, out=out, runtimes=True).names[-1] == RUNTIMES_PHASE

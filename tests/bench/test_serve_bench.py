@@ -57,7 +57,7 @@ def test_help_explains_every_option(capsys):
         "--json", "--out-dir", "--tokens", "--robots", "--transports", "--checkpoint",
         "--steps", "--warmup", "--max-seconds", "--timeout", "--threads", "--frame-px",
         "--image-format", "--return-bev", "--server-arg", "--start-timeout", "--server",
-        "--zenoh", "--server-pid", "--allow-remote",
+        "--zenoh", "--server-pid", "--allow-remote", "--runtime",
     ):  # fmt: skip
         assert option in text, option
     assert "default" in text and "loopback" in text
@@ -74,6 +74,7 @@ def test_help_explains_every_option(capsys):
         (["--server", "http://10.1.2.3:8000", "--transports", "http"], "loopback"),
         (["--server", "http://127.0.0.1:8000"], "needs --zenoh"),
         (["--zenoh", "tcp/127.0.0.1:7447", "--transports", "http"], "needs --server"),
+        (["--runtime", "onnx"], "invalid choice"),
     ],
 )
 def test_bad_options_exit_2_with_a_reason(argv, message, capsys):
@@ -112,6 +113,15 @@ def test_a_full_run_writes_json_markdown_and_plot_here(tiny_checkpoint, tmp_path
     assert [f["transport"] for f in doc["floors"]] == ["http", "zenoh"]
     assert "| 36 | http | 2 |" in (tmp_path / "bench.md").read_text()
     assert (tmp_path / "bench.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_the_runtime_reaches_the_floor_and_the_started_server(tiny_checkpoint, tmp_path):
+    argv = ["--json", "--checkpoint", str(tiny_checkpoint), "--tokens", "36", "--robots", "1"]
+    argv += ["--transports", "in-process,http", "--runtime", "ort", "--out-dir", str(tmp_path)]
+    assert _serve([*argv, "--frame-px", "32", *SMALL]) == 0
+    doc = json.loads((tmp_path / "bench.json").read_text())
+    assert doc["settings"]["runtime"] == "ort"
+    assert [r["errors"] for r in doc["records"]] == [0, 0]
 
 
 def test_a_running_server_is_driven_over_both_transports(tiny_checkpoint, tmp_path):

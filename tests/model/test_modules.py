@@ -16,7 +16,7 @@ from tests.tiny_models import random_context, tiny_config
 
 def _no_cache_greedy(module: MapModule, ctx, n: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Reference decoding: rerun the whole sequence through the transformer per token."""
-    prefix, mask = module._prefix(ctx)
+    prefix, mask = module.prefix(ctx)
     b = ctx.batch_size
     x = torch.cat([prefix, module.bos.expand(b, 1, -1)], dim=1)
     tokens, logps = [], []
@@ -208,7 +208,7 @@ def test_a_cached_instruction_gives_what_the_whole_prefix_gives(tiny_model):
 def _no_cache_guided(module: MapModule, ctx, w: float) -> torch.Tensor:
     """Reference guidance: both sequences rerun whole per token, the instruction masked in
     the second; each token the argmax of l_c + w (l_c - l_u)."""
-    cond = module._prefix(ctx)
+    cond = module.prefix(ctx)
     bare = cond[1].clone()
     bare[:, : ctx.instr_ids.shape[1]] = False
     b = ctx.batch_size

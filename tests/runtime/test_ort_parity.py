@@ -118,7 +118,7 @@ def test_cache_folder_reuses_and_repairs(tiny_model, tmp_path):
 def test_bad_inputs_are_value_errors(tiny_model, tiny_ctx, runtime):
     mm = tiny_model.map_module
     decoder = runtime.decoder(mm.net, mm.codes)
-    prefix, mask = mm._prefix(tiny_ctx)
+    prefix, mask = mm.prefix(tiny_ctx)
     with pytest.raises(ValueError, match="do not fit"):
         decoder.generate(prefix, mask[:, 1:], mm.bos, 4)
     with pytest.raises(ValueError, match="max_len"):

@@ -116,9 +116,9 @@ def test_a_missing_extra_stops_eval_before_any_episode(data_dir, tmp_path, monke
     assert not (tmp_path / "out").exists() and not (tmp_path / "rrd").exists()
 
 
-def test_eval_help_lists_at_most_sixteen_options(capsys):
+def test_eval_help_lists_at_most_seventeen_options(capsys):
     with pytest.raises(SystemExit):
         main(["eval", "--help"])
     options = [line for line in capsys.readouterr().out.splitlines() if line.startswith("  -")]
     assert any("--rerun-save" in line for line in options)
-    assert len(options) <= 17  # 16 options and --help
+    assert len(options) <= 18  # 17 options (the 17th: --runtime, issue 42) and --help
