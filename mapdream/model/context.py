@@ -73,10 +73,16 @@ def pack_history(
     shape = (len(histories), n_slots * tokens_per_frame)
     history = torch.zeros(*shape, dim, device=device)
     history_mask = torch.zeros(shape, dtype=torch.bool, device=device)
+    frames, cells = [], []  # every shown frame, and its (row, slot) as row * n_slots + slot
     for i, past in enumerate(histories):
-        for slot, j in enumerate(history_slots(len(past), n_slots)):
-            history[i, slot * tokens_per_frame : (slot + 1) * tokens_per_frame] = past[j]
-            history_mask[i, slot * tokens_per_frame : (slot + 1) * tokens_per_frame] = True
+        slots = history_slots(len(past), n_slots)
+        frames += [past[j] for j in slots]
+        cells += range(i * n_slots, i * n_slots + len(slots))
+    if frames:  # one copy for the whole batch, not two per slot (issue 42)
+        index = torch.tensor(cells, device=device)
+        packed = torch.stack(frames).to(device=device, dtype=history.dtype)
+        history.view(-1, tokens_per_frame, dim).index_copy_(0, index, packed)
+        history_mask.view(-1, tokens_per_frame)[index] = True
     return history, history_mask
 
 

@@ -155,14 +155,18 @@ def generate(
     else:
         cache = KVCache.starting_with(net.cfg, start, length)
     if expand > 1 or tail is not None:  # the shared prefix once, then each continuation's
-        net(prefix, prefix_mask, cache)
+        net.write_cache(prefix, prefix_mask, cache)  # its keys and values are all E need
         cache, b = cache.repeat_rows(expand), b * expand
         empty = (prefix[:, :0], prefix_mask[:, :0])
         prefix, prefix_mask = tail or tuple(t.repeat_interleave(expand, 0) for t in empty)
     x = torch.cat([prefix, bos.expand(b, 1, -1)], dim=1)
     mask = torch.cat([prefix_mask, prefix_mask.new_ones(b, 1)], dim=1)
-    h = net(x, mask, cache)[:, -1]  # (B, C)
-    ones = prefix_mask.new_ones(b, 1)
+    h = net.last_hidden(x, mask, cache)  # (B, C)
+    cache.mark_real(n_tokens - 1)  # the generated tokens: decode steps write no mask
+    bias = None
+    if logit_bias is not None:  # one row per output row, repeated once, not per token
+        rows = b // group // (2 if guidance else 1)
+        bias = logit_bias.repeat_interleave(rows // len(logit_bias), 0)
     tokens, logprobs = [], []
     for i in range(n_tokens):
         logits = head(h)
@@ -172,8 +176,8 @@ def generate(
         if group > 1:  # the log of the mean of the group's distributions
             logp = F.log_softmax(logits, dim=-1).view(-1, group, logits.shape[-1])
             logits = logp.logsumexp(1) - math.log(group)
-        if logit_bias is not None:  # one row per output row from here on
-            logits = logits + logit_bias.repeat_interleave(len(logits) // len(logit_bias), 0)
+        if bias is not None:
+            logits = logits + bias
         noise = None if gumbel is None else gumbel[:, i]
         token, lp = _choose(logits, sampling, generator, noise)
         tokens.append(token)
@@ -181,7 +185,7 @@ def generate(
         if i + 1 < n_tokens:
             fed = torch.cat([token, token]) if guidance else token
             fed = fed.repeat_interleave(group) if group > 1 else fed
-            h = net(embed(fed[:, None]), ones, cache)[:, -1]
+            h = net.decode_step(embed(fed[:, None]), cache)
     return Generated(torch.stack(tokens, 1), torch.stack(logprobs, 1))
 
 

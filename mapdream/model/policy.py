@@ -182,7 +182,7 @@ class Policy(nn.Module):
         if instruction_kv is not None:
             length = instruction_kv.k.shape[3] + x.shape[1]
             cache = KVCache.starting_with(self.net.cfg, instruction_kv, length)
-        return self.net(x, mask, cache)[:, -1]
+        return self.net.last_hidden(x, mask, cache)  # the last layer skips unread rows
 
     def instruction_kv(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> PrefixKV:
         """The instruction's keys and values (the sequence's first tokens), for `generate`."""
