@@ -31,6 +31,7 @@ from mapdream.runtime import CHOICES, DEFAULT_RUNTIME, check_runtime, runtime_na
 from mapdream.sim.episode import Episode, EpisodeGT
 from mapdream.sim.metrics import summarize, write_records
 from mapdream.sim.splits import SPLITS, get_split
+from mapdream_trainer import train_utils as tu
 from mapdream_trainer.eval_agents import ModelAgent  # noqa: F401 (re-exported)
 from mapdream_trainer.eval_episodes import (
     EpisodeResult,
@@ -111,7 +112,8 @@ def load_model(cfg: EvalConfig):
     from mapdream.backbones.registry import load_model as load_checkpoint
 
     check_runtime(cfg.runtime)  # a missing `runtime` extra is said before any loading
-    model = load_checkpoint(cfg.checkpoint_path())  # whichever backbone it holds
+    # whichever backbone it holds; a paper-size one with the server's raised limits
+    model = load_checkpoint(cfg.checkpoint_path(), limits=tu.checkpoint_limits())
     select_runtime(model, cfg.runtime)  # every step of this process decodes there
     if cfg.gt_maps and not model.config.use_map:
         raise ValueError("--gt-maps needs a model with a map (this checkpoint is no-map)")

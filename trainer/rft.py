@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from mapdream.backbones.registry import JANUS, backbone_of, load_model
 from mapdream.model.interfaces import RFTModel
+from mapdream.runtime import DEFAULT_RUNTIME, check_runtime, select_runtime
 from mapdream_trainer import train_utils as tu
 from mapdream_trainer.evaluate import DEFAULT_CHECKPOINT
 from mapdream_trainer.push import Pusher, PushTarget, read_admin_token
@@ -122,6 +123,11 @@ class RFTConfig:
         " state float32, GRPO's log-probs float32 (of the autocast logits), the checkpoints"
         " float32; a janus --init only (docs/backbones.md, GPU recipe)",
     )  # fmt: skip
+    runtime: str = _f(
+        DEFAULT_RUNTIME, "where the rollouts decode their tokens: torch, ort (ONNX Runtime: the"
+        " compact model on the CPU, its graphs exported again after every update) or auto"
+        " (docs/runtime.md); the update's teacher-forced log-probs are eager torch's",
+    )  # fmt: skip
     threads: int = _f(0, "torch intra-op threads per rank (0: torch's default, $OMP_NUM_THREADS)")
     resume: bool = _f(False, "continue from --out/state (else --out must hold no run)")
 
@@ -153,6 +159,7 @@ class RFTConfig:
         if self.lr <= 0 or self.clip_eps <= 0 or self.kl_coef < 0 or self.val_every < 0:
             raise ValueError("need --lr > 0, --clip-eps > 0, --kl-coef >= 0, --val-every >= 0")
         tu.check_precision(self.precision)
+        check_runtime(self.runtime)  # an unknown name, or ort without its extra
         if self.freeze_map and self.freeze_policy:
             raise ValueError("--freeze-map and --freeze-policy together leave nothing to train")
 
@@ -234,6 +241,7 @@ def _run(cfg: RFTConfig, d: tu.Dist, progress: bool) -> RFTModel:
         )
     model = load_model(cfg.init, limits=tu.checkpoint_limits()).to(d.device).eval()
     init = _trainable(model, cfg)
+    select_runtime(model, cfg.runtime)  # the rollouts' steps decode there (a copy: its own)
     ref = JointLogprobs(copy.deepcopy(model).requires_grad_(False), cfg) if cfg.kl_coef else None
     model.requires_grad_(False)
     trained = model.rft_modules()  # what encodes frames and the BEV codec stay frozen

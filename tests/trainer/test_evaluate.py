@@ -293,3 +293,18 @@ def test_fresh_discards_a_cut_off_run_and_a_torn_line_runs_again(data_dir, tmp_p
     progress.write_text(f"{header}\n{line}\n{line[:20]}")  # killed while writing episode 2
     summary = evaluate(cfg_for(data_dir, out, agent="random"), progress=False)
     assert summary["resumed_episodes"] == 1 and read_records(out / "episodes.jsonl") == first
+
+
+def test_the_checkpoint_limits_come_from_the_environment(
+    data_dir, checkpoint, tmp_path, monkeypatch
+):
+    """A paper-size janus checkpoint is evaluated with the server's raised limits; here a
+    limit below the tiny model's size shows that the evaluator reads them."""
+    from mapdream.model.checkpoint import CheckpointError
+
+    monkeypatch.setenv("MAPDREAM_MAX_CHECKPOINT_PARAMETERS", "1000")
+    with pytest.raises(CheckpointError, match="accepts at most 1,000"):
+        ev.load_model(cfg_for(data_dir, tmp_path / "eval", checkpoint=checkpoint))
+    monkeypatch.setenv("MAPDREAM_MAX_CHECKPOINT_PARAMETERS", "many")
+    with pytest.raises(ValueError, match="MAPDREAM_MAX_CHECKPOINT_PARAMETERS must be an integer"):
+        ev.load_model(cfg_for(data_dir, tmp_path / "eval", checkpoint=checkpoint))

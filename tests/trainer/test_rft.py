@@ -301,9 +301,27 @@ def test_the_cli_has_the_products_flags_only(capsys):
         main(["rft", "--help"])
     flags = [line.split()[0].rstrip(",") for line in capsys.readouterr().out.splitlines()
              if line.startswith("  -")]  # fmt: skip
-    assert len(flags) <= 31  # issue 40's bound (30, -h included) and issue 41's --precision
+    assert len(flags) <= 32  # issue 40's bound (30, -h included), --precision, --runtime
     assert {"--steps", "--expert-in-group", "--progress-coef", "--push", "--smoke"} <= set(flags)
     assert not set(flags) & {"--updates-per-batch", "--warmup-steps", "--admin-token"}
     for gone in (["--gated-rollouts"], ["--wrong-stop-penalty", "1"], ["--skip-start-val"]):
         with pytest.raises(SystemExit, match="2"):
             main(["rft", *gone])
+
+
+def test_rollouts_on_onnx_runtime_give_the_eager_run(init_checkpoint, tmp_path):
+    """--runtime ort decodes the rollouts' tokens on ONNX Runtime, re-exported after every
+    update: the same sampled tokens (same generator draws), so the same rewards and nearly
+    the same weights as eager torch's run."""
+    runs = {}
+    for runtime in ("torch", "ort"):
+        out = tmp_path / runtime
+        run_rft(_cfg(init_checkpoint, out, steps=2, runtime=runtime), progress=False)
+        rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        runs[runtime] = (
+            [(r["reward"], r["action_reward"]) for r in rows if r["stage"] == "rft"],
+            load_file(out / "checkpoint" / "policy.safetensors"),
+        )
+    assert runs["ort"][0] == runs["torch"][0]
+    for k, v in runs["torch"][1].items():
+        torch.testing.assert_close(runs["ort"][1][k], v, rtol=0, atol=1e-5)
