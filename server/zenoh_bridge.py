@@ -4,9 +4,16 @@ Zenoh runs Python callbacks on its own runtime threads, and a callback that wait
 every other message of the session. So a callback never waits: a step query is decoded,
 checked and submitted to the model worker right in the callback (`StepService.submit`,
 CPU work of about 0.3 ms that saves a thread hop on every step; a refusal is answered at
-once), and a pool thread of `zenoh_workers` waits for the model and replies
-(`StepService.finish`); info and frames messages go to the pool whole, checkpoint
-announcements to one admin thread.
+once), and the query is answered by the thread that finishes its step: the model worker,
+in the step's done-callback (`StepService.finish` of a done step: building the answer and
+replying, about 0.3 ms). No thread waits for the model, so no thread has to be woken
+between the model and the reply (each wake-up after a model-length pause costs 0.1-0.2 ms
+here, and on a 2-core machine it competes with torch's threads for a core). Answers that
+cost more (a BEV to PNG-encode, step listeners to tell) go to a pool thread of
+`zenoh_workers` instead, so that the model worker is not held up; a step the model has not
+finished within `request_timeout_s` is answered 503 `timeout` by one deadline thread
+(`_StepQueries`). Info and frames messages go to the pool whole, checkpoint announcements
+to one admin thread.
 
 Order: the frames a robot publishes are served one at a time in arrival order through one
 FIFO lane per robot (drained by at most one pool task at a time), so frames published back
@@ -22,6 +29,7 @@ unless `zenoh_multicast_scouting`.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import threading
@@ -29,6 +37,7 @@ import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 
 import zenoh
 from google.protobuf.message import DecodeError
@@ -45,6 +54,7 @@ _QOS = {
     "congestion_control": zenoh.CongestionControl.BLOCK,
     "reliability": zenoh.Reliability.RELIABLE,
 }
+_PROTOBUF = zenoh.Encoding(keys.PROTOBUF_ENCODING)  # parsed once, not on every reply
 
 
 def zenoh_config(settings: ServerSettings) -> zenoh.Config:
@@ -145,6 +155,99 @@ class _Lanes:
         log.warning("zenoh: closing; %d frames messages of %r not served", len(dropped), lane)
 
 
+@dataclass(eq=False)
+class _WaitingQuery:
+    """A step query whose step is with the model worker."""
+
+    query: zenoh.Query
+    key: str
+    robot: str
+    pending: PendingStep
+    t0: float  # perf_counter: the query arrived (the request-latency metric)
+    deadline_s: float  # monotonic: answered 503 `timeout` from then on
+
+
+class _StepQueries:
+    """Step queries waiting for the model; each is answered once, by `answer`.
+
+    On time, `answer` runs on the thread that finishes the step (its future's done-callback:
+    the model worker), so no thread sits waiting on the future and none is woken between
+    the model and the reply. A query whose step is not done by its deadline is answered by
+    one deadline thread instead (the step's `finish` then answers 503 `timeout`). That
+    thread sleeps until the oldest waiting deadline and is never woken for a new query:
+    every deadline is its query's arrival plus the same timeout, so none is earlier than the
+    thread's next wake-up.
+
+    Args:
+        answer: sends the answer of a query; called exactly once per query, never raises.
+        timeout_s: how long a query waits for its step (`request_timeout_s`).
+    """
+
+    def __init__(self, answer: Callable[[_WaitingQuery], None], timeout_s: float) -> None:
+        self._answer = answer
+        self.timeout_s = timeout_s
+        self._cond = threading.Condition()
+        self._waiting: dict[int, _WaitingQuery] = {}
+        self._deadlines: deque[tuple[float, int]] = deque()  # in arrival order, so sorted
+        self._ids = itertools.count()
+        self._thread: threading.Thread | None = None
+        self._stopped = False
+
+    def start(self) -> None:
+        """Start the deadline thread."""
+        self._thread = threading.Thread(
+            target=self._expire, name="mapdream-zenoh-deadlines", daemon=True
+        )
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the deadline thread (queries still waiting are answered by their step only)."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+
+    def add(self, query: zenoh.Query, key: str, robot: str, pending: PendingStep, t0: float):
+        """Answer `query` when `pending` is done (at once, from here, if it already is)."""
+        token = next(self._ids)
+        with self._cond:  # deadlines taken under the lock stay in order
+            waiting = _WaitingQuery(
+                query, key, robot, pending, t0, time.monotonic() + self.timeout_s
+            )
+            self._waiting[token] = waiting
+            self._deadlines.append((waiting.deadline_s, token))
+        pending.future.add_done_callback(lambda _future: self._claim(token))
+
+    def _claim(self, token: int) -> None:
+        with self._cond:
+            waiting = self._waiting.pop(token, None)
+        if waiting is not None:  # None: the deadline thread answered it already
+            self._answer(waiting)
+
+    def _expire(self) -> None:
+        with self._cond:
+            while not self._stopped:
+                while self._deadlines and self._deadlines[0][1] not in self._waiting:
+                    self._deadlines.popleft()  # answered on time
+                if not self._deadlines:
+                    self._cond.wait(self.timeout_s)
+                    continue
+                deadline_s, token = self._deadlines[0]
+                left_s = deadline_s - time.monotonic()
+                if left_s > 0:
+                    self._cond.wait(left_s)
+                    continue
+                self._deadlines.popleft()
+                waiting = self._waiting.pop(token)
+                self._cond.release()
+                try:
+                    self._answer(waiting)
+                finally:
+                    self._cond.acquire()
+
+
 class ZenohBridge:
     """Serves one `StepService` over Zenoh (keys in zenoh_keys.py, docs/server.md "Zenoh").
 
@@ -162,6 +265,7 @@ class ZenohBridge:
         self._lanes = _Lanes(
             self._submit, self._serve_frames, self.settings.zenoh_max_pending_per_session
         )
+        self._queries = _StepQueries(self._answer_query, self.settings.request_timeout_s)
         self._entities: list[zenoh.Queryable | zenoh.Subscriber | zenoh.LivelinessToken] = []
         self._publishers: OrderedDict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = OrderedDict()
         self._publishers_lock = threading.Lock()
@@ -185,6 +289,7 @@ class ZenohBridge:
         s = self.settings
         session = session if session is not None else open_session(s)
         self.session = session
+        self._queries.start()
         self._result_publisher = session.declare_publisher(
             keys.ADMIN_CHECKPOINT_RESULT, encoding=keys.PROTOBUF_ENCODING, **_QOS
         )
@@ -217,6 +322,7 @@ class ZenohBridge:
         with self._idle:
             if not self._idle.wait_for(lambda: self._active == 0, timeout_s):
                 log.warning("zenoh: %d tasks still running at close", self._active)
+        self._queries.stop()
         with self._publishers_lock:
             for actions, bev in self._publishers.values():
                 actions.undeclare()
@@ -237,16 +343,22 @@ class ZenohBridge:
         self, fn: Callable[..., None], *args: object, pool: ThreadPoolExecutor | None = None
     ) -> bool:
         """Run `fn(*args)` on a pool thread; False when closing (the work is dropped)."""
-        if self._closing:
+        if not self._begin():
             return False
-        with self._idle:
-            self._active += 1
         try:
             future = (pool or self._pool).submit(self._guarded, fn, *args)
         except RuntimeError:  # the pool shut down between the check and the submit
             self._done(None)
             return False
         future.add_done_callback(self._done)
+        return True
+
+    def _begin(self) -> bool:
+        """Count one more task that `close` waits for; False when closing."""
+        if self._closing:
+            return False
+        with self._idle:
+            self._active += 1
         return True
 
     def _done(self, _future: Future | None) -> None:
@@ -282,8 +394,10 @@ class ZenohBridge:
         except Exception as err:  # refused before the model: answer now, from this thread
             self._reply(query, key, self._error_reply(err, robot, t0))
             return
-        if not self._submit(self._finish_query, query, key, robot, pending, t0):
+        if not self._begin():
             self._submit_failed(pending)
+            return
+        self._queries.add(query, key, robot, pending, t0)  # answered by _answer_query
 
     def _on_info_query(self, query: zenoh.Query) -> None:
         self._submit(self._serve_info, query)
@@ -305,15 +419,34 @@ class ZenohBridge:
 
     # --- work (pool threads) -------------------------------------------------------------------
 
-    def _finish_query(
-        self, query: zenoh.Query, key: str, robot: str, pending: PendingStep, t0: float
-    ) -> None:
+    def _answer_query(self, waiting: _WaitingQuery) -> None:
+        """Answer a step query: its step is done (model worker) or its time is up (deadline
+        thread). A done step whose answer costs more (a BEV PNG, step listeners) goes to a
+        pool thread, so that the model worker can start its next batch."""
         try:
-            response = self.service.finish(pending, self.settings.request_timeout_s)
-            reply = self._counted(pb.StepReply(response=response), "zenoh/step", t0)
+            if not (self._costly(waiting) and self._submit(self._finish_query, waiting)):
+                self._guarded(self._finish_query, waiting)
+        finally:
+            self._done(None)
+
+    def _costly(self, waiting: _WaitingQuery) -> bool:
+        """Whether the answer of a done step encodes a BEV or tells step listeners."""
+        future = waiting.pending.future
+        if not future.done() or future.cancelled() or future.exception() is not None:
+            return False
+        return waiting.pending.request.options.return_bev or bool(self.service.step_listeners)
+
+    def _finish_query(self, waiting: _WaitingQuery) -> None:
+        """Reply to a step query whose step is done (its answer) or late (503 `timeout`)."""
+        w = waiting
+        try:
+            response = self.service.finish(w.pending, timeout_s=0.0)  # done, or it is late
         except Exception as err:
-            reply = self._error_reply(err, robot, t0)
-        self._reply(query, key, reply)
+            self._reply(w.query, w.key, self._error_reply(err, w.robot, w.t0))
+            return
+        reply = pb.StepReply(response=response)
+        self._reply(w.query, w.key, reply)
+        self._counted(reply, "zenoh/step", w.t0)  # after the reply: off the robot's wait
 
     def _submit_failed(self, pending: PendingStep) -> None:
         """Closing: nobody will finish this step; let the session go once the worker is done."""
@@ -322,7 +455,7 @@ class ZenohBridge:
     @staticmethod
     def _reply(query: zenoh.Query, key: str, reply: pb.StepReply) -> None:
         with query:  # leaving it sends the query's final message
-            query.reply(key, reply.SerializeToString(), encoding=keys.PROTOBUF_ENCODING)
+            query.reply(key, reply.SerializeToString(), encoding=_PROTOBUF)
 
     def _serve_info(self, query: zenoh.Query) -> None:
         with query:

@@ -207,6 +207,44 @@ def test_a_query_step_gives_the_actions_of_the_service_called_directly(server, r
     assert info.robot_id == ROBOT  # filled in from the key
 
 
+def test_a_query_asking_for_the_bev_gets_the_png_and_step_listeners_hear_it(server, robot):
+    heard: list[tuple[str, int]] = []
+    server.service.step_listeners.append(
+        lambda request, _result, response: heard.append((request.session_id, len(response.bev_png)))
+    )
+    bev = query_step(robot, step_request("with-bev", frames(1, 0), 0, INSTRUCTION, True))
+    plain = query_step(robot, step_request("no-bev", frames(1, 0), 0, INSTRUCTION))
+    assert bev.response.bev_png.startswith(codec.PNG_SIGNATURE)
+    assert plain.WhichOneof("result") == "response" and not plain.response.bev_png
+    assert heard == [("with-bev", len(bev.response.bev_png)), ("no-bev", 0)]
+
+
+def test_concurrent_robots_each_get_their_own_answer_once(server, connect):
+    robots = [connect(server.endpoint) for _ in range(4)]
+    replies: dict[int, list] = {}
+
+    def drive(i: int) -> None:
+        robot_id = f"robot-{i}"
+        replies[i] = [
+            query_step(
+                robots[i],
+                step_request(f"many-{i}", frames(1, n), n, INSTRUCTION if n == 0 else ""),
+                robot_id,
+            )
+            for n in range(3)
+        ]
+
+    threads = [threading.Thread(target=drive, args=(i,)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(WAIT_S)
+    assert sorted(replies) == [0, 1, 2, 3]
+    for i, answers in replies.items():
+        assert [a.response.session_id for a in answers] == [f"many-{i}"] * 3
+        assert [a.response.last_sequence for a in answers] == [0, 1, 2]
+
+
 def test_bad_queries_get_an_error_reply_not_silence(server, robot):
     bad_image = step_request("bad", frames(1, 0), 0, INSTRUCTION)
     bad_image.frames[0].image = b"\x89PNG\r\n\x1a\n but not really"
@@ -455,8 +493,9 @@ def test_the_app_serves_http_and_zenoh_together(checkpoints, connect):
         robot = connect(endpoint)
         reply = query_step(robot, step_request("app", frames(1, 0), 0, INSTRUCTION))
         assert reply.response.model_version == "v2"
-        metrics = client.get("/metrics").text
-        assert 'mapdream_requests_total{route="zenoh/step",status="200"} 1.0' in metrics
+        counted = 'mapdream_requests_total{route="zenoh/step",status="200"} 1.0'
+        # an answered step is counted right after its reply is sent
+        wait_until(lambda: counted in client.get("/metrics").text, "the step counted")
     assert app.state.zenoh.session is None  # closed with the app
 
 
