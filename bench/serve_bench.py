@@ -34,7 +34,7 @@ import torch
 
 from mapdream.model.config import BEV_STRIDE, with_bev_size
 from mapdream.model.mapdream_model import MapDreamModel, build_model
-from mapdream.runtime import check_runtime, select_runtime
+from mapdream.runtime import DEFAULT_RUNTIME, check_runtime, select_runtime
 from mapdream_bench.model_bench import time_steps
 from mapdream_bench.proc_stats import Usage, UsageMeter
 from mapdream_bench.robots import FleetResult, RobotEpisode, render_episodes, run_fleet
@@ -95,7 +95,7 @@ class ServeBenchConfig:
     timeout_s: float = 30.0
     start_timeout_s: float = 180.0
     floor_rounds: int = 40
-    runtime: str = "torch"
+    runtime: str = DEFAULT_RUNTIME
 
     def __post_init__(self) -> None:
         check_runtime(self.runtime)  # unknown: ValueError; ort without its extra: ImportError

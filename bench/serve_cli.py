@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from urllib.parse import urlsplit
 
+from mapdream.runtime import CHOICES, DEFAULT_RUNTIME  # light: no torch, no ORT
+
 EPILOG = """examples:
   mapdream-bench serve --json                        # everything (~8 min), bench.json/md/png
   mapdream-bench serve --tokens 36 --robots 1,16     # the default model, 1 and 16 robots
@@ -135,11 +137,11 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     )
     robot.add_argument(
         "--runtime",
-        choices=("auto", "torch", "ort"),
-        default="torch",
+        choices=CHOICES,
+        default=DEFAULT_RUNTIME,
         help="where the model decodes its tokens, in-process and in the started servers "
         "(their --runtime): eager torch, ONNX Runtime (ort; the runtime extra), or auto: ort "
-        "where it applies, else torch (default torch)",
+        f"where it applies, else torch (default {DEFAULT_RUNTIME})",
     )
     robot.add_argument(
         "--server-arg",

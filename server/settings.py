@@ -19,6 +19,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 import mapdream
 from mapdream.model.checkpoint import CheckpointLimits
+from mapdream.runtime import DEFAULT_RUNTIME
 
 ENV_PREFIX = "MAPDREAM_"
 
@@ -69,7 +70,7 @@ class ServerSettings(BaseSettings):
         0, ge=0, description="intra-op threads for torch; 0 keeps torch's default"
     )
     runtime: Literal["auto", "torch", "ort"] = Field(
-        "torch",
+        DEFAULT_RUNTIME,
         description="where the map and action tokens are decoded: torch (eager) or ort (ONNX "
         "Runtime, 1 thread, graphs built from each loaded checkpoint's weights; CPU and the "
         "compact model only; needs pip install 'mapdream[runtime]'); auto: ort wherever it "

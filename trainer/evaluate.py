@@ -300,7 +300,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="model agent: decode the map and action tokens on eager torch or on ONNX "
         "Runtime (ort: the compact model on the CPU, pip install 'mapdream[runtime]'; the "
         "same greedy decisions); auto: ort where it applies, else torch (docs/runtime.md) "
-        "(default torch)",
+        f"(default {DEFAULT_RUNTIME})",
     )  # fmt: skip
     p.add_argument(
         "--fresh", action="store_true",

@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from mapdream.backbones.registry import JANUS, backbone_of, load_model
 from mapdream.model.interfaces import RFTModel
-from mapdream.runtime import DEFAULT_RUNTIME, check_runtime, select_runtime
+from mapdream.runtime import RFT_DEFAULT_RUNTIME, check_runtime, select_runtime
 from mapdream_trainer import train_utils as tu
 from mapdream_trainer.evaluate import DEFAULT_CHECKPOINT
 from mapdream_trainer.push import Pusher, PushTarget, read_admin_token
@@ -124,7 +124,7 @@ class RFTConfig:
         " float32; a janus --init only (docs/backbones.md, GPU recipe)",
     )  # fmt: skip
     runtime: str = _f(
-        DEFAULT_RUNTIME, "where the rollouts decode their tokens: torch, ort (ONNX Runtime: the"
+        RFT_DEFAULT_RUNTIME, "where the rollouts decode their tokens: torch, ort (ONNX Runtime: the"
         " compact model on the CPU, its graphs exported again after every update) or auto"
         " (docs/runtime.md); the update's teacher-forced log-probs are eager torch's",
     )  # fmt: skip

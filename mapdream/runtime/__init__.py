@@ -10,6 +10,7 @@ this package needs no ONNX Runtime, asking for "ort" does (the `runtime` extra).
 from mapdream.runtime.select import (
     CHOICES,
     DEFAULT_RUNTIME,
+    RFT_DEFAULT_RUNTIME,
     RUNTIMES,
     RuntimeUnavailableError,
     check_runtime,
@@ -22,6 +23,7 @@ from mapdream.runtime.select import (
 __all__ = [
     "CHOICES",
     "DEFAULT_RUNTIME",
+    "RFT_DEFAULT_RUNTIME",
     "RUNTIMES",
     "RuntimeUnavailableError",
     "check_runtime",

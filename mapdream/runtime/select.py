@@ -25,7 +25,9 @@ RUNTIMES = ("torch", "ort")  # eager torch; ONNX Runtime (mapdream.runtime.modul
 # what the --runtime flags take: "auto" is "ort" wherever it applies (the compact model on
 # the CPU, the runtime extra installed) and "torch" elsewhere (CUDA, a Janus backbone)
 CHOICES = ("auto", *RUNTIMES)
-DEFAULT_RUNTIME = "torch"  # the flags' default: docs/runtime.md says why
+DEFAULT_RUNTIME = "auto"  # the flags' default: docs/runtime.md, "The default, and why"
+# RFT's rollouts stay eager by default: each update re-exports the graphs, not yet measured
+RFT_DEFAULT_RUNTIME = "torch"
 
 
 class RuntimeUnavailableError(ImportError):

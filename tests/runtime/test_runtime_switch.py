@@ -156,7 +156,8 @@ def test_bad_runtimes_are_clear_errors(tiny_model, monkeypatch):
 
 
 def test_server_settings_take_the_runtime_flag_and_env(monkeypatch, capsys):
-    assert server_cli.parse_settings([]).runtime == "torch"
+    assert server_cli.parse_settings([]).runtime == "auto"  # ort wherever it applies
+    assert server_cli.parse_settings(["--runtime", "torch"]).runtime == "torch"
     assert server_cli.parse_settings(["--runtime", "ort"]).runtime == "ort"
     assert server_cli.parse_settings(["--runtime", "auto", "--device", "cuda"]).runtime == "auto"
     monkeypatch.setenv("MAPDREAM_RUNTIME", "ort")
