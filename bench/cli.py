@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         default=DEFAULT_RUNTIME,
         help="where the main figures' steps decode their tokens: eager torch or ONNX Runtime "
         "(ort, at --threads intra-op threads; the runtime extra); auto: ort where it applies "
-        f"(the compact model on the CPU), else torch (default {DEFAULT_RUNTIME})",
+        f"(the compact model on the CPU, --threads 1), else torch (default {DEFAULT_RUNTIME})",
     )
     mdl.add_argument(
         "--runtimes",

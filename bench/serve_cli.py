@@ -141,7 +141,8 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         default=DEFAULT_RUNTIME,
         help="where the model decodes its tokens, in-process and in the started servers "
         "(their --runtime): eager torch, ONNX Runtime (ort; the runtime extra), or auto: ort "
-        f"where it applies, else torch (default {DEFAULT_RUNTIME})",
+        f"where it applies (the compact model on the CPU, --threads 1), else torch (default "
+        f"{DEFAULT_RUNTIME})",
     )
     robot.add_argument(
         "--server-arg",

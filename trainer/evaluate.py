@@ -299,7 +299,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--runtime", choices=CHOICES, default=d.runtime,
         help="model agent: decode the map and action tokens on eager torch or on ONNX "
         "Runtime (ort: the compact model on the CPU, pip install 'mapdream[runtime]'; the "
-        "same greedy decisions); auto: ort where it applies, else torch (docs/runtime.md) "
+        "same greedy decisions); auto: ort where it applies and torch runs one thread (in "
+        "--workers processes; OMP_NUM_THREADS=1 with one), else torch (docs/runtime.md) "
         f"(default {DEFAULT_RUNTIME})",
     )  # fmt: skip
     p.add_argument(

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 
 RUNTIMES = ("torch", "ort")  # eager torch; ONNX Runtime (mapdream.runtime.modules)
 # what the --runtime flags take: "auto" is "ort" wherever it applies (the compact model on
-# the CPU, the runtime extra installed) and "torch" elsewhere (CUDA, a Janus backbone)
+# the CPU, torch at one thread, the runtime extra installed) and "torch" elsewhere
 CHOICES = ("auto", *RUNTIMES)
 DEFAULT_RUNTIME = "auto"  # the flags' default: docs/runtime.md, "The default, and why"
 # RFT's rollouts stay eager by default: each update re-exports the graphs, not yet measured
@@ -55,7 +55,14 @@ def check_runtime(name: str) -> None:
 
 def resolve_runtime(model: Any, name: str) -> str:
     """The runtime `name` stands for with `model`: "auto" is "ort" for the compact model on
-    the CPU when the runtime extra imports, else "torch"; "torch" and "ort" as they are.
+    the CPU when torch runs one intra-op thread and the runtime extra imports, else
+    "torch"; "torch" and "ort" as they are.
+
+    Why one thread: ONNX Runtime runs at one thread (`OrtConfig`) and wins on the decode
+    loops' per-token dispatch. Measured side by side on an idle 2-core machine, it was
+    faster than eager torch at batch 1, 8 and 16 with one thread each; with two threads
+    each it lost at batch 8 and 16, and at one thread beside torch's two it gave a server's
+    16 robots 0.64x eager's steps/s (docs/runtime.md, "The default, and why").
 
     Raises:
         ValueError: an unknown name.
@@ -63,9 +70,13 @@ def resolve_runtime(model: Any, name: str) -> str:
     if name != "auto":
         check_runtime(name)
         return name
+    import torch
+
     from mapdream.backbones.registry import is_compact
 
     if not is_compact(model) or next(model.parameters()).device.type != "cpu":
+        return "torch"
+    if torch.get_num_threads() != 1:
         return "torch"
     try:
         check_runtime("ort")

@@ -140,8 +140,15 @@ def test_bad_runtimes_are_clear_errors(tiny_model, monkeypatch):
     for name in ("torch", "auto"):  # eager torch serves every backbone; auto falls back to it
         select_runtime(janus, name)
         assert runtime_of(janus) is None
-    select_runtime(tiny_model, "auto")  # the compact model on the CPU: ort
+    select_runtime(tiny_model, "auto")  # the compact model on the CPU, torch at 1 thread: ort
     assert runtime_name(tiny_model) == "ort"
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)  # torch's own threads beat ORT's one there: eager
+        select_runtime(tiny_model, "auto")
+        assert runtime_name(tiny_model) == "torch"
+    finally:
+        torch.set_num_threads(threads)
     # without the runtime extra: one error naming it, and auto is torch
     monkeypatch.setitem(sys.modules, "onnxruntime", None)
     for name in ("mapdream.runtime.modules", "mapdream.runtime.ort_decoder"):
