@@ -44,6 +44,7 @@ from mapdream.model.decoding import GREEDY, Generated, SamplingConfig, gumbel_no
 from mapdream.model.interfaces import StepModel
 from mapdream.model.poses import Pose, dead_reckon
 from mapdream.model.transformer import PrefixKV
+from mapdream.model.versions import weights_version
 from mapdream.runtime.select import runtime_of
 
 
@@ -145,15 +146,10 @@ _MODULE_TOKENS: weakref.WeakKeyDictionary[torch.nn.Module, object] = weakref.Wea
 
 
 def _weights_key(module: torch.nn.Module) -> tuple:
-    """Equal only for the same module object with the same weights.
-
-    Every in-place change of a tensor bumps its version counter (an optimizer step, a
-    `load_state_dict`), and the counters only grow, so their sum changes with the weights.
-    The token (not `id`, which a new module may reuse) tells module objects apart.
-    """
+    """Equal only for the same module object with the same weights (`weights_version`).
+    The token (not `id`, which a new module may reuse) tells module objects apart."""
     token = _MODULE_TOKENS.setdefault(module, object())
-    tensors = [*module.parameters(), *module.buffers()]
-    return token, sum(t._version for t in tensors)
+    return token, weights_version(module)
 
 
 def _instruction_kv(

@@ -22,6 +22,7 @@ from mapdream.model.decoding import GREEDY, Generated, SamplingConfig
 from mapdream.model.map_module import MapModule
 from mapdream.model.policy import Policy
 from mapdream.model.transformer import PrefixKV, Transformer
+from mapdream.model.versions import weights_version
 from mapdream.runtime.export import DecoderGraphs, export_decoder
 from mapdream.runtime.ort_decoder import OrtConfig, OrtDecoder
 
@@ -49,7 +50,7 @@ class OrtRuntime:
 
     def decoder(self, net: Transformer, table: nn.Embedding) -> OrtDecoder:
         """The decoder of `net` with its tied `table`, current with their weights."""
-        version = sum(t._version for m in (net, table) for t in (*m.parameters(), *m.buffers()))
+        version = weights_version(net, table)
         entry = self._decoders.get(net)
         if entry is not None and entry[0] == version:
             return entry[1]

@@ -32,6 +32,7 @@ from torch import nn
 from mapdream.backbones.janus.config import JanusMapConfig
 from mapdream.backbones.janus.prompt import PromptIds
 from mapdream.model.decoding import GREEDY, Generated, SamplingConfig, choose_token
+from mapdream.model.versions import weights_version
 
 
 @dataclass
@@ -106,11 +107,6 @@ def _full_precision(device: torch.device) -> contextlib.AbstractContextManager:
     if torch.amp.is_autocast_available(device.type):
         return torch.autocast(device.type, enabled=False)
     return contextlib.nullcontext()
-
-
-def _weights_version(module: nn.Module) -> int:
-    """Grows with every in-place change of a weight (an optimizer step, a load)."""
-    return sum(t._version for t in module.parameters())
 
 
 class JanusMapModule(nn.Module):
@@ -210,7 +206,7 @@ class JanusMapModule(nn.Module):
         computed once per weights (recomputed after any change of them)."""
         from transformers import DynamicCache
 
-        key = (id(self), _weights_version(self.janus))
+        key = (id(self), weights_version(self.janus))
         if self._prefix_kv is None or self._prefix_kv[0] != key:
             ids = self.prompt.prefix[None].to(self._device())
             embeds = self._embed(ids, torch.zeros_like(ids, dtype=torch.bool))
