@@ -8,9 +8,9 @@ lives on the model, not in each caller, so there is one step function.
 
 Only the compact model (`mapdream.model`) on the CPU has graphs: `"ort"` for a Janus-backbone
 model (its transformers modules keep eager torch) or a CUDA one is refused with a ValueError,
-and `"auto"` falls back to `"torch"` there, and where the runtime extra
-is not installed. This module imports no ONNX Runtime: a missing `runtime` extra is said as
-`RuntimeUnavailableError` when `ort` is asked.
+and `"auto"` falls back to `"torch"` there, where torch runs more than one thread, and
+where the runtime extra is not installed. This module imports no ONNX Runtime: a missing
+`runtime` extra is said as `RuntimeUnavailableError` when `ort` is asked.
 """
 
 from __future__ import annotations
