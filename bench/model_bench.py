@@ -145,7 +145,7 @@ def use_runtime(model, name: str, threads: int) -> None:
     if name == "ort":
         check_runtime(name)
         from mapdream.runtime.modules import OrtRuntime
-        from mapdream.runtime.ort_decoder import OrtConfig
+        from mapdream.runtime.ort_step import OrtConfig
 
         runtime = OrtRuntime(OrtConfig(threads=threads))
     select_runtime(model, name, runtime)

@@ -2,8 +2,8 @@
 
 Each runtime (`mapdream.runtime.select_runtime`: eager torch, ONNX Runtime) steps its own
 batch of sessions through `mapdream.pipeline.step`, one step per call, from the same frames;
-the runtimes take turns step by step (`timing.interleaved`, the helper `runtime_bench.py`
-times its decode paths with), so a shared machine's load falls on both alike. Per batch size:
+the runtimes take turns step by step (`timing.interleaved`), so a shared machine's load
+falls on both alike. Per batch size:
 the median step, steps/s from it, the stages' medians and the share of the matmul peak the
 step reaches; and whether every step's BEV tokens and action tokens equal torch's.
 """
@@ -78,7 +78,7 @@ def compare_runtimes(
     count. Returns (`runtimes`: name -> figures, `runtimes_setup`: how they were measured).
     `flops_per_step`: a batch-1 step's FLOPs (a batch of B does B times as many)."""
     from mapdream.runtime.modules import OrtRuntime
-    from mapdream.runtime.ort_decoder import OrtConfig
+    from mapdream.runtime.ort_step import OrtConfig
 
     ok, skipped = available(names)
     before = getattr(model, "runtime", None)

@@ -17,10 +17,11 @@ the Janus-Pro + NVILA one): the model encodes the instruction and each new frame
 way (the session keeps whatever a frame's entry is), builds its own context from them, and
 its modules meet the map-module, BEV-codec and policy contracts; nothing here names one.
 
-The decode loops run where the model's runtime says (`mapdream.runtime.select_runtime`):
-eager torch by default; with "ort", the map tokens and the action tokens are decoded on ONNX
-Runtime wherever it covers the call (one map per context, no guidance, no group of dreamed
-maps), the rest of the step (frame encoding, the stop gate, the BEV decoder) staying eager.
+The generated tokens run where the model's runtime says (`mapdream.runtime.select_runtime`):
+eager torch by default; with "ort", each map token's and action token's decode step runs on
+ONNX Runtime (every variant: guidance, dreamed maps, a group of them), inside the one eager
+loop, and the rest of the step (the prefix forwards, frame encoding, the stop gate, the BEV
+decoder) stays eager.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from mapdream.model.context import (  # noqa: F401  (the layout helpers: trainer
     pack_history,
     pack_poses,
 )
-from mapdream.model.decoding import GREEDY, Generated, SamplingConfig, gumbel_noise
+from mapdream.model.decoding import GREEDY, SamplingConfig, gumbel_noise
 from mapdream.model.interfaces import StepModel
 from mapdream.model.poses import Pose, dead_reckon
 from mapdream.model.transformer import PrefixKV
@@ -266,38 +267,11 @@ def stop_gate_bias(model: StepModel, reach: torch.Tensor) -> torch.Tensor:
     return bias
 
 
-def _generate_map(
-    model: StepModel, ctx: object, sampling: SamplingConfig, generator, extra: dict
-) -> Generated:
-    """One map per context: on the model's ONNX Runtime when `select_runtime` gave it one
-    and no map guidance is on (what the runtime covers), else the map module's eager loop."""
-    runtime, module = runtime_of(model), model.map_module
-    if runtime is None or getattr(module, "guidance", 0):
-        return module.generate(ctx, sampling, generator, **extra)
-    from mapdream.runtime.modules import map_generate
-
-    return map_generate(runtime, module, ctx, sampling, generator, **extra)
-
-
-def _generate_actions(
-    model: StepModel,
-    ctx: object,
-    codes: torch.Tensor | None,
-    sampling: SamplingConfig,
-    generator,
-    bias: torch.Tensor | None,
-    extra: dict,
-) -> Generated:
-    """The action chunk: on the model's ONNX Runtime unless a group of dreamed maps is read
-    (the eager loop mixes their distributions), else the policy's eager loop."""
+def _decode_step(model: StepModel, module: torch.nn.Module) -> dict:
+    """`generate`'s `decode_step` for `module`: its net's step on the model's ONNX Runtime
+    when `select_runtime` gave it one (the compact model only), else nothing (eager)."""
     runtime = runtime_of(model)
-    if runtime is None or "group" in extra:
-        return model.policy.generate(ctx, codes, sampling, generator, logit_bias=bias, **extra)
-    from mapdream.runtime.modules import policy_generate
-
-    return policy_generate(
-        runtime, model.policy, ctx, codes, sampling, generator, logit_bias=bias, **extra
-    )
+    return {} if runtime is None else {"decode_step": runtime.decode_step(module.net)}
 
 
 @torch.inference_mode()
@@ -369,8 +343,9 @@ def step(
     elif model.config.use_map or return_bev:
         kv, cached["map"] = _instruction_kv(model.map_module, "map", sessions)
         extra = {} if kv is None else {"instruction_kv": kv}
+        extra.update(_decode_step(model, model.map_module))
         if dreams == 1:
-            generated = _generate_map(model, ctx, map_sampling or sampling, generator, extra)
+            generated = model.map_module.generate(ctx, map_sampling or sampling, generator, **extra)
         else:
             shape = (dreams, model.config.bev.n_tokens, model.config.bev.codebook_size)
             noise = torch.cat([_dream_noise(s, shape) for s in sessions]).to(device)
@@ -386,7 +361,8 @@ def step(
     extra = {} if kv is None else {"instruction_kv": kv}
     if codes is not None and dreams > 1:
         extra["group"] = dreams
-    out = _generate_actions(model, ctx, codes, sampling, generator, bias, extra)
+    extra.update(_decode_step(model, model.policy))
+    out = model.policy.generate(ctx, codes, sampling, generator, logit_bias=bias, **extra)
     t_policy = time.perf_counter()
     bev = None
     if return_bev and map_tokens is not None:

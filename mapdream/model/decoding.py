@@ -62,6 +62,8 @@ def gumbel_noise(shape: tuple[int, ...], generator: torch.Generator) -> torch.Te
 
 Embed = Callable[[torch.Tensor], torch.Tensor]  # token ids (B, T) -> embeddings (B, T, C)
 Head = Callable[[torch.Tensor], torch.Tensor]  # hidden (B, T, C) -> logits (B, T, V)
+# one generated token x (B, 1, C) at cache.length -> its final hidden state (B, C)
+DecodeStep = Callable[[torch.Tensor, KVCache], torch.Tensor]
 
 
 def _choose(
@@ -115,6 +117,7 @@ def generate(
     expand: int = 1,
     tail: tuple[torch.Tensor, torch.Tensor] | None = None,
     logit_bias: torch.Tensor | None = None,
+    decode_step: DecodeStep | None = None,
 ) -> Generated:
     """Emit `n_tokens` after prefix (B, P, C) + bos (1, 1, C), with a KV cache.
 
@@ -140,6 +143,9 @@ def generate(
 
     `logit_bias` (B, V): added to every token's logits, per context (-inf forbids a token:
     the stop gate's veto of STOP); with `expand` or `group`, each context's rows share it.
+
+    `decode_step`: what runs each generated token through the net, `net.decode_step` unless
+    given (a runtime's: `mapdream.runtime.OrtRuntime.decode_step`); the prefix is eager.
     """
     if group < 1 or expand < 1 or (max(group, expand) > 1 and guidance):
         raise ValueError(
@@ -167,6 +173,7 @@ def generate(
     if logit_bias is not None:  # one row per output row, repeated once, not per token
         rows = b // group // (2 if guidance else 1)
         bias = logit_bias.repeat_interleave(rows // len(logit_bias), 0)
+    decode_step = decode_step or net.decode_step
     tokens, logprobs = [], []
     for i in range(n_tokens):
         logits = head(h)
@@ -185,7 +192,7 @@ def generate(
         if i + 1 < n_tokens:
             fed = torch.cat([token, token]) if guidance else token
             fed = fed.repeat_interleave(group) if group > 1 else fed
-            h = net.decode_step(embed(fed[:, None]), cache)
+            h = decode_step(embed(fed[:, None]), cache)
     return Generated(torch.stack(tokens, 1), torch.stack(logprobs, 1))
 
 

@@ -15,6 +15,7 @@ from mapdream.model.config import ModelConfig
 from mapdream.model.context import StepContext
 from mapdream.model.decoding import (
     GREEDY,
+    DecodeStep,
     Generated,
     SamplingConfig,
     generate,
@@ -78,6 +79,7 @@ class MapModule(nn.Module):
         guidance: float | None = None,
         gumbel: torch.Tensor | None = None,
         samples: int = 1,
+        decode_step: DecodeStep | None = None,
     ) -> Generated:
         """BEV tokens (B, n) and their log-probs, with a KV cache.
 
@@ -88,7 +90,8 @@ class MapModule(nn.Module):
         kept), as `spt --map-drop-instruction` trains it. None: the model's
         `config.map_guidance`. `samples` K > 1: K maps of each context (B * K rows, each
         context's consecutive; its prefix read once); `gumbel` (B * K, n, codebook_size):
-        the noise to sample them with (`decoding.generate`).
+        the noise to sample them with (`decoding.generate`). `decode_step`: what runs each
+        generated token (a runtime's, `mapdream.runtime`; default the net's eager step).
         """
         guidance = self.guidance if guidance is None else guidance
         if guidance < 0:
@@ -119,6 +122,7 @@ class MapModule(nn.Module):
             guidance,
             gumbel=gumbel,
             expand=samples,
+            decode_step=decode_step,
         )
 
     def log_softmax(

@@ -18,6 +18,7 @@ from mapdream.model.config import ModelConfig
 from mapdream.model.context import StepContext
 from mapdream.model.decoding import (
     GREEDY,
+    DecodeStep,
     Generated,
     SamplingConfig,
     generate,
@@ -132,8 +133,10 @@ class Policy(nn.Module):
         instruction_kv: PrefixKV | None = None,
         group: int = 1,
         logit_bias: torch.Tensor | None = None,
+        decode_step: DecodeStep | None = None,
     ) -> Generated:
-        """Output tokens (B, N + 1) and their log-probs (`instruction_kv`: as the map module's).
+        """Output tokens (B, N + 1) and their log-probs (`instruction_kv`, `decode_step`: as
+        the map module's).
 
         `group` G > 1: G maps per context, `map_codes` (B * G, n, code_dim) for B contexts
         (each context's consecutive); the frames are read once per context, each map after
@@ -149,7 +152,7 @@ class Policy(nn.Module):
             return generate(
                 self.net, prefix, mask, self.bos, self.text, self._head, self.n_out, sampling,
                 generator, instruction_kv, group=group, expand=group,
-                tail=self._map_part(map_codes), logit_bias=logit_bias,
+                tail=self._map_part(map_codes), logit_bias=logit_bias, decode_step=decode_step,
             )  # fmt: skip
         prefix, mask = self.prefix(ctx, map_codes, with_instruction=instruction_kv is None)
         return generate(
@@ -164,6 +167,7 @@ class Policy(nn.Module):
             generator,
             instruction_kv,
             logit_bias=logit_bias,
+            decode_step=decode_step,
         )
 
     def bos_hidden(

@@ -1,10 +1,12 @@
-"""A second execution path for the compact model's decode loops (issue 42).
+"""A second execution path for the compact model's generated tokens (issue 42).
 
-The eager decode step is bound by operator dispatch (thousands of tiny ATen calls a step),
-so this package exports the loaded weights' prefix forward and single-token decode step to
-ONNX and runs the same token loop as `mapdream.model.decoding.generate` on ONNX Runtime.
-`select_runtime(model, "ort")` switches a model's steps onto it (docs/runtime.md); importing
-this package needs no ONNX Runtime, asking for "ort" does (the `runtime` extra).
+A generated token's eager decode step is bound by operator dispatch (about 80 small ATen
+calls), so this package builds the loaded weights' single-token decode step as an ONNX
+graph (`step_graph`) and runs it on ONNX Runtime (`ort_step`) inside the one token loop,
+`mapdream.model.decoding.generate`; the prefix forwards stay on torch, where ONNX Runtime
+was no faster. `select_runtime(model, "ort")` switches a model's steps onto it
+(docs/runtime.md); importing this package needs no ONNX Runtime, asking for "ort" does (the
+`runtime` extra).
 """
 
 from mapdream.runtime.select import (

@@ -2,20 +2,18 @@
 
 `select_runtime(model, "ort")` attaches an `OrtRuntime` to the model object (`model.runtime`),
 and from then on every caller's `pipeline.step` (server, evaluator, RFT's rollouts, benches)
-decodes the map module's tokens and the policy's action tokens on ONNX Runtime wherever the
-runtime covers the call, and on the eager loop otherwise; `"torch"` removes it. The choice
+runs each generated map token and action token through its decode step on ONNX Runtime,
+inside the one eager loop; `"torch"` removes it. The choice
 lives on the model, not in each caller, so there is one step function.
 
-Only the compact model (`mapdream.model`) on the CPU has graphs: `"ort"` for a Janus-backbone
+Only the compact model (`mapdream.model`) on the CPU has a graph: `"ort"` for a Janus-backbone
 model (its transformers modules keep eager torch) or a CUDA one is refused with a ValueError,
-and `"auto"` falls back to `"torch"` there, where torch runs more than one thread, and
-where the runtime extra is not installed. This module imports no ONNX Runtime: a missing
+and `"auto"` falls back to `"torch"` there and where the runtime extra is not installed. This module imports no ONNX Runtime: a missing
 `runtime` extra is said as `RuntimeUnavailableError` when `ort` is asked.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -23,7 +21,7 @@ if TYPE_CHECKING:
 
 RUNTIMES = ("torch", "ort")  # eager torch; ONNX Runtime (mapdream.runtime.modules)
 # what the --runtime flags take: "auto" is "ort" wherever it applies (the compact model on
-# the CPU, torch at one thread, the runtime extra installed) and "torch" elsewhere
+# the CPU, the runtime extra installed) and "torch" elsewhere
 CHOICES = ("auto", *RUNTIMES)
 DEFAULT_RUNTIME = "auto"  # the flags' default: docs/runtime.md, "The default, and why"
 # RFT's rollouts stay eager by default: each update re-exports the graphs, not yet measured
@@ -55,14 +53,13 @@ def check_runtime(name: str) -> None:
 
 def resolve_runtime(model: Any, name: str) -> str:
     """The runtime `name` stands for with `model`: "auto" is "ort" for the compact model on
-    the CPU when torch runs one intra-op thread and the runtime extra imports, else
-    "torch"; "torch" and "ort" as they are.
+    the CPU when the runtime extra imports, else "torch"; "torch" and "ort" as they are.
 
-    Why one thread: ONNX Runtime runs at one thread (`OrtConfig`) and wins on the decode
-    loops' per-token dispatch. Measured side by side on an idle 2-core machine, it was
-    faster than eager torch at batch 1, 8 and 16 with one thread each; with two threads
-    each it lost at batch 8 and 16, and at one thread beside torch's two it gave a server's
-    16 robots 0.64x eager's steps/s (docs/runtime.md, "The default, and why").
+    Why: ONNX Runtime runs only the generated tokens' decode steps (at one thread), where
+    the eager step is dispatch-bound, and torch keeps the prefixes at its own threads.
+    Measured side by side on an idle 2-core machine, the whole step was faster than eager
+    torch's at batch 1, 8 and 16, at one and at two torch threads, with the same tokens
+    (docs/runtime.md, "The default, and why").
 
     Raises:
         ValueError: an unknown name.
@@ -70,13 +67,9 @@ def resolve_runtime(model: Any, name: str) -> str:
     if name != "auto":
         check_runtime(name)
         return name
-    import torch
-
     from mapdream.backbones.registry import is_compact
 
     if not is_compact(model) or next(model.parameters()).device.type != "cpu":
-        return "torch"
-    if torch.get_num_threads() != 1:
         return "torch"
     try:
         check_runtime("ort")
@@ -89,7 +82,6 @@ def select_runtime(
     model: Any,
     name: str,
     runtime: OrtRuntime | None = None,
-    cache_dir: str | Path | None = None,
 ) -> None:
     """Make `pipeline.step` decode `model` on runtime `name` ("torch", "ort" or "auto":
     `resolve_runtime`).
@@ -97,10 +89,9 @@ def select_runtime(
     Args:
         runtime: with "ort", the `OrtRuntime` to use (a server shares one across the models
             it swaps in, so that weights seen before reuse their graphs); None: a new one.
-        cache_dir: with "ort" and no `runtime`, where the new one keeps its graphs.
     Raises:
         ValueError: an unknown name, a model that is not the compact one, or a model that
-            is not on the CPU (the ORT decoder reads CPU tensors; CUDA keeps eager torch).
+            is not on the CPU (the ORT step reads CPU tensors; CUDA keeps eager torch).
         RuntimeUnavailableError: "ort" without the `runtime` extra.
     """
     name = resolve_runtime(model, name)
@@ -121,7 +112,7 @@ def select_runtime(
     if runtime is None:
         from mapdream.runtime.modules import OrtRuntime
 
-        runtime = OrtRuntime(cache_dir=cache_dir)
+        runtime = OrtRuntime()
     _set(model, runtime)
 
 

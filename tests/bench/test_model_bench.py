@@ -115,7 +115,7 @@ def test_a_runtime_without_its_extra_is_skipped_and_said(monkeypatch):
     from mapdream_bench.runtime_compare import available
 
     monkeypatch.setitem(sys.modules, "onnxruntime", None)
-    for name in ("mapdream.runtime.modules", "mapdream.runtime.ort_decoder"):
+    for name in ("mapdream.runtime.modules", "mapdream.runtime.ort_step"):
         monkeypatch.delitem(sys.modules, name, raising=False)
     ok, skipped = available(("torch", "ort"))
     assert ok == ["torch"] and "mapdream[runtime]" in skipped["ort"]

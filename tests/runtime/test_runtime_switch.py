@@ -140,18 +140,17 @@ def test_bad_runtimes_are_clear_errors(tiny_model, monkeypatch):
     for name in ("torch", "auto"):  # eager torch serves every backbone; auto falls back to it
         select_runtime(janus, name)
         assert runtime_of(janus) is None
-    select_runtime(tiny_model, "auto")  # the compact model on the CPU, torch at 1 thread: ort
-    assert runtime_name(tiny_model) == "ort"
     threads = torch.get_num_threads()
     try:
-        torch.set_num_threads(2)  # torch's own threads beat ORT's one there: eager
-        select_runtime(tiny_model, "auto")
-        assert runtime_name(tiny_model) == "torch"
+        for n in (1, 2):  # the compact model on the CPU, at any torch thread count: ort
+            torch.set_num_threads(n)
+            select_runtime(tiny_model, "auto")
+            assert runtime_name(tiny_model) == "ort"
     finally:
         torch.set_num_threads(threads)
     # without the runtime extra: one error naming it, and auto is torch
     monkeypatch.setitem(sys.modules, "onnxruntime", None)
-    for name in ("mapdream.runtime.modules", "mapdream.runtime.ort_decoder"):
+    for name in ("mapdream.runtime.modules", "mapdream.runtime.ort_step"):
         monkeypatch.delitem(sys.modules, name, raising=False)
     with pytest.raises(RuntimeUnavailableError, match=r"mapdream\[runtime\]"):
         check_runtime("ort")
@@ -178,7 +177,7 @@ def test_server_settings_take_the_runtime_flag_and_env(monkeypatch, capsys):
 
 def test_server_without_the_extra_says_so_in_one_line(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "onnxruntime", None)
-    for name in ("mapdream.runtime.modules", "mapdream.runtime.ort_decoder"):
+    for name in ("mapdream.runtime.modules", "mapdream.runtime.ort_step"):
         monkeypatch.delitem(sys.modules, name, raising=False)
     code = server_cli.main(["--runtime", "ort", "--port", "0", "--zenoh-enabled", "false"])
     last = capsys.readouterr().err.strip().splitlines()[-1]  # after the settings' log line
