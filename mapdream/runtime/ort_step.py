@@ -57,7 +57,11 @@ def _session(model: bytes, config: OrtConfig) -> ort.InferenceSession:
     so.graph_optimization_level = _LEVELS[config.optimization]
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if config.spinning else "0")
     so.log_severity_level = 3  # warnings about unused initializers etc. are not ours to act on
-    return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+    # MatMulScaleFusion would fold the graph's q scaling back into FusedMatMul's alpha,
+    # which runs MLAS's slow path: 2x the score product's time at batch 8 and 16
+    return ort.InferenceSession(
+        model, so, providers=["CPUExecutionProvider"], disabled_optimizers=["MatMulScaleFusion"]
+    )
 
 
 def _bind(binding: ort.IOBinding, name: str, t: torch.Tensor, output: bool = False) -> None:

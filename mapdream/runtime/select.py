@@ -6,10 +6,11 @@ runs each generated map token and action token through its decode step on ONNX R
 inside the one eager loop; `"torch"` removes it. The choice
 lives on the model, not in each caller, so there is one step function.
 
-Only the compact model (`mapdream.model`) on the CPU has a graph: `"ort"` for a Janus-backbone
-model (its transformers modules keep eager torch) or a CUDA one is refused with a ValueError,
-and `"auto"` falls back to `"torch"` there and where the runtime extra is not installed. This module imports no ONNX Runtime: a missing
-`runtime` extra is said as `RuntimeUnavailableError` when `ort` is asked.
+Only the compact model (`mapdream.model`) on the CPU has a graph: `"ort"` for a
+Janus-backbone model (its transformers modules keep eager torch) or a CUDA one is refused
+with a ValueError, and `"auto"` falls back to `"torch"` there and where the runtime extra is
+not installed. This module imports no ONNX Runtime: a missing `runtime` extra is said as
+`RuntimeUnavailableError` when `ort` is asked.
 """
 
 from __future__ import annotations

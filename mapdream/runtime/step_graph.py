@@ -22,7 +22,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from mapdream.model.transformer import Transformer
 
-GRAPH_VERSION = "3"  # 3: the decode step alone, hidden state out (the prefix stays eager)
+GRAPH_VERSION = "4"  # 3: the decode step alone, hidden state out; 4: q scaled by a Mul
 _NEG = -1e30  # a masked score: exp() of it is 0, and no finite score turns it into -inf
 _MS = "com.microsoft"
 
@@ -72,6 +72,7 @@ def build_step_graph(net: Transformer) -> bytes:
     g = _Builder()
     g.const("pos", net.pos[0])
     g.const("zero", np.array(0.0, np.float32))
+    g.const("scale", np.array(dh**-0.5, np.float32))
     g.const("neg", np.array(_NEG, np.float32))
     g.const("qkv_shape", np.array([0, 3, heads, 1, dh], np.int64))  # S = 1: no transpose
     g.const("bc_shape", np.array([0, c], np.int64))
@@ -111,12 +112,12 @@ def build_step_graph(net: Transformer) -> bytes:
         )
         qkv = g.op("Reshape", [qkv, "qkv_shape"], [f"qkv5_{i}"])  # (B, 3, H, 1, Dh)
         q, k, v = (g.op("Gather", [qkv, f"i{j}"], [f"{n}{i}"], axis=1) for j, n in enumerate("qkv"))
-        # scores over the cache and over the token itself, one softmax over both
-        past = g.op(
-            "FusedMatMul", [q, f"cache_k{i}"], [f"past{i}"], domain=_MS, transB=1, alpha=dh**-0.5
-        )
+        # scores over the cache and over the token itself, one softmax over both; q is
+        # scaled by a Mul: FusedMatMul's own alpha took MLAS's slow path (2x at batch 8)
+        q = g.op("Mul", [q, "scale"], [f"q_scaled{i}"])
+        past = g.op("FusedMatMul", [q, f"cache_k{i}"], [f"past{i}"], domain=_MS, transB=1)
         past = g.op("Add", [past, bias], [f"past_masked{i}"])
-        own = g.op("FusedMatMul", [q, k], [f"own{i}"], domain=_MS, transB=1, alpha=dh**-0.5)
+        own = g.op("FusedMatMul", [q, k], [f"own{i}"], domain=_MS, transB=1)
         scores = g.op("Concat", [past, own], [f"scores{i}"], axis=-1)
         p = g.op("Softmax", [scores], [f"p{i}"], axis=-1)
         p_past = g.op("Slice", [p, "first", "last", "axis3"], [f"p_past{i}"])
