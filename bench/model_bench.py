@@ -138,17 +138,10 @@ def step_flops(model: MapDreamModel) -> int:
     return int(counter.get_total_flops())
 
 
-def use_runtime(model, name: str, threads: int) -> None:
-    """Decode `model`'s steps on runtime `name` (auto: `resolve_runtime`); ONNX Runtime at
-    `threads` intra-op threads, as many as torch has (`--threads 1`: one thread each)."""
-    runtime, name = None, resolve_runtime(model, name)
-    if name == "ort":
-        check_runtime(name)
-        from mapdream.runtime.modules import OrtRuntime
-        from mapdream.runtime.ort_step import OrtConfig
-
-        runtime = OrtRuntime(OrtConfig(threads=threads))
-    select_runtime(model, name, runtime)
+def use_runtime(model, name: str) -> None:
+    """Decode `model`'s steps on runtime `name` (auto: `resolve_runtime`), as the server and
+    the evaluator do: ONNX Runtime's decode step at one thread beside torch's threads."""
+    select_runtime(model, resolve_runtime(model, name))
 
 
 def matmul_gflops(n: int = 512, repeats: int = 40) -> float:
@@ -350,7 +343,7 @@ def run_model_bench(
         if runtime != "torch":
             select_runtime(model, runtime)  # refused with the reason: eager torch only
         return backbone_figures(model, steps, threads, progress)
-    use_runtime(model, runtime, threads)
+    use_runtime(model, runtime)
     progress.phase("batch 1")
     b1 = time_steps(model, 1, steps)
     progress.phase("batch 8")
@@ -372,7 +365,7 @@ def run_model_bench(
         bigger_config = with_bev_size(model.config, size)
         progress.phase(f"{bigger_config.bev.n_tokens}-token budget")
         bigger = load_or_build(None, bigger_config)
-        use_runtime(bigger, runtime, threads)
+        use_runtime(bigger, runtime)
         t = time_steps(bigger, 1, 5 if size == 384 else 10, warmup=2)
         budgets[str(bigger.config.bev.n_tokens)] = {
             "bev_px": size,
@@ -386,7 +379,7 @@ def run_model_bench(
     without_cache = no_cache_map_ms(model)
     progress.phase("d256 x 4 map module")
     wide_model = load_or_build(None, wide)
-    use_runtime(wide_model, runtime, threads)
+    use_runtime(wide_model, runtime)
     alternatives = {
         "map_ms_default_kv_cache": b1["stages_p50_ms"]["map_ms"],
         "map_ms_without_kv_cache": without_cache,
@@ -396,7 +389,7 @@ def run_model_bench(
     if baseline is not None:
         progress.phase("baseline rounds")
         other = MapDreamModel.load(baseline)
-        use_runtime(other, runtime, threads)
+        use_runtime(other, runtime)
         compared = {"vs_baseline": compare_latency(model, other, steps)}
     if runtimes:
         progress.phase(RUNTIMES_PHASE)

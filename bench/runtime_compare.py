@@ -74,11 +74,11 @@ def compare_runtimes(
     matmul_gflops: float,
 ) -> tuple[dict, dict]:
     """Every runtime of `names` side by side, per batch size of `rounds` (batch -> timed
-    steps of each runtime); ONNX Runtime at `threads` intra-op threads, torch at the current
-    count. Returns (`runtimes`: name -> figures, `runtimes_setup`: how they were measured).
-    `flops_per_step`: a batch-1 step's FLOPs (a batch of B does B times as many)."""
+    steps of each runtime); torch at the current thread count, ONNX Runtime's decode step at
+    one thread (`OrtConfig()`, as the server and the evaluator run it). `threads`: torch's,
+    for the record. Returns (`runtimes`: name -> figures, `runtimes_setup`: how they were
+    measured). `flops_per_step`: a batch-1 step's FLOPs (a batch of B does B times as many)."""
     from mapdream.runtime.modules import OrtRuntime
-    from mapdream.runtime.ort_step import OrtConfig
 
     ok, skipped = available(names)
     before = getattr(model, "runtime", None)
@@ -87,10 +87,7 @@ def compare_runtimes(
     try:
         for batch, n in rounds.items():
             loops = {
-                name: StepLoop(
-                    model, batch, OrtRuntime(OrtConfig(threads=threads)) if name == "ort" else None
-                )
-                for name in ok
+                name: StepLoop(model, batch, OrtRuntime() if name == "ort" else None) for name in ok
             }
             medians = interleaved(dict(loops), n, budget_s=120.0)
             for name, loop in loops.items():
@@ -120,6 +117,7 @@ def compare_runtimes(
             }
     setup = {
         "threads": threads,
+        "ort_threads": 1,
         "timed_steps": {str(b): n for b, n in rounds.items()},
         "interleaved": "the runtimes take turns step by step; medians of each one's steps",
         "steps_per_s": "batch x 1000 / the median step (ms)",

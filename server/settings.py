@@ -71,11 +71,10 @@ class ServerSettings(BaseSettings):
     )
     runtime: Literal["auto", "torch", "ort"] = Field(
         DEFAULT_RUNTIME,
-        description="where the map and action tokens are decoded: torch (eager) or ort (ONNX "
-        "Runtime, 1 thread, graphs built from each loaded checkpoint's weights; CPU and the "
-        "compact model only; needs pip install 'mapdream[runtime]'); auto: ort where it "
-        "applies and torch runs one thread (--torch-threads 1), torch elsewhere "
-        "(docs/runtime.md)",
+        description="where each generated map and action token's decode step runs: torch "
+        "(eager) or ort (ONNX Runtime, 1 thread, a graph built from each loaded checkpoint's "
+        "weights; CPU and the compact model only; needs pip install 'mapdream[runtime]'); "
+        "auto: ort where it applies, torch elsewhere (docs/runtime.md)",
     )
     host: str = Field("127.0.0.1", description="address to listen on (0.0.0.0: every interface)")
     port: int = Field(8000, ge=0, le=65535, description="TCP port of the HTTP server")

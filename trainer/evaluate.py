@@ -297,11 +297,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed, help="seed (random agent, sampling)")
     p.add_argument(
         "--runtime", choices=CHOICES, default=d.runtime,
-        help="model agent: decode the map and action tokens on eager torch or on ONNX "
-        "Runtime (ort: the compact model on the CPU, pip install 'mapdream[runtime]'; the "
-        "same greedy decisions); auto: ort where it applies and torch runs one thread (in "
-        "--workers processes; OMP_NUM_THREADS=1 with one), else torch (docs/runtime.md) "
-        f"(default {DEFAULT_RUNTIME})",
+        help="model agent: run each generated map and action token's decode step on eager "
+        "torch or on ONNX Runtime (ort: the compact model on the CPU, pip install "
+        "'mapdream[runtime]'; the same greedy decisions); auto: ort where it applies, else "
+        f"torch (docs/runtime.md) (default {DEFAULT_RUNTIME})",
     )  # fmt: skip
     p.add_argument(
         "--fresh", action="store_true",

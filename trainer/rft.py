@@ -125,8 +125,8 @@ class RFTConfig:
     )  # fmt: skip
     runtime: str = _f(
         RFT_DEFAULT_RUNTIME, "where the rollouts decode their tokens: torch, ort (ONNX Runtime: the"
-        " compact model on the CPU, its graphs exported again after every update) or auto"
-        " (docs/runtime.md); the update's teacher-forced log-probs are eager torch's",
+        " compact model on the CPU, its decode-step graphs built again after every update) or"
+        " auto (docs/runtime.md); the update's teacher-forced log-probs are eager torch's",
     )  # fmt: skip
     threads: int = _f(0, "torch intra-op threads per rank (0: torch's default, $OMP_NUM_THREADS)")
     resume: bool = _f(False, "continue from --out/state (else --out must hold no run)")

@@ -1,6 +1,6 @@
 """A second execution path for the compact model's generated tokens (issue 42).
 
-A generated token's eager decode step is bound by operator dispatch (about 80 small ATen
+A generated token's eager decode step is bound by operator dispatch (dozens of small ATen
 calls), so this package builds the loaded weights' single-token decode step as an ONNX
 graph (`step_graph`) and runs it on ONNX Runtime (`ort_step`) inside the one token loop,
 `mapdream.model.decoding.generate`; the prefix forwards stay on torch, where ONNX Runtime

@@ -25,7 +25,8 @@ RUNTIMES = ("torch", "ort")  # eager torch; ONNX Runtime (mapdream.runtime.modul
 # the CPU, the runtime extra installed) and "torch" elsewhere
 CHOICES = ("auto", *RUNTIMES)
 DEFAULT_RUNTIME = "auto"  # the flags' default: docs/runtime.md, "The default, and why"
-# RFT's rollouts stay eager by default: each update re-exports the graphs, not yet measured
+# RFT's rollouts stay eager by default: whether they gain, with both decode-step graphs built
+# again after every update, was not measured (docs/runtime.md, "The default, and why")
 RFT_DEFAULT_RUNTIME = "torch"
 
 

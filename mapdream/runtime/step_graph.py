@@ -6,10 +6,10 @@ the cache's real keys before `start` and to themselves. Returns the final hidden
 caller writes into its cache: the graph reads the cache in place and never writes it.
 
 Built with `onnx.helper` rather than traced by `torch.onnx.export`: the traced step was 156
-nodes after ORT's own fusions, this one is 80 (LayerNorm with the residual add, GELU with
-its bias, the score scale inside the matmul: ORT's contrib ops), and it builds in
-milliseconds where the trace took a second, so that an RFT update or a hot swap rebuilds
-it at no cost (docs/runtime.md, "The decode step alone").
+nodes after ORT's own fusions, this one is 90 (LayerNorm with the residual add, GELU with
+its bias: ORT's contrib ops) and 0.84-0.95x its time, and it builds in about 50 ms where
+the trace took hundreds, so that an RFT update or a hot swap rebuilds it at little cost
+(docs/runtime.md, "The decode step alone").
 """
 
 from __future__ import annotations
