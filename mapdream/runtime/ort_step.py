@@ -97,6 +97,16 @@ class _Bound:
         return self.cache() is cache and self.pointers == pointers
 
 
+def _check_cache(cache: KVCache) -> None:
+    tensors = (cache.k, cache.v, cache.key_mask)
+    if any(t.device.type != "cpu" for t in tensors) or {cache.k.dtype, cache.v.dtype} != {
+        torch.float32
+    }:
+        raise ValueError("the ONNX Runtime decode step runs on CPU float32 tensors")
+    if not (cache.k.is_contiguous() and cache.v.is_contiguous()):
+        raise ValueError("the ONNX Runtime decode step reads contiguous caches only")
+
+
 class OrtDecodeStep:
     """`net.decode_step(x, cache)` of one transformer, on ONNX Runtime: the same contract
     (x (B, 1, C) at position `cache.length`, marked real; the hidden state (B, C) out; the
@@ -116,14 +126,11 @@ class OrtDecodeStep:
         n, b, heads, _, dh = cache.k.shape
         if x.shape != (b, 1, heads * dh) or n != self.cfg.n_layers:
             raise ValueError(f"x {tuple(x.shape)} does not fit a cache of {tuple(cache.k.shape)}")
-        tensors = (x, cache.k, cache.v, cache.key_mask)
-        floats = {x.dtype, cache.k.dtype, cache.v.dtype}
-        if any(t.device.type != "cpu" for t in tensors) or floats != {torch.float32}:
+        if x.device.type != "cpu" or x.dtype != torch.float32:
             raise ValueError("the ONNX Runtime decode step runs on CPU float32 tensors")
-        if not (cache.k.is_contiguous() and cache.v.is_contiguous()):
-            raise ValueError("the ONNX Runtime decode step reads contiguous caches only")
         bound = getattr(self._local, "bound", None)
-        if bound is None or not bound.fits(cache):
+        if bound is None or not bound.fits(cache):  # a new cache: checked and bound once
+            _check_cache(cache)
             # the graph multiplies the positions from here on by zero weights: make them
             # finite (KVCache.empty leaves them uninitialized, and 0 * NaN is NaN)
             cache.k[:, :, :, p:].zero_()
